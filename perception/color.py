@@ -31,6 +31,27 @@ class ColorThresholds:
     """Blob area over its box area: berries are round, stems and leaf edges are not."""
 
 
+DEFAULT_THRESHOLDS = ColorThresholds()
+
+
+def color_masks(
+    image_rgb: NDArray[np.uint8], t: ColorThresholds = DEFAULT_THRESHOLDS
+) -> dict[Label, NDArray[np.uint8]]:
+    """Per-label masks (uint8, 0/1) of ripe-red and unripe-green fruit colours, opened to drop speckle."""
+    hsv = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2HSV)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    red_hue = (h >= t.ripe_hue_low) | (h <= t.ripe_hue_high)
+    ripe = red_hue & (s >= t.ripe_min_saturation) & (v >= t.ripe_min_value)
+    unripe_hue = (h >= t.unripe_hue[0]) & (h <= t.unripe_hue[1])
+    unripe = unripe_hue & (s >= t.unripe_min_saturation) & (v >= t.unripe_min_value)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+
+    def clean(m: NDArray[np.bool_]) -> NDArray[np.uint8]:
+        return np.asarray(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, kernel), dtype=np.uint8)
+
+    return {"ripe": clean(ripe), "unripe": clean(unripe)}
+
+
 class ColorDetector:
     name = "color"
 
@@ -39,20 +60,7 @@ class ColorDetector:
         self.max_side_px = max_side_px
 
     def _masks(self, image_rgb: NDArray[np.uint8]) -> dict[Label, NDArray[np.uint8]]:
-        hsv = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2HSV)
-        h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-        t = self.t
-        red_hue = (h >= t.ripe_hue_low) | (h <= t.ripe_hue_high)
-        ripe = red_hue & (s >= t.ripe_min_saturation) & (v >= t.ripe_min_value)
-        unripe = (
-            (h >= t.unripe_hue[0]) & (h <= t.unripe_hue[1]) & (s >= t.unripe_min_saturation) & (v >= t.unripe_min_value)
-        )
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-
-        def clean(m: NDArray[np.bool_]) -> NDArray[np.uint8]:
-            return np.asarray(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, kernel), dtype=np.uint8)
-
-        return {"ripe": clean(ripe), "unripe": clean(unripe)}
+        return color_masks(image_rgb, self.t)
 
     def detect(self, image_rgb: NDArray[np.uint8], threshold: float | None = None) -> list[Detection]:
         """Boxes in the image's pixels; the score is the blob's fill of its box. Large photos are analysed at

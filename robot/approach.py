@@ -38,6 +38,15 @@ class ApproachPlane:
         return np.array([[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], z1], [a[0], a[1], z1]])
 
 
+def yawed(plane: ApproachPlane, yaw_rad: float, p_pivot_m: FloatArray) -> ApproachPlane:
+    """The plane turned by ``yaw_rad`` about the vertical through ``p_pivot_m`` (the berry): an approach from a
+    little to the side, for when the camera's own plane is out of the arm's reach."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    pivot = np.asarray(p_pivot_m, float)
+    return ApproachPlane(pivot + R @ (plane.origin_m - pivot), R @ plane.horizontal, R @ plane.normal)
+
+
 class DegenerateApproach(ValueError):
     """The berry is straight above or below the camera: the plane is not defined."""
 

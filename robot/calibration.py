@@ -3,7 +3,7 @@
 For points spanning the fruit zone in front of the base camera (30-45 cm away, across its field of
 view), we look for the approach angle, within the approach plane, at which the arm reaches both the
 initial pose (tip offset back along the line) and the grasp pose (berry between the fingers). Among the
-feasible angles the most nearly horizontal wins: a level gripper shows the canopy its smallest profile.
+feasible angles the one nearest a preferred, slightly upward approach wins (``CalibrationGrid``).
 The points with a feasible angle, and their angles, are the calibration; the pipeline interpolates inside
 their convex hull (robot/approach.py).
 """
@@ -27,9 +27,12 @@ DEFAULT_CALIBRATION = Path(__file__).with_name("calibrations") / "approach.json"
 @dataclass(frozen=True)
 class CalibrationGrid:
     distances_m: tuple[float, ...] = (0.28, 0.345, 0.41, 0.47)
-    azimuths_deg: tuple[float, ...] = (-30.0, -15.0, 0.0, 15.0, 30.0)
-    elevations_deg: tuple[float, ...] = (-30.0, -15.0, 0.0, 15.0)
+    azimuths_deg: tuple[float, ...] = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
+    elevations_deg: tuple[float, ...] = (-30.0, -15.0, 0.0, 15.0, 28.0)
     angles_deg: tuple[float, ...] = tuple(float(a) for a in range(-40, 65, 8))
+    preferred_angle_deg: float = -16.0
+    """Feasible angles are ranked by their distance from this one. Slightly from below: fruit hang under their
+    stems, so a gripper (and the wrist beside it) that comes up from below meets the fewest peduncles."""
     offset_m: float = 0.10
     """Initial tip offset back from the berry along the approach line."""
 
@@ -56,7 +59,7 @@ def calibrate(grid: CalibrationGrid = CalibrationGrid(), progress: bool = True) 
         p = p_cam + T_cam[:3, :3] @ ray_cam * d
         plane = approach_plane(p_cam, p)
         found: tuple[float, bool] | None = None
-        for ang in sorted(grid.angles_deg, key=abs):
+        for ang in sorted(grid.angles_deg, key=lambda a: abs(a - grid.preferred_angle_deg)):
             alpha = math.radians(ang)
             for flipped in (True, False):
                 start = tip.ik(initial_tip_pose(plane, p, alpha, grid.offset_m, flipped), q_seed, opts)

@@ -107,12 +107,13 @@ class ArmKinematics:
         return self._jacobian(*self.frames(np.asarray(q, float)))
 
     def _jacobian(self, joint_frames: list[FloatArray], T: FloatArray) -> FloatArray:
-        p_tool = T[:3, 3]
-        J = np.zeros((6, 6))
-        for i, (Tj, axis) in enumerate(zip(joint_frames, self._axes, strict=True)):
-            z = Tj[:3, :3] @ axis
-            J[:3, i] = np.cross(z, p_tool - Tj[:3, 3])
-            J[3:, i] = z
+        Z = np.array([Tj[:3, :3] @ axis for Tj, axis in zip(joint_frames, self._axes, strict=True)])
+        r = T[:3, 3] - np.array([Tj[:3, 3] for Tj in joint_frames])
+        J = np.empty((6, 6))
+        J[0] = Z[:, 1] * r[:, 2] - Z[:, 2] * r[:, 1]  # z_i x (p_tool - p_i), written out: np.cross is slow here
+        J[1] = Z[:, 2] * r[:, 0] - Z[:, 0] * r[:, 2]
+        J[2] = Z[:, 0] * r[:, 1] - Z[:, 1] * r[:, 0]
+        J[3:] = Z.T
         return J
 
     def jacobian_tool(self, q: FloatArray) -> FloatArray:

@@ -11,6 +11,7 @@ from perception.cli import app as detector_app
 from robot.cli import app as calibrate_app
 from sim.cli import app as sim_app
 from sim.cli import dataset as dataset_command
+from sim.cli import harvest as harvest_command
 
 app = typer.Typer(
     help=(
@@ -26,7 +27,10 @@ app.add_typer(
     detector_app, name="detector", help="The berry detector: synthetic data, training, prediction, evaluation."
 )
 app.add_typer(calibrate_app, name="calibrate", help="Robot calibrations: the approach-angle workspace analysis.")
-app.add_typer(sim_app, name="sim", help="The simulated world: list scenes, write snapshots of both cameras.")
+app.add_typer(
+    sim_app, name="sim", help="The simulated world: list scenes and scenarios, write snapshots of both cameras."
+)
+app.command("harvest")(harvest_command)
 
 
 @app.command()

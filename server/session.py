@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 
 from robot.interfaces import RGBDFrame, RobotBackend
@@ -40,6 +41,9 @@ class RobotSession:
     def _run(self) -> None:
         while not self._stop.is_set():
             self.backend.clock.sleep(self.tick_s)
+            # Let request handlers take the world's lock between ticks (a lock released and retaken at once
+            # starves them when the clock runs faster than real time).
+            time.sleep(0.001)
 
     def scan(self) -> RGBDFrame:
         self.last_scan = self.backend.base_camera.capture()

@@ -18,7 +18,7 @@ from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.model import ARM_JOINTS
 from robot.transforms import FloatArray
 from sim.config import SceneConfig, get_scene
-from sim.render import RenderResult, render
+from sim.render import RenderResult, render, render_scaled
 from sim.sensors import add_color_noise, apply_depth_noise, auto_exposure, tip_camera_image
 from sim.world import SimWorld
 
@@ -175,7 +175,8 @@ class SimTipCamera:
                 return self._cache
             K = self.intrinsics
             T = self.world.T_base_frame("tip_camera_optical")
-            result = render(self.world.client, T, K, cfg.near_m, cfg.far_m, self.world.scene.lighting)
+            light = self.world.scene.lighting
+            result = render_scaled(self.world.client, T, K, cfg.near_m, cfg.far_m, light, cfg.render_scale)
         rng = np.random.default_rng([self.world.seed, 2, index])
         image = tip_camera_image(auto_exposure(result.rgb, self.world.scene.lighting), cfg, rng)
         self._cache = (TipFrame(image, index / cfg.rate_hz, index), result)

@@ -53,3 +53,34 @@ def dataset(
     cfg = DatasetConfig() if light is None else DatasetConfig(light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)
     typer.echo(f"wrote {images} images with {boxes} boxes to {out}")
+
+
+def harvest(
+    out: Annotated[Path, typer.Option(help="Folder for results.json (created if missing).")],
+    scenario: Annotated[str, typer.Option(help="Experiment scenario (see `detect2grasp sim scenarios`).")] = "base",
+    trials: Annotated[int, typer.Option(min=1, help="Number of trials, each in a freshly grown row.")] = 40,
+    seed: Annotated[int, typer.Option(help="Seed of the rows, the targets and the noise.")] = 1,
+) -> None:
+    """Run autonomous Detect2Grasp trials on the simulated robot and write DIR/results.json (Table I style)."""
+    from sim.harvest import SCENARIOS, run_experiment
+
+    if scenario not in SCENARIOS:
+        raise typer.BadParameter(
+            f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}", param_hint="--scenario"
+        )
+    result = run_experiment(scenario, trials, seed, out)
+    s = result["summary"]
+    time_text = "n/a" if s["time_mean_s"] is None else f"{s['time_mean_s']:.2f} +- {s['time_std_s']:.2f} s"
+    typer.echo(
+        f"{scenario}: {s['success_rate'] * 100:.1f}% of {s['trials']} trials reached, time to reach {time_text}, "
+        f"failures {s['failures'] or 'none'} -> {out / 'results.json'}"
+    )
+
+
+@app.command("scenarios")
+def scenarios_command() -> None:
+    """List the harvest experiment scenarios."""
+    from sim.harvest import SCENARIOS
+
+    for name, s in SCENARIOS.items():
+        typer.echo(f"{name:16s} {s.description}")

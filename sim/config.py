@@ -74,6 +74,10 @@ class TipCameraConfig:
     chroma_noise_std: float = 3.0
     blur_px: float = 0.6
     """Gaussian blur sigma: an analog link carries less detail than its pixel count."""
+    render_scale: float = 0.5
+    """The tip view is rendered at this fraction of its size and upsampled before the sensor model: pybullet's
+    CPU renderer is fill-bound (27 ms at 320x240, 14 ms at 160x120 here) and the 30 Hz servo loop must keep up
+    with simulated time. The analog camera's own blur hides most of the difference."""
 
 
 @dataclass(frozen=True)
@@ -102,8 +106,16 @@ class RowConfig:
     """Shift of the middle plant along the row relative to the camera, towards the arm."""
     stem_height_m: float = 1.4
     trusses_per_plant: tuple[int, int] = (3, 5)
-    berries_per_truss: tuple[int, int] = (4, 8)
+    berries_per_truss: tuple[int, int] = (2, 4)
+    """Small clusters, like the paper's lab setup (an artificial plant with berries placed in it); the
+    ``high_tunnel`` scene has full cherry-tomato trusses of 4-8."""
     berry_diameter_m: tuple[float, float] = (0.020, 0.030)
+    berry_spacing_diameters: float = 1.4
+    """Distance between consecutive berries along the rachis, in diameters (cherry-tomato trusses: 3-4 cm)."""
+    berry_side_offset_diameters: float = 0.5
+    """Berries alternate left and right of the rachis by this much."""
+    pedicel_length_m: tuple[float, float] = (0.012, 0.020)
+    """From the rachis to the top of a berry (cherry-tomato pedicels with their knuckle: 1-2 cm)."""
     ripe_probability: float = 0.55
     periphery_fraction: float = 0.6
     target_distance_m: tuple[float, float] = (0.30, 0.45)
@@ -115,7 +127,7 @@ class RowConfig:
 @dataclass(frozen=True)
 class SceneConfig:
     name: str = "base"
-    description: str = "Lab-like row: three plants, 1x light."
+    description: str = "Lab-like row: three artificial plants with small berry clusters, 1x light."
     row: RowConfig = field(default_factory=RowConfig)
     lighting: Lighting = field(default_factory=Lighting)
     base_camera: BaseCameraConfig = field(default_factory=BaseCameraConfig)
@@ -140,6 +152,12 @@ SCENES: dict[str, SceneConfig] = {
         name="dense",
         description="Denser canopy: more leaves, more berries under it.",
         row=replace(_BASE.row, leaves_per_plant=(18, 24), periphery_fraction=0.4),
+    ),
+    "high_tunnel": replace(
+        _BASE,
+        name="high_tunnel",
+        description="Real cherry-tomato trusses of 4-8 berries, peduncles close to the fruit.",
+        row=replace(_BASE.row, berries_per_truss=(4, 8)),
     ),
 }
 

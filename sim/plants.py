@@ -177,18 +177,20 @@ def _grow_truss(
     along = rot_z(rng.uniform(-0.6, 0.6)) @ np.array([1.0 if rng.random() < 0.5 else -1.0, 0.0, 0.0])
     along = along + np.array([0.0, 0.0, -rng.uniform(0.2, 0.6)])
     along /= np.linalg.norm(along)
-    side = np.cross(along, np.array([0.0, 1.0, 0.0]))
+    # Berries alternate left and right of the rachis (horizontally) and hang below it on their pedicels.
+    side = np.cross(along, np.array([0.0, 0.0, 1.0]))
     side /= np.linalg.norm(side)
-    spacing = diameter * 1.08
+    spacing = diameter * cfg.berry_spacing_diameters
     ripe_until = n * rng.uniform(0.0, 1.0) if rng.random() < cfg.ripe_probability else n * rng.uniform(0.0, 0.3)
-    rachis_start = center - along * spacing * (n - 1) / 2 + np.array([0.0, 0.0, diameter * 0.9])
-    rachis_end = center + along * spacing * (n - 1) / 2 + np.array([0.0, 0.0, diameter * 0.9])
+    lift = np.array([0.0, 0.0, diameter / 2 + rng.uniform(*cfg.pedicel_length_m)])
+    rachis_start = center - along * spacing * (n - 1) / 2 + lift
+    rachis_end = center + along * spacing * (n - 1) / 2 + lift
     layout.stems.append(Stem(attach, rachis_start, 0.0022, "peduncle", STEM_GREEN, plant))
     layout.stems.append(Stem(rachis_start, rachis_end, 0.0018, "peduncle", STEM_GREEN, plant))
     for j in range(n):
         r = diameter / 2 * rng.uniform(0.9, 1.1)
         offset = (j - (n - 1) / 2) * spacing
-        lateral = (0.45 if j % 2 == 0 else -0.45) * diameter
+        lateral = (1.0 if j % 2 == 0 else -1.0) * cfg.berry_side_offset_diameters * diameter
         p = center + along * offset + side * lateral + rng.normal(0, 0.0015, 3)
         ripe = bool(j < ripe_until)
         berry = Berry(

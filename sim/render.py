@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import pybullet as pb
 from numpy.typing import NDArray
@@ -78,3 +79,28 @@ def render(
     body = np.where(seg >= 0, seg & ((1 << 24) - 1), -1).astype(np.int32)
     link = np.where(seg >= 0, (seg >> 24) - 1, -1).astype(np.int32)
     return RenderResult(rgb, depth, body, link)
+
+
+def render_scaled(
+    client: int,
+    T_world_optical: FloatArray,
+    K: Intrinsics,
+    near_m: float,
+    far_m: float,
+    lighting: Lighting,
+    scale: float,
+) -> RenderResult:
+    """Render at ``scale`` of ``K``'s size and resize back: colour bilinearly, depth and ids by nearest pixel."""
+    if scale >= 1.0:
+        return render(client, T_world_optical, K, near_m, far_m, lighting)
+    w, h = max(8, round(K.width_px * scale)), max(8, round(K.height_px * scale))
+    sx, sy = w / K.width_px, h / K.height_px
+    small = Intrinsics(w, h, K.fx_px * sx, K.fy_px * sy, K.cx_px * sx, K.cy_px * sy)
+    r = render(client, T_world_optical, small, near_m, far_m, lighting)
+    size = (K.width_px, K.height_px)
+    return RenderResult(
+        np.asarray(cv2.resize(r.rgb, size, interpolation=cv2.INTER_LINEAR), dtype=np.uint8),
+        np.asarray(cv2.resize(r.depth_m, size, interpolation=cv2.INTER_NEAREST), dtype=np.float32),
+        np.asarray(cv2.resize(r.body, size, interpolation=cv2.INTER_NEAREST), dtype=np.int32),
+        np.asarray(cv2.resize(r.link, size, interpolation=cv2.INTER_NEAREST), dtype=np.int32),
+    )

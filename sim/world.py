@@ -23,8 +23,8 @@ from sim.meshes import Mesh, ellipse, prism, tiled_rectangle
 from sim.motion import ArmController, JointGroupController, Mode
 from sim.plants import STEM_GREEN, Leaf, PlantLayout, Stem, distance_to_segment, grow_row
 
-HOME_Q = np.array([math.pi / 2, 0.35, 1.2, 0.0, 0.85, 0.0])
-"""Arm rest pose: folded above the base, gripper towards the plants."""
+HOME_Q = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
+"""Arm rest pose: folded above the base, tip camera level and looking at the row from ~35 cm before the fruit."""
 PAN_TILT_ACCELERATION_RAD_S2 = 10.0
 FINGER_ACCELERATION_M_S2 = 2.0
 GROUP_ROBOT, GROUP_PLANT, GROUP_LEAF = 1, 2, 4
@@ -38,6 +38,8 @@ class Contact:
     kind: str  # "main", "petiole", "peduncle", "pedicel", "leaf", "berry", "ground"
     object_id: str
     normal_force_n: float
+    penetration_m: float = 0.0
+    """How far the robot reaches into the object (the arm is driven kinematically, so it can pass through)."""
 
 
 @dataclass
@@ -52,7 +54,8 @@ class WorldTruth:
     pan_tilt_offset_rad: FloatArray = field(default_factory=lambda: np.zeros(2))
 
 
-def _quat(R: FloatArray) -> list[float]:
+def quaternion_xyzw(R: FloatArray) -> list[float]:
+    """pybullet's (x, y, z, w) quaternion of a rotation matrix."""
     return list(pb.getQuaternionFromEuler(matrix_to_rpy(R)))
 
 
@@ -63,7 +66,7 @@ def _cylinder_pose(stem: Stem) -> tuple[FloatArray, list[float], float]:
     x = np.cross(z, [0.0, 0.0, 1.0]) if abs(z[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
     x /= np.linalg.norm(x)
     R = np.column_stack([x, np.cross(z, x), z])
-    return (stem.p0_m + stem.p1_m) / 2, _quat(R), length
+    return (stem.p0_m + stem.p1_m) / 2, quaternion_xyzw(R), length
 
 
 class SimWorld:
@@ -209,7 +212,7 @@ class SimWorld:
             lengths.append(0.0)
             half_extents.append([lf.length_m / 2, lf.width_m / 3, 0.001])
             positions.append(T_box[:3, 3].tolist())
-            orientations.append(_quat(T_box[:3, :3]))
+            orientations.append(quaternion_xyzw(T_box[:3, :3]))
         col = pb.createCollisionShapeArray(
             shapeTypes=shapes, radii=radii, lengths=lengths, halfExtents=half_extents,
             collisionFramePositions=positions, collisionFrameOrientations=orientations, physicsClientId=c,
@@ -288,7 +291,13 @@ class SimWorld:
                 p = np.asarray(cp[6])
                 kind = min(self._stems_of[other], key=lambda s: distance_to_segment(p, s.p0_m, s.p1_m)).kind
             obj = self.truth.berry_bodies.get(other, f"{kind}:{other}")
-            self.contacts.append(Contact(self.time_s, self.link_name.get(cp[3], "?"), kind, obj, float(cp[9])))
+            self.contacts.append(
+                Contact(self.time_s, self.link_name.get(cp[3], "?"), kind, obj, float(cp[9]), max(-float(cp[8]), 0.0))
+            )
+
+    def stems_of(self, body: int) -> list[Stem]:
+        """The stems a plant's stem body is made of (empty for any other body)."""
+        return self._stems_of.get(body, [])
 
     # ------------------------------------------------------------------ poses
     def joint_positions(self) -> dict[str, float]:

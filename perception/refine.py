@@ -1,0 +1,54 @@
+"""Box refinement for close-up berries: fit the fruit's disc under a detection.
+
+A berry that fills a large part of the tip camera's view often gets a box smaller than the fruit (or two
+boxes on one fruit): the detector was trained mostly on smaller berries. The servo's stop rule needs the
+fruit's true apparent size, so we fit the largest disc of the detection's colour that has its centre inside
+the box: on the distance transform of the colour mask, climb from the box's deepest point to the nearest
+local maximum, the centre of the inscribed disc of the fruit under the box. Neighbouring fruit that touch
+it in the image have their own maxima, beyond a saddle, and are left alone. Where the colour mask finds
+no convincing disc, the detection is kept as is.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.color import DEFAULT_THRESHOLDS, ColorThresholds, color_masks
+from perception.detection import Detection
+
+
+def refine_to_disc(
+    image_rgb: NDArray[np.uint8],
+    det: Detection,
+    thresholds: ColorThresholds = DEFAULT_THRESHOLDS,
+    min_radius_fraction: float = 0.6,
+) -> Detection:
+    """``det`` grown (or shrunk) to the colour disc it sits on; unchanged when no disc of at least
+    ``min_radius_fraction`` of the box's half-size is found."""
+    h, w = image_rgb.shape[:2]
+    bw, bh = det.size_px
+    x0, y0, x1, y1 = 0, 0, w, h  # the whole frame: a close fruit can be several times its box (~1 ms at 320x240)
+    mask = color_masks(image_rgb, thresholds)[det.label]
+    # Pad with background so the image border does not count as fruit (a disc cut by the border stays cut).
+    dist = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    bx0, by0 = max(int(det.x1_px) - x0, 0), max(int(det.y1_px) - y0, 0)
+    bx1, by1 = min(int(np.ceil(det.x2_px)) - x0, x1 - x0), min(int(np.ceil(det.y2_px)) - y0, y1 - y0)
+    inside = dist[by0:by1, bx0:bx1]
+    if inside.size == 0:
+        return det
+    v, u = divmod(int(np.argmax(inside)), inside.shape[1])
+    v, u = v + by0, u + bx0
+    for _ in range(4 * max(dist.shape)):  # hill-climb, 2 px per step
+        win = dist[max(v - 2, 0) : v + 3, max(u - 2, 0) : u + 3]
+        dv, du = divmod(int(np.argmax(win)), win.shape[1])
+        nv, nu = max(v - 2, 0) + dv, max(u - 2, 0) + du
+        if dist[nv, nu] <= dist[v, u]:
+            break
+        v, u = nv, nu
+    r = float(dist[v, u])
+    if r < min_radius_fraction * min(bw, bh) / 2:
+        return det
+    u_c, v_c = u + x0 + 0.5, v + y0 + 0.5
+    return Detection(u_c - r, v_c - r, u_c + r, v_c + r, det.score, det.label)

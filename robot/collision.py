@@ -1,0 +1,208 @@
+"""Self-collision and base-collision checks for planned arm motions, from the URDF's collision geometry.
+
+Moving links (link1 .. the fingers) are capsules: a URDF cylinder becomes the capsule on its axis, a box
+the capsule along its longest side with the radius of its cross-section's circumscribed circle (never
+smaller than the box). The robot's own base (chassis, arm pedestal, camera mast and head) keeps its boxes.
+A configuration is in collision when two parts that are not neighbours in the chain, or a moving part and
+the base, come closer than ``margin_m``. The plant is not modelled (its occupancy is unknown, as in the paper).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from robot.description import URDF_PATH
+from robot.model import ARM_JOINTS, RobotModel
+from robot.transforms import FloatArray, make_transform, rpy_to_matrix
+
+CHAIN_INDEX: dict[str, int] = {
+    "link1": 1, "link2": 2, "link3": 3, "link4": 4, "link5": 5, "link6": 5,
+    "distal_link": 6, "gripper_base": 6, "finger_left": 6, "finger_right": 6,
+}  # fmt: skip
+"""Order along the arm; parts rigidly joined share an index. Parts fewer than ``MIN_CHAIN_GAP`` apart are not
+checked against each other: the Lite 6's wrist (links 4-6) is compact, its housings nest by design (the flange,
+link6, counts as part of the wrist housing)."""
+MIN_CHAIN_GAP = 3
+BASE_LINKS = ("base_link", "link_base", "camera_mast", "pan_link", "tilt_link", "base_camera_link")
+NEIGHBOURS_OF_BASE = {"link_base": ("link1", "link2"), "base_link": ("link1",)}
+"""Pairs that touch by design (the shoulder sits on the pedestal, the pedestal on the chassis)."""
+
+
+@dataclass(frozen=True)
+class Capsule:
+    link: str
+    a_m: FloatArray  # end points in the link frame
+    b_m: FloatArray
+    radius_m: float
+
+
+@dataclass(frozen=True)
+class Box:
+    link: str
+    T_link_box: FloatArray
+    half_extents_m: FloatArray
+
+
+@dataclass(frozen=True)
+class CollisionReport:
+    free: bool
+    min_distance_m: float
+    pair: tuple[str, str] | None  # the closest (or colliding) pair
+    at_fraction: float | None = None  # where along a path, 0..1
+
+
+def _origin(el: ET.Element | None) -> FloatArray:
+    if el is None:
+        return np.eye(4)
+    xyz = np.array([float(v) for v in el.get("xyz", "0 0 0").split()])
+    rpy = [float(v) for v in el.get("rpy", "0 0 0").split()]
+    return make_transform(rpy_to_matrix(*rpy), xyz)
+
+
+def _segment_distance(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray) -> float:
+    """Shortest distance between segments p1-q1 and p2-q2 (Ericson, Real-Time Collision Detection, 5.1.9)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    if a <= 1e-12 and e <= 1e-12:
+        return float(np.linalg.norm(r))
+    if a <= 1e-12:
+        s, t = 0.0, float(np.clip(f / e, 0.0, 1.0))
+    else:
+        c = float(d1 @ r)
+        if e <= 1e-12:
+            s, t = float(np.clip(-c / a, 0.0, 1.0)), 0.0
+        else:
+            b = float(d1 @ d2)
+            denom = a * e - b * b
+            s = float(np.clip((b * f - c * e) / denom, 0.0, 1.0)) if denom > 1e-12 else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t, s = 0.0, float(np.clip(-c / a, 0.0, 1.0))
+            elif t > 1.0:
+                t, s = 1.0, float(np.clip((b - c) / a, 0.0, 1.0))
+    return float(np.linalg.norm(p1 + d1 * s - (p2 + d2 * t)))
+
+
+def _segment_box_distance(a: FloatArray, b: FloatArray, T_box: FloatArray, half: FloatArray) -> float:
+    """Distance from a segment to a solid oriented box (sampled along the segment every 5 mm)."""
+    n = max(2, int(np.ceil(np.linalg.norm(b - a) / 0.005)) + 1)
+    pts = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+    local = (pts - T_box[:3, 3]) @ T_box[:3, :3]
+    outside = np.maximum(np.abs(local) - half, 0.0)
+    return float(np.min(np.linalg.norm(outside, axis=1)))
+
+
+class CollisionModel:
+    def __init__(self, model: RobotModel, capsules: list[Capsule], boxes: list[Box], margin_m: float = 0.01) -> None:
+        self.model = model
+        self.capsules = capsules
+        self.boxes = boxes
+        self.margin_m = margin_m
+        self._order = self._joint_order()
+
+    @classmethod
+    def from_urdf(
+        cls, model: RobotModel | None = None, path: Path = URDF_PATH, margin_m: float = 0.01
+    ) -> CollisionModel:
+        model = model or RobotModel.from_urdf(path)
+        capsules: list[Capsule] = []
+        boxes: list[Box] = []
+        for link_el in ET.parse(path).getroot().findall("link"):
+            name = link_el.attrib["name"]
+            if name not in CHAIN_INDEX and name not in BASE_LINKS:
+                continue
+            for col in link_el.findall("collision"):
+                T = _origin(col.find("origin"))
+                geom = col.find("geometry")
+                if geom is None:
+                    continue
+                cyl, box = geom.find("cylinder"), geom.find("box")
+                if cyl is not None:
+                    r, length = float(cyl.attrib["radius"]), float(cyl.attrib["length"])
+                    axis = T[:3, 2] * length / 2
+                    capsules.append(Capsule(name, T[:3, 3] - axis, T[:3, 3] + axis, r))
+                elif box is not None:
+                    size = np.array([float(v) for v in box.attrib["size"].split()])
+                    if name in BASE_LINKS:
+                        boxes.append(Box(name, T, size / 2))
+                    else:
+                        k = int(np.argmax(size))
+                        others = np.delete(size, k)
+                        axis = T[:3, k] * (size[k] / 2 - min(others) / 2)
+                        capsules.append(Capsule(name, T[:3, 3] - axis, T[:3, 3] + axis, float(np.hypot(*others) / 2)))
+        return cls(model, capsules, boxes, margin_m)
+
+    def _joint_order(self) -> list:
+        """Joints sorted so that every parent frame is computed before its children."""
+        joints = list(self.model.joints.values())
+        done = {self.model.root}
+        ordered = []
+        while joints:
+            rest = []
+            for j in joints:
+                if j.parent in done:
+                    ordered.append(j)
+                    done.add(j.child)
+                else:
+                    rest.append(j)
+            if len(rest) == len(joints):
+                break
+            joints = rest
+        return ordered
+
+    def link_poses(self, q_arm: FloatArray, q_other: dict[str, float] | None = None) -> dict[str, FloatArray]:
+        q = dict(q_other or {})
+        q.update(zip(ARM_JOINTS, (float(v) for v in q_arm), strict=True))
+        poses = {self.model.root: np.eye(4)}
+        for j in self._order:
+            poses[j.child] = poses[j.parent] @ j.T_parent_child(q.get(j.name, 0.0))
+        return poses
+
+    def check(self, q_arm: FloatArray, q_other: dict[str, float] | None = None) -> CollisionReport:
+        """Closest approach between parts that may collide, at one configuration."""
+        poses = self.link_poses(q_arm, q_other)
+        world = []
+        for c in self.capsules:
+            R, t = poses[c.link][:3, :3], poses[c.link][:3, 3]
+            world.append((c, R @ c.a_m + t, R @ c.b_m + t))
+        best, pair = np.inf, None
+        moving = [w for w in world if w[0].link in CHAIN_INDEX]
+        for i, (ci, ai, bi) in enumerate(moving):
+            for cj, aj, bj in moving[i + 1 :]:
+                if abs(CHAIN_INDEX[ci.link] - CHAIN_INDEX[cj.link]) < MIN_CHAIN_GAP:
+                    continue
+                d = _segment_distance(ai, bi, aj, bj) - ci.radius_m - cj.radius_m
+                if d < best:
+                    best, pair = d, (ci.link, cj.link)
+            for cj, aj, bj in world:
+                if cj.link in CHAIN_INDEX or ci.link in NEIGHBOURS_OF_BASE.get(cj.link, ()):
+                    continue
+                d = _segment_distance(ai, bi, aj, bj) - ci.radius_m - cj.radius_m
+                if d < best:
+                    best, pair = d, (ci.link, cj.link)
+            for box in self.boxes:
+                if ci.link in NEIGHBOURS_OF_BASE.get(box.link, ()):
+                    continue
+                d = _segment_box_distance(ai, bi, poses[box.link] @ box.T_link_box, box.half_extents_m) - ci.radius_m
+                if d < best:
+                    best, pair = d, (ci.link, box.link)
+        return CollisionReport(bool(best >= self.margin_m), float(best), pair)
+
+    def check_path(
+        self, q_start: FloatArray, q_goal: FloatArray, q_other: dict[str, float] | None = None, step_rad: float = 0.05
+    ) -> CollisionReport:
+        """The straight joint-space path (what the trapezoidal motions follow), sampled every ``step_rad``."""
+        q0, q1 = np.asarray(q_start, float), np.asarray(q_goal, float)
+        n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step_rad)) + 1)
+        closest = CollisionReport(True, np.inf, None)
+        for s in np.linspace(0.0, 1.0, n):
+            r = self.check(q0 + s * (q1 - q0), q_other)
+            if not r.free:
+                return CollisionReport(False, r.min_distance_m, r.pair, float(s))
+            if r.min_distance_m < closest.min_distance_m:
+                closest = CollisionReport(True, r.min_distance_m, r.pair, float(s))
+        return closest

@@ -1,0 +1,458 @@
+"""Detect2Grasp: scan, select, plan, (approve), move, search, servo, grasp; on robot/'s interfaces only.
+
+The pipeline runs in the caller's thread and advances time only through the backend's clock, so the
+same code drives the simulator (where sleeping steps the physics) and the real robot. ``stop`` may be
+called from any other thread: it halts the arm at once and the running step ends at its next tick as
+aborted. Everything that happens goes out on ``events`` (robot/events.py).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.detection import Detection, Detector
+from perception.refine import refine_to_disc
+from robot.approach import initial_tip_pose
+from robot.events import Event, EventBus
+from robot.interfaces import RobotBackend
+from robot.outcomes import FailureCause
+from robot.planning import ApproachPlan, Planner, PlanningConfig
+from robot.scan import BerryEstimate, BerryMap, ScanConfig, ScanView, scan
+from robot.search import SearchConfig, search_poses
+from robot.servo import Servo, ServoConfig, ServoPhase
+from robot.states import ACTIVE, State, check_transition
+from robot.transforms import FloatArray
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    mode: str = "supervised"
+    """"supervised": each plan waits for ``approve``; "autonomous": ``harvest`` approves its own plans."""
+    use_tip_camera: bool = True
+    """False is the paper's "base depth camera only" ablation: go straight to the base estimate and close."""
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    move_timeout_s: float = 8.0
+    trial_timeout_s: float = 45.0
+    """From selection to the servo's stop."""
+    grasp_timeout_s: float = 1.0
+    straight_speed_m_s: float = 0.04
+    """Speed of the depth-only straight approach along the line."""
+    joint_margin_rad: float = 0.02
+    """While servoing, a joint this close to its limit means the berry is beyond the workspace."""
+    min_manipulability: float = 1e-5
+    """... as does a Jacobian this close to singular (sqrt det J J^T of the position rows)."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("supervised", "autonomous"):
+            raise ValueError(f"mode must be 'supervised' or 'autonomous', got {self.mode!r}")
+
+
+@dataclass
+class TrialOutcome:
+    """What the pipeline believes happened; in simulation the scorer judges from ground truth separately."""
+
+    berry_id: str
+    plan_id: str | None
+    reached: bool
+    cause: str | None  # a FailureCause value when not reached
+    detail: str
+    t_selected_s: float
+    t_stop_s: float | None = None  # the servo's stop (or the depth-only approach's end)
+    search_poses_tried: int = 0
+    servo_frames: int = 0
+
+    @property
+    def time_to_reach_s(self) -> float | None:
+        return None if self.t_stop_s is None else self.t_stop_s - self.t_selected_s
+
+    def as_dict(self) -> dict:
+        return {
+            "berry_id": self.berry_id,
+            "plan_id": self.plan_id,
+            "reached": self.reached,
+            "cause": self.cause,
+            "detail": self.detail,
+            "time_to_reach_s": self.time_to_reach_s,
+            "search_poses_tried": self.search_poses_tried,
+            "servo_frames": self.servo_frames,
+        }
+
+
+class StopRequested(Exception):
+    """Raised inside the running step when ``stop`` was called."""
+
+
+class TrialFailed(Exception):
+    def __init__(self, cause: FailureCause, detail: str) -> None:
+        self.cause, self.detail = cause, detail
+        super().__init__(f"{cause.value}: {detail}")
+
+
+class Pipeline:
+    def __init__(
+        self,
+        backend: RobotBackend,
+        detector: Detector,
+        planner: Planner,
+        config: PipelineConfig = PipelineConfig(),
+        events: EventBus | None = None,
+        tip_detector: Detector | None = None,
+    ) -> None:
+        self.backend = backend
+        self.detector = detector
+        self.tip_detector = tip_detector or detector
+        self.planner = planner
+        self.config = config
+        self.events = events or EventBus()
+        self.berries = BerryMap(config.scan.merge_distance_m)
+        self.plans: dict[str, ApproachPlan] = {}
+        self.current_plan: ApproachPlan | None = None
+        self._state = State.IDLE
+        self._stop = threading.Event()
+        self._lock = threading.RLock()
+        self._t_selected: float | None = None
+        self._p_override: dict[str, FloatArray] = {}
+        self._tip_image: NDArray[np.uint8] = np.zeros((1, 1, 3), np.uint8)
+
+    # ----------------------------------------------------------------- state
+    @property
+    def state(self) -> State:
+        return self._state
+
+    def _enter(self, new: State, detail: str = "") -> None:
+        with self._lock:
+            check_transition(self._state, new)
+            previous, self._state = self._state, new
+        self._publish("state", {"state": new.value, "previous": previous.value, "detail": detail})
+
+    def _publish(self, kind: str, data: dict) -> None:
+        self.events.publish(Event(kind, self.backend.clock.now(), data))
+
+    def _tick(self, duration_s: float) -> None:
+        self.backend.clock.sleep(duration_s)
+        if self._stop.is_set():
+            raise StopRequested
+
+    def stop(self) -> None:
+        """Halt the arm now, from any state and any thread; a running step ends as aborted at its next tick."""
+        self._stop.set()
+        self.backend.arm.stop()
+        with self._lock:
+            if self._state == State.AWAIT_APPROVAL and self.current_plan is not None:
+                self.current_plan.status = "rejected"
+                self._enter(State.IDLE, "stopped while awaiting approval")
+            if self._state not in ACTIVE:
+                self._stop.clear()  # nothing is running that would consume the flag
+        self._publish("stop", {"state": self._state.value})
+
+    # ----------------------------------------------------------------- scan and select
+    def scan(self) -> list[BerryEstimate]:
+        """Sweep the base camera; returns every berry known (merged with earlier scans)."""
+        self._stop.clear()
+        self._enter(State.SCAN)
+        try:
+            scan(self.backend, self.detector, self.config.scan, self.berries, self._on_view, self._stop.is_set)
+        except Exception:
+            self._enter(State.FAILED, "scan failed")
+            raise
+        if self._stop.is_set():
+            self._stop.clear()
+            self._enter(State.FAILED, "scan stopped")
+            return self.berries.all()
+        berries = self.berries.all()
+        self._publish("berries", {"berries": [b.as_dict() for b in berries]})
+        self._enter(State.SELECT, f"{len(berries)} berries")
+        return berries
+
+    def _on_view(self, view: ScanView) -> None:
+        self._publish(
+            "scan_view",
+            {
+                "index": view.index,
+                "pan_rad": view.pan_rad,
+                "tilt_rad": view.tilt_rad,
+                "detections": [d.as_list() for d in view.detections],
+                "failures": view.failures,
+                "frame": view.frame,
+            },
+        )
+
+    def select(self, berry_id: str, p_base_override_m: FloatArray | None = None) -> ApproachPlan:
+        """Make ``berry_id`` the target and plan its approach. ``p_base_override_m`` replaces the estimate
+        (an operator's correction, or an experiment's corrupted position)."""
+        berry = self.berries.get(berry_id)  # KeyError names the known ids
+        if self._state not in (State.SELECT, State.DONE, State.FAILED, State.AWAIT_APPROVAL, State.IDLE):
+            raise RuntimeError(f"cannot select a target while {self._state.value}; stop first")
+        if self._state == State.AWAIT_APPROVAL:
+            self._enter(State.SELECT, "new target")
+        if self._state in (State.DONE, State.FAILED, State.IDLE):
+            self._enter(State.SELECT)
+        self._t_selected = self.backend.clock.now()
+        if p_base_override_m is not None:
+            self._p_override[berry_id] = np.asarray(p_base_override_m, float)
+        else:
+            self._p_override.pop(berry_id, None)
+        return self._plan(berry)
+
+    def replan(self, offset_m: float | None = None) -> ApproachPlan:
+        if self._state != State.AWAIT_APPROVAL or self.current_plan is None:
+            raise RuntimeError(f"nothing to re-plan while {self._state.value}")
+        self.current_plan.status = "rejected"
+        return self._plan(self.berries.get(self.current_plan.berry_id), offset_m)
+
+    def reject(self, plan_id: str) -> None:
+        plan = self._plan_awaiting(plan_id)
+        plan.status = "rejected"
+        self._enter(State.SELECT, f"plan {plan_id} rejected")
+        self._publish("plan", plan.as_dict())
+
+    def _plan(self, berry: BerryEstimate, offset_m: float | None = None) -> ApproachPlan:
+        self._enter(State.PLAN)
+        p = self._p_override.get(berry.id, berry.p_base_m)
+        plan = self.planner.plan(
+            berry.id, p, self._camera_position(), self.backend.arm.joint_state().positions_rad, offset_m
+        )
+        self.plans[plan.id] = plan
+        self.current_plan = plan
+        self._publish("plan", plan.as_dict())
+        if self._stop.is_set():  # stopped while the planner ran
+            self._stop.clear()
+            plan.status, plan.detail = "rejected", "stopped while planning"
+            self._enter(State.FAILED, "stopped while planning")
+        elif plan.ok:
+            self._enter(State.AWAIT_APPROVAL, plan.detail)
+        else:
+            self._enter(State.SELECT, f"no plan: {plan.reason}: {plan.detail}")
+        return plan
+
+    def _camera_position(self) -> FloatArray:
+        """Where the base camera was when it saw the berries: the centre of its pan-tilt sweep is close enough
+        for the approach plane (the paper uses the camera's optical centre)."""
+        return self.planner.kinematics.model.forward({}, "base_camera_color_optical")[:3, 3]
+
+    def _plan_awaiting(self, plan_id: str) -> ApproachPlan:
+        if plan_id not in self.plans:
+            raise KeyError(f"no plan {plan_id!r}")
+        plan = self.plans[plan_id]
+        if self._state != State.AWAIT_APPROVAL or plan is not self.current_plan:
+            raise RuntimeError(f"plan {plan_id} is {plan.status}, not awaiting approval (state {self._state.value})")
+        return plan
+
+    # ----------------------------------------------------------------- execute
+    def harvest(self, berry_id: str, p_base_override_m: FloatArray | None = None) -> TrialOutcome:
+        """Autonomous: select the berry, approve its plan ourselves, execute. Needs mode='autonomous'."""
+        if self.config.mode != "autonomous":
+            raise RuntimeError("harvest approves its own plans; use mode='autonomous' (or select + approve)")
+        plan = self.select(berry_id, p_base_override_m)
+        if self._state != State.AWAIT_APPROVAL:  # no plan, or stopped while planning
+            cause = plan.reason or FailureCause.ABORTED.value
+            outcome = TrialOutcome(berry_id, plan.id, False, cause, plan.detail, self._selected_at())
+            if self._state != State.FAILED:
+                self._enter(State.FAILED, f"{cause}: {plan.detail}")
+            self._publish("outcome", outcome.as_dict())
+            return outcome
+        return self.approve(plan.id)
+
+    def _selected_at(self) -> float:
+        return self._t_selected if self._t_selected is not None else self.backend.clock.now()
+
+    def approve(self, plan_id: str) -> TrialOutcome:
+        """Execute an approved plan to its end (blocking: run it in a worker thread to keep a UI live)."""
+        plan = self._plan_awaiting(plan_id)
+        plan.status = "approved"
+        outcome = TrialOutcome(plan.berry_id, plan.id, False, None, "", self._selected_at())
+        try:
+            self._enter(State.MOVE, plan.detail)
+            self._move_to(plan.q_rad, "initial pose")
+            plan.status = "executed"
+            if self.config.use_tip_camera:
+                target = self._find_target(plan)
+                if target is None:
+                    self._enter(State.SEARCH)
+                    target = self._search(plan, outcome)
+                self._enter(State.SERVO)
+                self._servo(outcome, target)
+            else:
+                self._straight_in(plan)
+                outcome.t_stop_s = self.backend.clock.now()
+            self._enter(State.GRASP)
+            self._grasp()
+            outcome.reached = True
+            outcome.detail = "berry between the fingers, gripper closed"
+            self._enter(State.DONE)
+        except StopRequested:
+            self._stop.clear()
+            self.backend.arm.stop()
+            outcome.cause, outcome.detail = FailureCause.ABORTED.value, "stopped"
+            self._enter(State.FAILED, "aborted")
+        except TrialFailed as failure:
+            self.backend.arm.stop()
+            outcome.cause, outcome.detail = failure.cause.value, failure.detail
+            self._enter(State.FAILED, f"{failure.cause.value}: {failure.detail}")
+        self._publish("outcome", outcome.as_dict())
+        return outcome
+
+    def _check_deadline(self) -> None:
+        if self.backend.clock.now() - self._selected_at() > self.config.trial_timeout_s:
+            raise TrialFailed(FailureCause.TIMEOUT, f"over {self.config.trial_timeout_s:.0f} s since selection")
+
+    def _move_to(self, q: FloatArray | None, what: str) -> None:
+        assert q is not None
+        arm = self.backend.arm
+        arm.move_to_joints(q, self.config.planning.speed_scale)
+        t0 = self.backend.clock.now()
+        self._tick(0.02)
+        while arm.is_moving():
+            if self.backend.clock.now() - t0 > self.config.move_timeout_s:
+                raise TrialFailed(FailureCause.TIMEOUT, f"the arm did not reach the {what} in time")
+            fault = arm.fault()
+            if fault:
+                raise TrialFailed(FailureCause.COLLISION, f"arm fault on the way to the {what}: {fault}")
+            self._tick(0.02)
+
+    def _tip_detections(self) -> tuple[list[Detection], int, int, int]:
+        frame = self.backend.tip_camera.latest()
+        self._tip_image = frame.image
+        h, w = frame.image.shape[:2]
+        dets = self.tip_detector.detect(frame.image)
+        if self.events.has_subscribers:
+            self._publish(
+                "tip_frame", {"index": frame.index, "image": frame.image, "detections": [d.as_list() for d in dets]}
+            )
+        return dets, w, h, frame.index
+
+    def _find_target(self, plan: ApproachPlan) -> Detection | None:
+        """The selected berry in the tip camera within a few frames: the ripe detection nearest to where the
+        berry's estimate projects from the current pose (the paper: "if the berry is not detected")."""
+        c = self.config.servo
+        K = self.backend.tip_camera.intrinsics
+        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
+        p_tip = (np.linalg.inv(T_base_tip) @ np.append(plan.p_base_berry_m, 1.0))[:3]
+        if p_tip[2] <= 0:
+            return None
+        expected = np.array([K.fx_px * p_tip[0] / p_tip[2] + K.cx_px, K.fy_px * p_tip[1] / p_tip[2] + K.cy_px])
+        period = 1.0 / self.backend.tip_camera.rate_hz
+        for _ in range(max(1, round(self.config.search.dwell_s / period))):
+            self._tick(period)
+            dets, w, _, _ = self._tip_detections()
+            near = [
+                (float(np.hypot(*(np.asarray(d.center_px) - expected))), d)
+                for d in dets
+                if d.score >= c.min_score and d.label in c.track_labels
+            ]
+            near = [(dist, d) for dist, d in near if dist <= c.acquire_radius * w]
+            if near:
+                return min(near, key=lambda x: x[0])[1]
+        return None
+
+    def _search(self, plan: ApproachPlan, outcome: TrialOutcome) -> Detection:
+        assert plan.plane is not None and plan.q_rad is not None
+        cfg = self.config.search
+        t0 = self.backend.clock.now()
+        poses = search_poses(plan.plane, plan.p_base_berry_m, plan.angle_rad, plan.offset_m, plan.flipped, cfg)
+        for pose in poses[1:]:  # the first is the initial pose, already seen
+            if self.backend.clock.now() - t0 > cfg.budget_s:
+                break
+            self._check_deadline()
+            q_now = self.backend.arm.joint_state().positions_rad
+            ik = self.planner.solve_pose(pose.T_base_tip, q_now)
+            if not ik.ok or not self.planner.collisions.check_path(q_now, ik.q).free:
+                continue
+            outcome.search_poses_tried += 1
+            self._publish("search_pose", {"label": pose.label, "T_base_tip": np.round(pose.T_base_tip, 5).tolist()})
+            self._move_to(ik.q, f"search pose {pose.label}")
+            found = self._find_target(plan)
+            if found is not None:
+                return found
+        tried = outcome.search_poses_tried
+        raise TrialFailed(FailureCause.OCCLUSION, f"the tip camera did not find the berry from {tried} search poses")
+
+    def _servo(self, outcome: TrialOutcome, target: Detection) -> None:
+        cfg = self.config.servo
+        arm, kin = self.backend.arm, self.planner.kinematics
+        K = self.backend.tip_camera.intrinsics
+        servo = Servo(cfg, focal_px=K.fx_px)
+        servo.lock(target)
+        period = 1.0 / cfg.rate_hz
+        last_index = -1
+        while True:
+            self._check_deadline()
+            dets, w, h, index = self._tip_detections()
+            if index == last_index:  # no new frame yet
+                self._tick(period / 4)
+                continue
+            last_index = index
+            outcome.servo_frames += 1
+            cmd = servo.step(dets, w, h, period, refine=partial(refine_to_disc, self._tip_image))
+            self._publish(
+                "servo",
+                {
+                    "phase": cmd.phase.value,
+                    "error": None if cmd.error is None else [round(float(e), 4) for e in cmd.error],
+                    "box_fraction": round(cmd.box_fraction, 4),
+                    "target": None if cmd.target is None else cmd.target.as_list(),
+                },
+            )
+            if servo.finished:
+                arm.stop()
+                outcome.t_stop_s = self.backend.clock.now()
+                if cmd.phase == ServoPhase.LOST:
+                    raise TrialFailed(FailureCause.OCCLUSION, "lost the berry and creeping did not find it again")
+                return
+            q = arm.joint_state().positions_rad
+            if not kin.within_limits(q, -self.config.joint_margin_rad) or self._near_singular(q):
+                arm.stop()
+                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, "the servo drove the arm to its joint limits")
+            arm.set_tip_velocity(cmd.twist_tip)
+            self._tick(period)
+
+    def _near_singular(self, q: FloatArray) -> bool:
+        J = self.planner.kinematics.jacobian(q)[:3]
+        return math.sqrt(max(float(np.linalg.det(J @ J.T)), 0.0)) < self.config.min_manipulability
+
+    def _straight_in(self, plan: ApproachPlan) -> None:
+        """Depth-only: drive the tip straight along the approach line until the estimate is at the grasp centre."""
+        assert plan.T_base_tip is not None
+        arm, kin = self.backend.arm, self.planner.kinematics
+        distance = plan.offset_m - self.planner.grasp_back_m
+        start = kin.fk(arm.joint_state().positions_rad)[:3, 3]
+        axis = plan.T_base_tip[:3, 2]
+        speed = self.config.straight_speed_m_s
+        while True:
+            self._check_deadline()
+            p = kin.fk(arm.joint_state().positions_rad)[:3, 3]
+            done = float((p - start) @ axis)
+            if done >= distance - 1e-3:
+                break
+            v = min(speed, max((distance - done) * 4.0, 0.005))
+            arm.set_tip_velocity(np.array([0.0, 0.0, v, 0.0, 0.0, 0.0]))
+            self._tick(1.0 / 30.0)
+        arm.stop()
+        self._tick(0.05)
+
+    def _grasp(self) -> None:
+        arm = self.backend.arm
+        self._tick(0.02)  # let the arm settle from the stop
+        while arm.is_moving():
+            self._tick(0.01)
+        arm.close_gripper()
+        t0 = self.backend.clock.now()
+        while not arm.gripper_closed():
+            if self.backend.clock.now() - t0 > self.config.grasp_timeout_s:
+                raise TrialFailed(FailureCause.TIMEOUT, "the gripper did not close")
+            self._tick(0.02)
+
+
+def tip_pose_towards(plan: ApproachPlan, offset_m: float) -> FloatArray:
+    """The tip pose on the plan's approach line at ``offset_m`` from the berry (for viewers and tests)."""
+    assert plan.plane is not None
+    return initial_tip_pose(plan.plane, plan.p_base_berry_m, plan.angle_rad, offset_m, plan.flipped)

@@ -1,0 +1,204 @@
+"""Planning the approach: from a berry estimate to an initial tip pose with a joint solution and a safe path.
+
+The approach plane and angle come from robot/approach.py and the calibration; the initial tip pose is
+offset back along the approach line. A plan is good when inverse kinematics reaches both the initial pose
+and the grasp pose further down the same line (so the servo can finish within the workspace), and the
+joint-space motion from where the arm is stands clear of the arm itself and the robot's base. When the
+calibrated angle fails, nearby angles and the other gripper roll are tried, nearest first.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robot.approach import (
+    ApproachCalibration,
+    ApproachPlane,
+    DegenerateApproach,
+    approach_plane,
+    initial_tip_pose,
+    yawed,
+)
+from robot.collision import CollisionModel
+from robot.kinematics import GRASP_FRAME, TIP_FRAME, ArmKinematics, IKOptions, IKResult, Unreachable
+from robot.outcomes import FailureCause
+from robot.transforms import FloatArray
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    offset_m: float = 0.10
+    """Initial tip-camera distance from the berry along the approach line (the calibration's offset)."""
+    angle_alternatives_rad: tuple[float, ...] = tuple(math.radians(a) for a in (8.0, -8.0, 16.0, -16.0))
+    """Tried, relative to the calibrated angle, when it has no solution."""
+    yaw_alternatives_rad: tuple[float, ...] = tuple(math.radians(a) for a in (12.0, -12.0, 24.0, -24.0))
+    """Then the plane itself turned about the vertical through the berry (an approach a little from the side)."""
+    speed_scale: float = 1.0
+    """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
+    ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
+    """Few restarts: the seed is the arm's current pose, and a plan tries many candidate poses."""
+
+
+@dataclass
+class ApproachPlan:
+    id: str
+    berry_id: str
+    p_base_berry_m: FloatArray
+    status: str  # "proposed", "unreachable", then "approved", "rejected", "executed"
+    reason: str | None  # a FailureCause value when unreachable
+    detail: str
+    plane: ApproachPlane | None
+    angle_rad: float
+    flipped: bool
+    offset_m: float
+    inside_calibration: bool
+    T_base_tip: FloatArray | None
+    q_rad: FloatArray | None
+    q_grasp_rad: FloatArray | None
+    min_clearance_m: float | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.q_rad is not None
+
+    @property
+    def approach_line_m(self) -> FloatArray | None:
+        """(2, 3): the initial tip position and the berry."""
+        if self.T_base_tip is None:
+            return None
+        return np.stack([self.T_base_tip[:3, 3], self.p_base_berry_m])
+
+    def as_dict(self) -> dict:
+        def arr(a: FloatArray | None) -> list | None:
+            return None if a is None else np.round(np.asarray(a, float), 5).tolist()
+
+        return {
+            "id": self.id,
+            "berry_id": self.berry_id,
+            "status": self.status,
+            "reason": self.reason,
+            "detail": self.detail,
+            "p_base_berry_m": arr(self.p_base_berry_m),
+            "angle_rad": round(self.angle_rad, 5),
+            "flipped": self.flipped,
+            "offset_m": self.offset_m,
+            "inside_calibration": self.inside_calibration,
+            "plane_polygon_m": arr(self.plane.polygon(self.p_base_berry_m)) if self.plane is not None else None,
+            "approach_line_m": arr(self.approach_line_m),
+            "T_base_tip": arr(self.T_base_tip),
+            "q_rad": arr(self.q_rad),
+            "min_clearance_m": None if self.min_clearance_m is None else round(self.min_clearance_m, 4),
+        }
+
+
+_IK_CAUSE = {
+    Unreachable.OUT_OF_REACH: FailureCause.WORKSPACE_LIMIT,
+    Unreachable.JOINT_LIMITS: FailureCause.WORKSPACE_LIMIT,
+    Unreachable.ORIENTATION: FailureCause.WORKSPACE_LIMIT,
+    Unreachable.NO_SOLUTION: FailureCause.PLANNING_FAILURE,
+}
+
+
+class Planner:
+    def __init__(
+        self,
+        kinematics: ArmKinematics,
+        calibration: ApproachCalibration,
+        collisions: CollisionModel,
+        config: PlanningConfig = PlanningConfig(),
+    ) -> None:
+        if kinematics.tool_frame != TIP_FRAME:
+            raise ValueError(f"the planner solves for the tip camera ({TIP_FRAME}), not {kinematics.tool_frame}")
+        self.kinematics = kinematics
+        self.calibration = calibration
+        self.collisions = collisions
+        self.config = config
+        self.grasp_back_m = float(kinematics.model.relative({}, TIP_FRAME, GRASP_FRAME)[2, 3])
+        """How far behind the berry the tip camera is when the berry sits at the grasp centre."""
+        self._ids = itertools.count(1)
+
+    def new_id(self) -> str:
+        return f"p{next(self._ids)}"
+
+    def solve_pose(self, T_base_tip: FloatArray, q_seed: FloatArray) -> IKResult:
+        return self.kinematics.ik(T_base_tip, q_seed, self.config.ik)
+
+    def plan(
+        self,
+        berry_id: str,
+        p_base_berry_m: FloatArray,
+        p_base_camera_m: FloatArray,
+        q_now: FloatArray,
+        offset_m: float | None = None,
+        q_other: dict[str, float] | None = None,
+    ) -> ApproachPlan:
+        """The approach to a berry, or an unreachable plan that says why."""
+        p = np.asarray(p_base_berry_m, float)
+        offset = self.config.offset_m if offset_m is None else offset_m
+        angle0, inside = self.calibration.angle_at(p)
+        flip0 = self.calibration.flipped_at(p)
+        try:
+            plane = approach_plane(p_base_camera_m, p)
+        except DegenerateApproach as exc:
+            cause = FailureCause.PLANNING_FAILURE
+            return self._unreachable(berry_id, p, None, angle0, flip0, offset, inside, cause, str(exc))
+        causes: list[tuple[FailureCause, str]] = []
+        cfg = self.config
+        tries = [(0.0, da, f) for da in (0.0, *cfg.angle_alternatives_rad) for f in (flip0, not flip0)]
+        tries += [(yaw, da, flip0) for yaw in cfg.yaw_alternatives_rad for da in (0.0, *cfg.angle_alternatives_rad[:2])]
+        base_plane = plane
+        for yaw, da, flipped in tries:
+            plane = yawed(base_plane, yaw, p) if yaw else base_plane
+            angle = angle0 + da
+            T_tip = initial_tip_pose(plane, p, angle, offset, flipped)
+            start = self.solve_pose(T_tip, q_now)
+            if not start.ok:
+                assert start.reason is not None
+                causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
+                continue
+            grasp = self.solve_pose(initial_tip_pose(plane, p, angle, self.grasp_back_m, flipped), start.q)
+            if not grasp.ok:
+                assert grasp.reason is not None
+                causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
+                continue
+            path = self.collisions.check_path(q_now, start.q, q_other)
+            if not path.free:
+                causes.append((FailureCause.PLANNING_FAILURE, f"path to the initial pose: {path.pair} would collide"))
+                continue
+            end = self.collisions.check_path(start.q, grasp.q, q_other)
+            if not end.free:
+                causes.append((FailureCause.PLANNING_FAILURE, f"servo towards the berry: {end.pair} would collide"))
+                continue
+            return ApproachPlan(
+                self.new_id(), berry_id, p, "proposed", None,
+                f"angle {math.degrees(angle):.0f} deg"
+                + (f", turned {math.degrees(yaw):+.0f} deg from the camera's plane" if yaw else "")
+                + ("" if inside else " (outside the calibration)"),
+                plane, angle, flipped, offset, inside, T_tip, start.q, grasp.q,
+                min(path.min_distance_m, end.min_distance_m),
+            )  # fmt: skip
+        # Name the most telling cause: reach problems outrank a failed collision check only if nothing got further.
+        cause, detail = next(((c, d) for c, d in causes if c == FailureCause.PLANNING_FAILURE), causes[0])
+        return self._unreachable(berry_id, p, base_plane, angle0, flip0, offset, inside, cause, detail)
+
+    def _unreachable(
+        self,
+        berry_id: str,
+        p: FloatArray,
+        plane: ApproachPlane | None,
+        angle: float,
+        flipped: bool,
+        offset: float,
+        inside: bool,
+        cause: FailureCause,
+        detail: str,
+    ) -> ApproachPlan:
+        T_tip = initial_tip_pose(plane, p, angle, offset, flipped) if plane is not None else None
+        return ApproachPlan(
+            self.new_id(), berry_id, p, "unreachable", cause.value, detail, plane, angle, flipped, offset, inside,
+            T_tip, None, None,
+        )  # fmt: skip

@@ -1,0 +1,182 @@
+"""Visual servoing on the tip camera (paper, "Visual Servoing"), as a controller without I/O.
+
+Every tip frame (30 Hz) the pipeline hands the detections to ``Servo.step``, which returns the tip twist
+to command and the phase it is in:
+
+- CENTER: the tracked berry is off centre: move sideways (PID on the image error, with a dead band and
+  anti-windup), no forward motion.
+- ADVANCE: the berry is inside the centre region: move along the line of sight, faster when the berry
+  looks small (far), slower as it grows, still correcting sideways; back to CENTER if it leaves the region.
+- CREEP: the berry is lost (occluded): move forward slowly for at most ``creep_timeout_s``.
+- REACHED: the box is large enough that the berry is between the fingers: stop.
+- LOST: it stayed lost past the creep budget: stop; the pipeline calls that an occlusion.
+
+The tracked detection is the one nearest the image centre, as in the paper, among those close to where the
+tracked berry was in the previous frame (so the loop does not jump to a neighbour). Tip frame: the optical frame
+of the tip camera (x right, y down, z forward along the fingers).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.detection import Detection
+from robot.servo_control import PID, PIDGains, image_error
+from robot.transforms import FloatArray
+
+
+class ServoPhase(str, enum.Enum):
+    CENTER = "center"
+    ADVANCE = "advance"
+    CREEP = "creep"
+    REACHED = "reached"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Every gain, speed and threshold of the servo loop, in one place (documented in the README)."""
+
+    gains: PIDGains = field(default_factory=PIDGains)
+    rate_hz: float = 30.0
+    """Loop rate: one step per tip-camera frame."""
+    center_region: float = 0.15
+    """Normalised image error beyond which the loop stops advancing and re-centres (dead band is in gains)."""
+    advance_region: float = 0.07
+    """Centring is done, and advancing starts, once the error is inside this (hysteresis with center_region)."""
+    advance_speed_max_m_s: float = 0.05
+    advance_speed_min_m_s: float = 0.015
+    advance_gain_per_s: float = 1.2
+    """Forward speed = gain x estimated distance still to go, clipped to [min, max]."""
+    creep_speed_m_s: float = 0.01
+    creep_timeout_s: float = 1.2
+    stop_box_fraction: float = 0.34
+    """Stop when the box's larger side spans this share of the image width: a 25 mm berry is then ~33 mm in
+    front of the camera, at the grasp centre between the 40 mm fingers (they reach 10-50 mm ahead of it)."""
+    near_box_fraction: float = 0.22
+    """A berry lost after growing past this share is taken to be just ahead: creeping on reaches it."""
+    typical_berry_diameter_m: float = 0.025
+    min_score: float = 0.3
+    track_labels: tuple[str, ...] = ("ripe",)
+    track_gate: float = 0.6
+    """Once locked on, a detection counts as the tracked berry only if its centre is within this many box sizes
+    of the last tracked centre (a neighbour appearing while the target is occluded is not followed)."""
+    acquire_radius: float = 0.3
+    """Before servoing, the selected berry is the ripe detection nearest to where its estimate projects in the
+    tip image, if within this share of the image width (the estimate is off by the base camera's error)."""
+    max_travel_m: float = 0.25
+    """Forward travel allowed in one servo run (beyond it the berry is not where it seemed)."""
+
+
+@dataclass(frozen=True)
+class ServoCommand:
+    twist_tip: FloatArray  # (vx, vy, vz, wx, wy, wz) in the tip camera frame
+    phase: ServoPhase
+    target: Detection | None
+    error: FloatArray | None  # normalised image error of the tracked box
+    box_fraction: float  # larger box side / image width, 0 when nothing is tracked
+
+
+def nearest_to_center(detections: list[Detection], width_px: int, height_px: int) -> Detection | None:
+    if not detections:
+        return None
+    return min(detections, key=lambda d: float(np.hypot(*image_error(d.center_px, width_px, height_px))))
+
+
+@dataclass
+class Servo:
+    config: ServoConfig = field(default_factory=ServoConfig)
+    focal_px: float = 134.0
+    """Horizontal focal length of the tip camera in pixels (for the distance estimate)."""
+    phase: ServoPhase = field(init=False, default=ServoPhase.CENTER)
+    travel_m: float = field(init=False, default=0.0)
+    lost_s: float = field(init=False, default=0.0)
+    last_fraction: float = field(init=False, default=0.0)
+    last_target: Detection | None = field(init=False, default=None)
+    _pid: PID = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._pid = PID(self.config.gains)
+
+    def lock(self, target: Detection) -> None:
+        """Start tracking ``target`` (the detection the pipeline identified as the selected berry)."""
+        self.last_target = target
+
+    def reset(self) -> None:
+        self._pid.reset()
+        self.phase, self.travel_m, self.lost_s, self.last_fraction = ServoPhase.CENTER, 0.0, 0.0, 0.0
+        self.last_target = None
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in (ServoPhase.REACHED, ServoPhase.LOST)
+
+    def distance_to_go_m(self, box_fraction: float, width_px: int) -> float:
+        """Distance from the tracked berry to where the loop stops, from its apparent size."""
+        c = self.config
+        if box_fraction <= 0:
+            return 0.0
+        z = self.focal_px * c.typical_berry_diameter_m / (box_fraction * width_px)
+        z_stop = self.focal_px * c.typical_berry_diameter_m / (c.stop_box_fraction * width_px)
+        return max(z - z_stop, 0.0)
+
+    def step(
+        self,
+        detections: list[Detection],
+        width_px: int,
+        height_px: int,
+        dt_s: float,
+        refine: Callable[[Detection], Detection] | None = None,
+    ) -> ServoCommand:
+        """One tick. ``refine`` (optional) corrects the tracked box's extent (perception/refine.py)."""
+        c = self.config
+        zero = np.zeros(6)
+        if self.finished:
+            return ServoCommand(zero, self.phase, None, None, self.last_fraction)
+        candidates = [d for d in detections if d.score >= c.min_score and d.label in c.track_labels]
+        if self.last_target is not None:
+            (u0, v0), size = self.last_target.center_px, max(self.last_target.size_px)
+            gate = c.track_gate * max(size, 0.05 * width_px)
+            candidates = [d for d in candidates if np.hypot(d.center_px[0] - u0, d.center_px[1] - v0) <= gate]
+        target = nearest_to_center(candidates, width_px, height_px)
+        if target is None:
+            self.lost_s += dt_s
+            if self.lost_s > c.creep_timeout_s or self.travel_m > c.max_travel_m:
+                self.phase = ServoPhase.REACHED if self.last_fraction >= c.near_box_fraction else ServoPhase.LOST
+                return ServoCommand(zero, self.phase, None, None, self.last_fraction)
+            self.phase = ServoPhase.CREEP
+            self._pid.reset()
+            self.travel_m += c.creep_speed_m_s * dt_s
+            return ServoCommand(np.array([0, 0, c.creep_speed_m_s, 0, 0, 0.0]), self.phase, None, None, 0.0)
+        if refine is not None:
+            target = refine(target)
+        self.last_target = target
+        self.lost_s = 0.0
+        fraction = max(target.size_px) / width_px
+        self.last_fraction = fraction
+        error = image_error(target.center_px, width_px, height_px)
+        if fraction >= c.stop_box_fraction:
+            self.phase = ServoPhase.REACHED
+            return ServoCommand(zero, self.phase, target, error, fraction)
+        lateral = self._pid.update(error, dt_s)
+        off_center = float(np.max(np.abs(error))) > c.center_region
+        centred = float(np.max(np.abs(error))) < c.advance_region
+        if self.phase in (ServoPhase.CENTER, ServoPhase.CREEP):
+            # Stay (or go back) to centring until inside the dead band, then advance (paper: centre, then go).
+            self.phase = ServoPhase.ADVANCE if centred else ServoPhase.CENTER
+        elif off_center:
+            self.phase = ServoPhase.CENTER
+        forward = 0.0
+        if self.phase == ServoPhase.ADVANCE:
+            go = self.distance_to_go_m(fraction, width_px)
+            forward = float(np.clip(c.advance_gain_per_s * go, c.advance_speed_min_m_s, c.advance_speed_max_m_s))
+            if self.travel_m > c.max_travel_m:
+                self.phase = ServoPhase.LOST
+                return ServoCommand(zero, self.phase, target, error, fraction)
+        self.travel_m += forward * dt_s
+        twist = np.array([lateral[0], lateral[1], forward, 0.0, 0.0, 0.0])
+        return ServoCommand(twist, self.phase, target, error, fraction)

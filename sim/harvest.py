@@ -1,0 +1,306 @@
+"""Harvest experiments: autonomous Detect2Grasp trials in fresh simulated rows, judged by the scorer.
+
+Protocol (after the paper's lab tests): each trial grows a new row from the seed, picks one ripe target
+berry 30-45 cm from the base camera and within the arm's reach (60% of trials on the periphery, 40% under
+the canopy), scans, and lets the pipeline select the scanned berry nearest that target (what an operator's
+click does), then runs it autonomously. The pipeline sees only robot/'s interfaces; the target's truth is
+used to choose it and, by the scorer, to judge the result.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from perception.camera import Intrinsics
+from perception.detection import Detector
+from robot.calibration import load as load_calibration
+from robot.collision import CollisionModel
+from robot.interfaces import RobotBackend
+from robot.kinematics import GRASP_FRAME, ArmKinematics
+from robot.outcomes import FailureCause
+from robot.pipeline import Pipeline, PipelineConfig
+from robot.planning import Planner
+from sim.backend import make_sim_backend
+from sim.config import get_scene
+from sim.plants import Berry
+from sim.render import render
+from sim.scorer import score
+from sim.truth import berry_views
+from sim.world import SimWorld
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    scene: str = "base"
+    use_tip_camera: bool = True
+    target_noise_std_m: float = 0.0
+    """Zero-mean Gaussian noise added to the target position, per axis (the paper's corrupted depth: 7.5 cm)."""
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("base", "Lab-like row at 1x light, tip-camera servoing (paper: 87.5%, 9.35 +- 3.58 s)."),
+        Scenario(
+            "base_depth_only",
+            "No tip camera: straight to the base camera's estimate, then close (paper: 0%, 6.8 cm error).",
+            use_tip_camera=False,
+        ),
+        Scenario(
+            "corrupted_depth",
+            "Gaussian noise of 7.5 cm on the target position (paper: 46.7%, 8.55 +- 1.12 s).",
+            target_noise_std_m=0.075,
+        ),
+        Scenario("light_13x", "Studio lights at 13x (paper: 80%, 8.84 +- 2.94 s).", scene="light_13x"),
+        Scenario("light_20x", "Studio lights at 20x (paper: 80%, 11.89 +- 7.55 s).", scene="light_20x"),
+        Scenario(
+            "high_tunnel",
+            "Full trusses of 4-8 berries (paper, outdoor high tunnel: 85%, 10.98 +- 5.81 s).",
+            scene="high_tunnel",
+        ),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}") from None
+
+
+@dataclass(frozen=True)
+class HarvestConfig:
+    camera_distance_m: tuple[float, float] = (0.30, 0.45)
+    reach_margin_m: float = 0.02
+    """Targets lie at least this far inside the arm's reach (from the shoulder, for the grasp centre)."""
+    min_visible_fraction: float = 0.5
+    """Targets are berries the base camera can see (at least this share of the disc unoccluded in one of the scan's
+    views, by ground truth), as in the paper, whose targets were berries its base camera saw."""
+    selection_radius_m: float = 0.02
+    """The scanned berry nearest the target is selected if it is this close (else: detection failure). Less than
+    half the distance between neighbours on a truss, so a neighbour's estimate never stands in for the target."""
+    layout_attempts: int = 20
+    """Rows regrown (new sub-seeds) until one has a target of the wanted placement."""
+    pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(mode="autonomous"))
+
+
+@dataclass
+class TrialRecord:
+    berry_id: str
+    placement: str
+    success: bool
+    time_to_reach_s: float | None
+    failure_cause: str | None
+    final_error_m: float
+    detail: str = ""
+    pipeline_cause: str | None = None
+    pipeline_reached: bool = False
+    selected_estimate_error_m: float | None = None
+    world_seed: int = 0
+    sim_s: float = 0.0
+    wall_s: float = 0.0
+    search_poses_tried: int = 0
+    servo_frames: int = 0
+
+
+def grasp_reach_m(kin: ArmKinematics) -> float:
+    """How far from the shoulder the grasp centre gets with the arm stretched."""
+    tool = ArmKinematics(kin.model, tool_frame=GRASP_FRAME)
+    return tool.max_reach_m
+
+
+def choose_target(world: SimWorld, placement: str, cfg: HarvestConfig, rng: np.random.Generator) -> Berry | None:
+    p_cam = world.T_base_camera_true()[:3, 3]
+    shoulder = world.kinematics.shoulder_base
+    reach = grasp_reach_m(world.kinematics) - cfg.reach_margin_m
+    lo, hi = cfg.camera_distance_m
+    candidates = [
+        b
+        for b in world.truth.layout.berries
+        if b.ripe
+        and b.placement == placement
+        and lo <= float(np.linalg.norm(b.center_m - p_cam)) <= hi
+        and float(np.linalg.norm(b.center_m - shoulder)) <= reach
+    ]
+    if not candidates:
+        return None
+    visible = set(visible_berries(world, cfg.min_visible_fraction, cfg.pipeline.scan.views_rad))
+    candidates = [b for b in candidates if b.id in visible]
+    return candidates[int(rng.integers(len(candidates)))] if candidates else None
+
+
+def visible_berries(world: SimWorld, min_fraction: float, views_rad: tuple[tuple[float, float], ...]) -> list[str]:
+    """Berries at least ``min_fraction`` visible from the base camera in one of the views (segmentation renders
+    at a quarter of the camera's resolution, for speed)."""
+    cfg = world.scene.base_camera
+    K = Intrinsics.from_vertical_fov(cfg.width_px // 2, cfg.height_px // 2, np.radians(cfg.vfov_deg))
+    best: dict[str, float] = {}
+    for pan, tilt in views_rad:
+        world.teleport(pan_tilt_q=np.array([pan, tilt]))
+        T = world.T_base_camera_true()
+        result = render(world.client, T, K, cfg.near_m, cfg.far_m, world.scene.lighting)
+        for v in berry_views(world, result, T, K):
+            best[v.berry_id] = max(best.get(v.berry_id, 0.0), v.visible_fraction)
+    world.teleport(pan_tilt_q=np.zeros(2))
+    return [b for b, f in best.items() if f >= min_fraction]
+
+
+def placements_for(trials: int, seed: int, periphery_fraction: float = 0.6) -> list[str]:
+    n_periphery = round(trials * periphery_fraction)
+    out = ["periphery"] * n_periphery + ["canopy"] * (trials - n_periphery)
+    np.random.default_rng([seed, 11]).shuffle(out)
+    return out
+
+
+class Harvester:
+    """Runs trials; the detector, kinematics, collision model and calibration are built once."""
+
+    def __init__(
+        self, scenario: Scenario, detector: Detector, tip_detector: Detector, cfg: HarvestConfig = HarvestConfig()
+    ) -> None:
+        self.scenario = scenario
+        self.detector = detector
+        self.tip_detector = tip_detector
+        self.cfg = cfg
+        self.pipeline_config = replace(cfg.pipeline, use_tip_camera=scenario.use_tip_camera, mode="autonomous")
+        self.calibration = load_calibration()
+
+    def run_trial(self, seed: int, index: int, placement: str) -> TrialRecord:
+        rng = np.random.default_rng([seed, index, 3])
+        world: SimWorld | None = None
+        target: Berry | None = None
+        world_seed = 0
+        for attempt in range(self.cfg.layout_attempts):
+            world_seed = int(np.random.SeedSequence([seed, index, attempt]).generate_state(1)[0] % 2**31)
+            if world is not None:
+                world.close()
+            backend, world = make_sim_backend(get_scene(self.scenario.scene), seed=world_seed)
+            target = choose_target(world, placement, self.cfg, rng)
+            if target is not None:
+                break
+        assert world is not None
+        if target is None:
+            world.close()
+            raise RuntimeError(f"no {placement} target in {self.cfg.layout_attempts} rows for trial {index}")
+        try:
+            return self._run(backend, world, target, placement, world_seed, rng)
+        finally:
+            world.close()
+
+    def _run(
+        self,
+        backend: RobotBackend,
+        world: SimWorld,
+        target: Berry,
+        placement: str,
+        world_seed: int,
+        rng: np.random.Generator,
+    ) -> TrialRecord:
+        wall0 = time.perf_counter()
+        sim0 = world.time_s
+        planner = Planner(
+            world.kinematics, self.calibration, CollisionModel.from_urdf(world.model), self.pipeline_config.planning
+        )
+        pipeline = Pipeline(backend, self.detector, planner, self.pipeline_config, tip_detector=self.tip_detector)
+        berries = pipeline.scan()
+        record = TrialRecord(target.id, placement, False, None, None, float("nan"), world_seed=world_seed)
+        near = sorted(berries, key=lambda b: float(np.linalg.norm(b.p_base_m - target.center_m)))
+        if not near or np.linalg.norm(near[0].p_base_m - target.center_m) > self.cfg.selection_radius_m:
+            record.failure_cause = FailureCause.DETECTION_FAILURE.value
+            record.detail = "the base camera's scan did not find the target"
+            record.final_error_m = float(np.linalg.norm(world.T_base_frame("grasp_center")[:3, 3] - target.center_m))
+        else:
+            chosen = near[0]
+            record.selected_estimate_error_m = float(np.linalg.norm(chosen.p_base_m - target.center_m))
+            override = None
+            if self.scenario.target_noise_std_m > 0:
+                override = chosen.p_base_m + rng.normal(0.0, self.scenario.target_noise_std_m, 3)
+            t_selected = backend.clock.now()
+            outcome = pipeline.harvest(chosen.id, override)
+            record.pipeline_cause, record.pipeline_reached = outcome.cause, outcome.reached
+            record.search_poses_tried, record.servo_frames = outcome.search_poses_tried, outcome.servo_frames
+            judged = score(world, target.id, t_selected, None if outcome.reached else outcome.cause)
+            record.success, record.failure_cause = judged.success, judged.cause
+            record.final_error_m, record.detail = judged.final_error_m, judged.detail
+            record.time_to_reach_s = outcome.time_to_reach_s
+        record.sim_s = world.time_s - sim0
+        record.wall_s = time.perf_counter() - wall0
+        return record
+
+
+def summarize(records: list[TrialRecord]) -> dict:
+    times = [r.time_to_reach_s for r in records if r.success and r.time_to_reach_s is not None]
+    failures: dict[str, int] = {}
+    for r in records:
+        if not r.success and r.failure_cause is not None:
+            failures[r.failure_cause] = failures.get(r.failure_cause, 0) + 1
+    by_placement = {}
+    for p in ("periphery", "canopy"):
+        rs = [r for r in records if r.placement == p]
+        by_placement[p] = {"trials": len(rs), "success_rate": (sum(r.success for r in rs) / len(rs)) if rs else None}
+    errors = [r.final_error_m for r in records if np.isfinite(r.final_error_m)]
+    return {
+        "trials": len(records),
+        "success_rate": sum(r.success for r in records) / len(records) if records else 0.0,
+        "time_mean_s": statistics.fmean(times) if times else None,
+        "time_std_s": statistics.stdev(times) if len(times) > 1 else (0.0 if times else None),
+        "failures": failures,
+        "by_placement": by_placement,
+        "final_error_mean_m": statistics.fmean(errors) if errors else None,
+        "final_error_median_m": statistics.median(errors) if errors else None,
+        "wall_over_sim_max": max((r.wall_s / r.sim_s for r in records if r.sim_s > 0), default=None),
+        "wall_over_sim_median": statistics.median([r.wall_s / r.sim_s for r in records if r.sim_s > 0])
+        if records
+        else None,
+    }
+
+
+def run_experiment(
+    scenario_name: str,
+    trials: int,
+    seed: int,
+    out: Path | None,
+    detector: Detector | None = None,
+    tip_detector: Detector | None = None,
+    progress: bool = True,
+    cfg: HarvestConfig = HarvestConfig(),
+) -> dict:
+    from tqdm import tqdm
+
+    from perception.learned import LearnedDetector
+
+    scenario = get_scenario(scenario_name)
+    detector = detector or LearnedDetector()
+    tip_detector = tip_detector or detector
+    harvester = Harvester(scenario, detector, tip_detector, cfg)
+    records: list[TrialRecord] = []
+    bar = tqdm(placements_for(trials, seed), disable=not progress, unit="trial", desc=f"harvest {scenario.name}")
+    for i, placement in enumerate(bar):
+        records.append(harvester.run_trial(seed, i, placement))
+        bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+    result = {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "seed": seed,
+        "trials": [asdict(r) for r in records],
+        "summary": summarize(records),
+    }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(result, indent=1, default=_json_default))
+    return result
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"cannot write {type(o).__name__} to JSON")

@@ -1,0 +1,210 @@
+"""Test doubles of robot/'s interfaces: a kinematic arm, an analytic RGB-D camera and fake detectors.
+
+One berry (a sphere) in an empty world. The arm integrates joint motions and tip twists in the fake
+clock's time; the cameras and detectors project the sphere exactly. Fast and deterministic, so the
+pipeline's state machine can be tested without pybullet. Never used by the package itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.camera import Intrinsics, depth_to_points, project
+from perception.detection import Detection
+from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
+from robot.kinematics import ArmKinematics
+from robot.model import ARM_JOINTS
+from robot.transforms import FloatArray, invert
+
+HOME = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
+
+
+@dataclass
+class FakeWorld:
+    kin: ArmKinematics
+    p_berry_m: FloatArray
+    radius_m: float = 0.0125
+    time_s: float = 0.0
+    q: FloatArray = field(default_factory=lambda: HOME.copy())
+    pan_tilt: FloatArray = field(default_factory=lambda: np.zeros(2))
+    motion: tuple[FloatArray, FloatArray, float, float] | None = None  # q0, q1, t0, duration
+    twist: FloatArray | None = None
+    twist_until_s: float = 0.0
+    gripper_closed: bool = False
+    stop_calls: list[float] = field(default_factory=list)
+    tip_visible: bool = True
+    """Whether the tip detector reports the berry (False: a leaf hides it)."""
+
+    def step(self, dt: float) -> None:
+        self.time_s += dt
+        if self.motion is not None:
+            q0, q1, t0, d = self.motion
+            s = min((self.time_s - t0) / d, 1.0)
+            self.q = q0 + s * (q1 - q0)
+            if s >= 1.0:
+                self.motion = None
+        elif self.twist is not None and self.time_s <= self.twist_until_s:
+            self.q = self.q + self.kin.tool_twist_to_joint_velocity(self.q, self.twist) * dt
+
+    def T_base_tip(self) -> FloatArray:
+        return self.kin.fk(self.q)
+
+
+@dataclass
+class FakeClock:
+    world: FakeWorld
+
+    def now(self) -> float:
+        return self.world.time_s
+
+    def sleep(self, duration_s: float) -> None:
+        n = max(1, round(duration_s / 0.005))
+        for _ in range(n):
+            self.world.step(duration_s / n)
+
+
+@dataclass
+class FakeArm:
+    world: FakeWorld
+
+    def joint_state(self) -> JointState:
+        return JointState(ARM_JOINTS, self.world.q.copy(), np.zeros(6), self.world.time_s)
+
+    def move_to_joints(self, q_rad: FloatArray, speed_scale: float = 1.0) -> None:
+        w = self.world
+        w.twist = None
+        d = max(float(np.max(np.abs(np.asarray(q_rad) - w.q))) / (2.0 * speed_scale), 0.05)
+        w.motion = (w.q.copy(), np.asarray(q_rad, float).copy(), w.time_s, d)
+
+    def set_tip_velocity(self, twist_tip: FloatArray) -> None:
+        self.world.motion = None
+        self.world.twist = np.asarray(twist_tip, float).copy()
+        self.world.twist_until_s = self.world.time_s + 0.25
+
+    def stop(self) -> None:
+        self.world.stop_calls.append(self.world.time_s)
+        self.world.motion = None
+        self.world.twist = None
+
+    def open_gripper(self) -> None:
+        self.world.gripper_closed = False
+
+    def close_gripper(self) -> None:
+        self.world.gripper_closed = True
+
+    def gripper_closed(self) -> bool:
+        return self.world.gripper_closed
+
+    def is_moving(self) -> bool:
+        return self.world.motion is not None
+
+    def fault(self) -> str | None:
+        return None
+
+
+@dataclass
+class FakePanTilt:
+    world: FakeWorld
+
+    def angles(self) -> tuple[float, float]:
+        return float(self.world.pan_tilt[0]), float(self.world.pan_tilt[1])
+
+    def move_to(self, pan_rad: float, tilt_rad: float) -> None:
+        self.world.pan_tilt = np.array([pan_rad, tilt_rad])
+
+    def is_moving(self) -> bool:
+        return False
+
+
+def sphere_depth(K: Intrinsics, T_base_camera: FloatArray, p_base: FloatArray, radius: float) -> np.ndarray:
+    """Exact depth image of a sphere (0 elsewhere)."""
+    c = (invert(T_base_camera) @ np.append(p_base, 1.0))[:3]
+    rays, _ = depth_to_points(K, np.ones((K.height_px, K.width_px), np.float32))
+    b = rays @ c
+    disc = b**2 - (rays * rays).sum(1) * (c @ c - radius**2)
+    t = (b - np.sqrt(np.maximum(disc, 0.0))) / (rays * rays).sum(1)
+    depth = np.where(disc > 0, t, 0.0)  # rays have z = 1, so t is the depth along the optical axis
+    return depth.reshape(K.height_px, K.width_px).astype(np.float32)
+
+
+@dataclass
+class FakeBaseCamera:
+    world: FakeWorld
+    model_T: FloatArray  # T_base_camera at pan = tilt = 0
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_vertical_fov(320, 240, math.radians(42.5))
+
+    def capture(self) -> RGBDFrame:
+        K = self.intrinsics
+        depth = sphere_depth(K, self.model_T, self.world.p_berry_m, self.world.radius_m)
+        color = np.zeros((K.height_px, K.width_px, 3), np.uint8)
+        color[depth > 0] = (200, 30, 20)
+        return RGBDFrame(color, depth, K, self.model_T, self.world.time_s)
+
+
+@dataclass
+class FakeTipCamera:
+    world: FakeWorld
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_horizontal_fov(320, 240, math.radians(100.0))
+
+    @property
+    def rate_hz(self) -> float:
+        return 30.0
+
+    def latest(self) -> TipFrame:
+        index = math.floor(self.world.time_s * 30.0 + 1e-9)
+        return TipFrame(np.zeros((240, 320, 3), np.uint8), index / 30.0, index)
+
+
+def box_of_sphere(K: Intrinsics, T_base_cam: FloatArray, p_base: FloatArray, radius: float) -> Detection | None:
+    c = (invert(T_base_cam) @ np.append(p_base, 1.0))[:3]
+    if c[2] <= radius:
+        return None
+    uv = project(K, c[None])[0]
+    r_px = K.fx_px * radius / math.sqrt(max(c[2] ** 2 - radius**2, 1e-9))
+    if not (0 <= uv[0] < K.width_px and 0 <= uv[1] < K.height_px):
+        return None
+    return Detection(uv[0] - r_px, uv[1] - r_px, uv[0] + r_px, uv[1] + r_px, 0.9, "ripe")
+
+
+@dataclass
+class SphereDetector:
+    """Finds the fake world's berry in the base camera image (from the depth it was drawn with)."""
+
+    world: FakeWorld
+    camera: FakeBaseCamera
+
+    def detect(self, image_rgb: np.ndarray, threshold: float | None = None) -> list[Detection]:
+        det = box_of_sphere(self.camera.intrinsics, self.camera.model_T, self.world.p_berry_m, self.world.radius_m)
+        return [] if det is None else [det]
+
+
+@dataclass
+class TipSphereDetector:
+    world: FakeWorld
+    camera: FakeTipCamera
+
+    def detect(self, image_rgb: np.ndarray, threshold: float | None = None) -> list[Detection]:
+        if not self.world.tip_visible:
+            return []
+        det = box_of_sphere(self.camera.intrinsics, self.world.T_base_tip(), self.world.p_berry_m, self.world.radius_m)
+        return [] if det is None else [det]
+
+
+def fake_robot(
+    kin: ArmKinematics, p_berry_m: FloatArray
+) -> tuple[RobotBackend, FakeWorld, SphereDetector, TipSphereDetector]:
+    world = FakeWorld(kin, np.asarray(p_berry_m, float))
+    T_cam = kin.model.forward({}, "base_camera_color_optical")
+    base_cam = FakeBaseCamera(world, T_cam)
+    tip_cam = FakeTipCamera(world)
+    backend = RobotBackend(FakeArm(world), FakePanTilt(world), base_cam, tip_cam, FakeClock(world), name="fake")
+    return backend, world, SphereDetector(world, base_cam), TipSphereDetector(world, tip_cam)

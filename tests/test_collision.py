@@ -1,0 +1,47 @@
+"""Self- and base-collision checks: segment distances, known free and colliding configurations, paths."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from robot.collision import CollisionModel, _segment_distance
+from robot.model import RobotModel
+
+HOME = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
+
+vec = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=200, deadline=None)
+@given(p1=vec, q1=vec, p2=vec, q2=vec)
+def test_segment_distance_matches_dense_sampling(p1, q1, p2, q2) -> None:  # type: ignore[no-untyped-def]
+    s = np.linspace(0, 1, 201)[:, None]
+    a = p1 + s * (q1 - p1)
+    b = p2 + s * (q2 - p2)
+    brute = np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2))
+    d = _segment_distance(p1, q1, p2, q2)
+    assert d <= brute + 1e-6  # exact, up to segments shorter than the degenerate-case threshold
+    assert brute - d < 0.02  # sampling resolution
+
+
+def test_rest_pose_is_free_and_folding_into_the_base_is_not(model: RobotModel) -> None:
+    cm = CollisionModel.from_urdf(model)
+    assert cm.check(HOME).free
+    folded = cm.check(np.array([math.pi / 2, 1.5, 0.2, 0.0, 1.5, 0.0]))
+    assert not folded.free and "link_base" in (folded.pair or ())
+    # The wrist turned so that the gripper folds back onto the upper arm.
+    back = cm.check(np.array([math.pi / 2, -0.04, 0.8, -2.9, -1.94, 0.0]))
+    assert not back.free and back.pair == ("link2", "finger_left")
+
+
+def test_path_check_finds_a_collision_between_free_ends(model: RobotModel) -> None:
+    cm = CollisionModel.from_urdf(model)
+    goal = np.array([-1.26, 0.08, 1.18, 0.0, 1.3, 0.0])  # behind the robot: joint 1 swings the gripper past the camera
+    assert cm.check(HOME).free and cm.check(goal).free
+    report = cm.check_path(HOME, goal)
+    assert not report.free and report.pair == ("finger_left", "base_camera_link")
+    assert report.at_fraction is not None and 0 < report.at_fraction < 1

@@ -1,0 +1,174 @@
+"""The Detect2Grasp state machine on test doubles (tests/doubles.py): flow, approval, search, stop everywhere."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robot.calibration import load as load_calibration
+from robot.collision import CollisionModel
+from robot.events import Event
+from robot.kinematics import ArmKinematics
+from robot.pipeline import Pipeline, PipelineConfig
+from robot.planning import Planner
+from robot.states import ACTIVE, TRANSITIONS, IllegalTransition, State, allowed_from, check_transition
+from tests.doubles import fake_robot
+
+BERRY = np.array([0.05, 0.48, 0.55])
+"""In the fruit zone, in front of the arm, inside the calibration."""
+
+
+def make(kin: ArmKinematics, mode: str = "autonomous", p_berry: np.ndarray = BERRY):
+    backend, world, det, tip_det = fake_robot(kin, p_berry)
+    planner = Planner(kin, load_calibration(), CollisionModel.from_urdf(kin.model))
+    pipe = Pipeline(backend, det, planner, PipelineConfig(mode=mode), tip_detector=tip_det)
+    return pipe, world
+
+
+def states_of(events: list[Event]) -> list[str]:
+    return [e.data["state"] for e in events if e.kind == "state"]
+
+
+def test_table_covers_every_state_and_failed_is_reachable_from_every_working_state() -> None:
+    assert set(TRANSITIONS) == set(State)
+    for s in State:
+        if s not in (State.DONE, State.FAILED):
+            assert State.FAILED in allowed_from(s)
+    with pytest.raises(IllegalTransition, match="cannot go from idle to servo"):
+        check_transition(State.IDLE, State.SERVO)
+
+
+def test_autonomous_flow_reaches_the_berry(kin: ArmKinematics) -> None:
+    pipe, world = make(kin)
+    events: list[Event] = []
+    pipe.events.subscribe(events.append)
+    berries = pipe.scan()
+    assert len(berries) == 1
+    assert np.linalg.norm(berries[0].p_base_m - BERRY) < 0.01
+    outcome = pipe.harvest(berries[0].id)
+    assert outcome.reached, outcome.detail
+    assert states_of(events) == [
+        "scan", "select", "plan", "await_approval", "move_to_approach", "servo", "grasp", "done",
+    ]  # fmt: skip
+    assert outcome.time_to_reach_s is not None and 0 < outcome.time_to_reach_s < 20
+    # The servo stopped with the berry where the fingers hold it: ~33 mm in front of the tip camera.
+    p_tip = np.linalg.inv(world.T_base_tip()) @ np.append(BERRY, 1.0)
+    assert abs(p_tip[0]) < 0.006 and abs(p_tip[1]) < 0.006
+    assert 0.02 < p_tip[2] < 0.05
+    assert world.gripper_closed
+    assert any(e.kind == "outcome" and e.data["reached"] for e in events)
+
+
+def test_supervised_mode_waits_for_approval_and_reject_goes_back_to_select(kin: ArmKinematics) -> None:
+    pipe, world = make(kin, mode="supervised")
+    (berry,) = pipe.scan()
+    with pytest.raises(RuntimeError, match="autonomous"):
+        pipe.harvest(berry.id)
+    plan = pipe.select(berry.id)
+    assert plan.status == "proposed" and pipe.state == State.AWAIT_APPROVAL
+    q_before = world.q.copy()
+    pipe.reject(plan.id)
+    assert pipe.state == State.SELECT and plan.status == "rejected"
+    np.testing.assert_array_equal(world.q, q_before)  # nothing moved without approval
+    plan2 = pipe.select(berry.id)
+    with pytest.raises(RuntimeError, match="not awaiting approval"):
+        pipe.approve(plan.id)
+    assert pipe.approve(plan2.id).reached
+
+
+def test_unknown_berry_and_unreachable_target(kin: ArmKinematics) -> None:
+    pipe, _ = make(kin, p_berry=np.array([0.10, 1.20, 0.50]))  # far beyond the arm
+    berries = pipe.scan()
+    with pytest.raises(KeyError, match="no berry 'nope'"):
+        pipe.select("nope")
+    outcome = pipe.harvest(berries[0].id)
+    assert not outcome.reached and outcome.cause == "workspace_limit"
+    assert pipe.state == State.FAILED
+
+
+def test_search_turns_until_the_tip_camera_sees_the_berry(kin: ArmKinematics) -> None:
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    seen: list[str] = []
+
+    def unhide(e: Event) -> None:  # a leaf hides the berry from the initial pose and the first turn
+        if e.kind == "search_pose":
+            seen.append(e.data["label"])
+            world.tip_visible = len(seen) >= 2
+
+    pipe.events.subscribe(unhide)
+    world.tip_visible = False
+    outcome = pipe.harvest(berry.id)
+    assert seen[:2] == ["initial/left", "initial/right"]
+    assert outcome.search_poses_tried == 2
+    assert outcome.reached, outcome.detail
+
+
+def test_search_gives_up_as_occlusion(kin: ArmKinematics) -> None:
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    world.tip_visible = False
+    outcome = pipe.harvest(berry.id)
+    assert not outcome.reached and outcome.cause == "occlusion"
+    assert outcome.search_poses_tried >= 5
+
+
+@pytest.mark.parametrize("state", sorted(ACTIVE, key=lambda s: s.value))
+def test_stop_in_every_active_state_halts_within_a_tick_and_aborts(kin: ArmKinematics, state: State) -> None:
+    pipe, world = make(kin)
+    entered: list[float] = []
+
+    def stop_on_entry(e: Event) -> None:
+        if e.kind == "state" and e.data["state"] == state.value and not entered:
+            entered.append(world.time_s)
+            pipe.stop()
+
+    if state == State.SCAN:
+        pipe.events.subscribe(stop_on_entry)
+        pipe.scan()
+        assert pipe.state == State.FAILED
+    else:
+        (berry,) = pipe.scan()
+        world.tip_visible = state != State.SEARCH  # hidden berry: the pipeline searches
+        pipe.events.subscribe(stop_on_entry)
+        outcome = pipe.harvest(berry.id)
+        assert outcome.cause == "aborted", outcome
+        assert pipe.state == State.FAILED
+    assert entered, f"never entered {state.value}"
+    assert world.stop_calls and world.stop_calls[0] - entered[0] <= 1.0 / 30.0
+    assert world.motion is None and world.twist is None
+
+
+@pytest.mark.parametrize("state", [State.IDLE, State.SELECT, State.AWAIT_APPROVAL, State.DONE, State.FAILED])
+def test_stop_in_every_resting_state_halts_the_arm(kin: ArmKinematics, state: State) -> None:
+    pipe, world = make(kin, mode="autonomous" if state in (State.DONE,) else "supervised")
+    if state != State.IDLE:
+        (berry,) = pipe.scan()
+    if state == State.AWAIT_APPROVAL:
+        pipe.select(berry.id)
+    if state == State.DONE:
+        pipe.harvest(berry.id)
+    if state == State.FAILED:
+        world.tip_visible = False
+        pipe.approve(pipe.select(berry.id).id)
+    assert pipe.state == state
+    n = len(world.stop_calls)
+    pipe.stop()
+    assert len(world.stop_calls) == n + 1
+    assert pipe.state == (State.IDLE if state == State.AWAIT_APPROVAL else state)
+    # The pipeline is usable again afterwards.
+    assert pipe.scan()
+
+
+def test_depth_only_goes_straight_to_the_estimate(kin: ArmKinematics) -> None:
+    backend, world, det, _tip_det = fake_robot(kin, BERRY)
+    planner = Planner(kin, load_calibration(), CollisionModel.from_urdf(kin.model))
+    pipe = Pipeline(backend, det, planner, PipelineConfig(mode="autonomous", use_tip_camera=False))
+    (berry,) = pipe.scan()
+    outcome = pipe.harvest(berry.id)
+    assert outcome.reached
+    T_grasp = ArmKinematics(kin.model, tool_frame="grasp_center").fk(world.q)
+    assert np.linalg.norm(T_grasp[:3, 3] - berry.p_base_m) < 0.005
+    assert math.isclose(outcome.servo_frames, 0)

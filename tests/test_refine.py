@@ -1,0 +1,37 @@
+"""Box refinement on synthetic images: a too-small box grows to the fruit's disc, a neighbour is ignored."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from perception.detection import Detection
+from perception.refine import refine_to_disc
+
+
+def image_with(*discs: tuple[int, int, int]) -> np.ndarray:
+    img = np.full((240, 320, 3), (60, 120, 50), np.uint8)  # foliage green
+    for u, v, r in discs:
+        cv2.circle(img, (u, v), r, (200, 30, 25), -1)
+    return img
+
+
+def test_small_off_centre_box_grows_to_the_disc() -> None:
+    img = image_with((160, 120, 60))
+    d = refine_to_disc(img, Detection(150, 130, 190, 170, 0.8, "ripe"))
+    assert abs(d.center_px[0] - 160) < 2 and abs(d.center_px[1] - 120) < 2
+    assert abs(d.size_px[0] - 120) < 4
+    assert d.score == 0.8 and d.label == "ripe"
+
+
+def test_touching_neighbour_is_left_alone() -> None:
+    img = image_with((120, 120, 40), (195, 120, 40))  # two berries touching in the image
+    d = refine_to_disc(img, Detection(100, 100, 135, 140, 0.8, "ripe"))
+    assert abs(d.center_px[0] - 120) < 3
+    assert abs(d.size_px[0] - 80) < 4
+
+
+def test_no_colour_support_keeps_the_box() -> None:
+    img = image_with()
+    box = Detection(100, 100, 140, 140, 0.7, "ripe")
+    assert refine_to_disc(img, box) == box

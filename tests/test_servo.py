@@ -1,0 +1,97 @@
+"""The servo controller in a closed loop with a simulated camera: centre, advance, re-centre, creep, stop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from perception.detection import Detection
+from robot.servo import Servo, ServoConfig, ServoPhase
+
+W, H, F = 320, 240, 134.0
+
+
+def view(p_cam: np.ndarray, radius: float = 0.0125, label: str = "ripe") -> Detection | None:
+    """The box a perfect detector gives for a sphere at ``p_cam`` in the camera frame."""
+    if p_cam[2] <= radius:
+        return None
+    u, v = F * p_cam[0] / p_cam[2] + W / 2, F * p_cam[1] / p_cam[2] + H / 2
+    r = F * radius / math.sqrt(p_cam[2] ** 2 - radius**2)
+    return Detection(u - r, v - r, u + r, v + r, 0.9, label)
+
+
+def run(servo: Servo, p0: np.ndarray, hidden=lambda t: False, others=(), steps: int = 900):  # type: ignore[no-untyped-def]
+    """Integrate the commanded twist (translation only): the berry moves opposite to the camera."""
+    p = p0.astype(float).copy()
+    phases = []
+    dt = 1 / 30
+    for k in range(steps):
+        t = k * dt
+        det = view(p)
+        dets = [] if det is None or hidden(t) else [det]
+        dets += [d for d in (view(p + o) for o in others) if d is not None]
+        cmd = servo.step(dets, W, H, dt)
+        phases.append(cmd.phase)
+        if servo.finished:
+            break
+        p -= cmd.twist_tip[:3] * dt
+    return p, phases
+
+
+def test_centres_first_then_advances_and_stops_with_the_berry_between_the_fingers() -> None:
+    servo = Servo(ServoConfig(), focal_px=F)
+    p, phases = run(servo, np.array([0.03, -0.02, 0.10]))
+    assert phases[0] == ServoPhase.CENTER
+    first_advance = phases.index(ServoPhase.ADVANCE)
+    assert all(ph == ServoPhase.CENTER for ph in phases[:first_advance])
+    assert phases[-1] == ServoPhase.REACHED
+    assert abs(p[0]) < 0.004 and abs(p[1]) < 0.004
+    assert 0.025 < p[2] < 0.045  # ~33 mm ahead of the camera: mid-finger
+
+
+def test_recentres_when_the_berry_drifts() -> None:
+    servo = Servo(ServoConfig(), focal_px=F)
+    p = np.array([0.0, 0.0, 0.12])
+    for _ in range(30):  # centred: advancing
+        cmd = servo.step([view(p)], W, H, 1 / 30)  # type: ignore[list-item]
+        p -= cmd.twist_tip[:3] / 30
+    assert servo.phase == ServoPhase.ADVANCE
+    recentring = []
+    for _ in range(15):  # the plant sways sideways, 12 cm/s
+        p[0] += 0.004
+        cmd = servo.step([view(p)], W, H, 1 / 30)  # type: ignore[list-item]
+        p -= cmd.twist_tip[:3] / 30
+        if servo.phase == ServoPhase.CENTER:
+            recentring.append(cmd)
+    assert recentring, "never went back to centring"
+    assert all(c.twist_tip[2] == 0.0 and c.twist_tip[0] > 0 for c in recentring)
+
+
+def test_creeps_when_occluded_and_gives_up_after_the_timeout() -> None:
+    cfg = ServoConfig()
+    servo = Servo(cfg, focal_px=F)
+    _p, phases = run(servo, np.array([0.0, 0.0, 0.15]), hidden=lambda t: t > 0.5)
+    assert ServoPhase.CREEP in phases
+    assert phases[-1] == ServoPhase.LOST
+    creeping = phases.count(ServoPhase.CREEP)
+    assert abs(creeping / 30 - cfg.creep_timeout_s) < 0.1
+
+
+def test_a_berry_lost_when_already_close_counts_as_reached() -> None:
+    servo = Servo(ServoConfig(), focal_px=F)
+    # Hide it once it looks big (the detector often misses fruit that fills the view).
+    state = {"hide": False}
+
+    def hidden(t: float) -> bool:
+        return state["hide"] or (servo.last_fraction > 0.25 and state.update(hide=True) is None)
+
+    _, phases = run(servo, np.array([0.0, 0.0, 0.10]), hidden=hidden)
+    assert phases[-1] == ServoPhase.REACHED
+
+
+def test_the_detection_nearest_the_centre_wins_and_a_neighbour_does_not_capture_the_track() -> None:
+    servo = Servo(ServoConfig(), focal_px=F)
+    p, phases = run(servo, np.array([0.004, 0.0, 0.10]), others=[np.array([0.035, 0.0, 0.0])])
+    assert phases[-1] == ServoPhase.REACHED
+    assert abs(p[0]) < 0.004  # ended on the central berry, not its neighbour
