@@ -269,6 +269,9 @@ class Pipeline:
         """Execute an approved plan to its end (blocking: run it in a worker thread to keep a UI live)."""
         plan = self._plan_awaiting(plan_id)
         plan.status = "approved"
+        # Time to reach counts from here: an operator's deliberation is not the robot's time (in autonomous runs
+        # approval follows selection at once).
+        self._t_selected = self.backend.clock.now()
         outcome = TrialOutcome(plan.berry_id, plan.id, False, None, "", self._selected_at())
         try:
             self._enter(State.MOVE, plan.detail)

@@ -1,29 +1,68 @@
-"""The console's FastAPI app: one port for the page, the API and the relay to the private viser server."""
+"""The console's FastAPI app: one port for the page, the API and the relay to the private viser server.
+
+Everything but ``/api/health`` needs the access token (server/auth.py), the websockets included.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import io
-from collections.abc import AsyncIterator
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import viser
-from fastapi import FastAPI, WebSocket
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi import FastAPI, Request, WebSocket
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.responses import PlainTextResponse
 
+from perception.learned import LearnedDetector
+from robot.interfaces import TipFrame
+from robot.model import ARM_JOINTS
+from server import auth
+from server.api import events_socket, router
 from server.relay import relay
 from server.scene import ConsoleScene
+from server.service import ConflictError, ConsoleService, InvalidInput, NotFoundError, encode_tip_jpeg
 from server.session import RobotSession
 from server.settings import Settings
+from server.store import Store
 
 VISER_CLIENT = Path(viser.__file__).parent / "client" / "build" / "index.html"
+FRUSTUM_PERIOD_S = 0.2
+"""The tip image on the 3D frustum is refreshed at 5 Hz (the 2D panel gets every frame)."""
 
 
 def frontend_file(name: str) -> Path:
     return Path(str(resources.files("frontend_assets") / name))
+
+
+Judge = Callable[[str, list[float], float, str | None], tuple[str | None, float | None, str]]
+
+
+def sim_judge(session: RobotSession) -> Judge | None:
+    """In simulation the scorer decides a trial's automatic cause from ground truth."""
+    world = session.world
+    if world is None:
+        return None
+    from sim.scorer import score
+
+    def judge(
+        berry_id: str, p_base: list[float], since_s: float, cause: str | None
+    ) -> tuple[str | None, float | None, str]:
+        p = np.asarray(p_base)
+        truth = min(world.truth.layout.berries, key=lambda b: float(np.linalg.norm(b.center_m - p)))
+        if np.linalg.norm(truth.center_m - p) > 0.02:
+            return cause or "detection_failure", None, "no real berry within 2 cm of the selected estimate"
+        s = score(world, truth.id, since_s, cause)  # called while the trial still holds the clock
+        return s.cause, s.final_error_m, s.detail
+
+    return judge
 
 
 @dataclass
@@ -31,24 +70,72 @@ class Console:
     """Everything the running app holds, built in the lifespan and closed with it."""
 
     settings: Settings
+    token: str
     session: RobotSession
+    store: Store
+    service: ConsoleService
     viser_server: viser.ViserServer
     scene: ConsoleScene
+    _last_frustum: float = 0.0
 
     @classmethod
     def start(cls, settings: Settings) -> Console:
+        token = auth.load_or_create_token(settings.data_dir, settings.token)
         session = RobotSession.create(settings)
+        store = Store(settings.data_dir)
+        detector = LearnedDetector()
+        service = ConsoleService(settings, session, store, detector, judge=sim_judge(session))
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):
             server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         scene = ConsoleScene(server)
-        console = cls(settings, session, server, scene)
+        console = cls(settings, token, session, store, service, server, scene)
+        scene.on_berry_click = console._clicked
+        service.add_listener(console._on_event)
+        session.on_idle_tip_frame = console._idle_tip_frame
         scene.update_joints(session.joint_positions())
         scene.show_point_cloud(session.scan())
         if session.world is not None:
-            scene.show_plants(session.world.truth.layout, visible=True)
+            scene.show_plants(session.world.truth.layout, visible=False)
         session.start()
         return console
+
+    def _clicked(self, berry_id: str) -> None:
+        """A click on a berry sphere: the same service call as POST /api/targets."""
+        with contextlib.suppress(ConflictError, NotFoundError):
+            self.service.select_target(berry_id)
+
+    def _on_event(self, message: dict[str, Any]) -> None:
+        kind, data = message["kind"], message["data"]
+        if kind == "berries":
+            self.scene.show_berries(data["berries"])
+            if self.session.last_scan is not None and self.service.pipeline.state.value == "select":
+                self.scene.show_point_cloud(self.session.last_scan)
+        elif kind == "plan":
+            q = None
+            if data.get("q_rad") is not None:
+                q = self.session.joint_positions()
+                q.update(zip(ARM_JOINTS, data["q_rad"], strict=True))
+            self.scene.show_plan(data, q)
+        elif kind == "tip_frame":
+            self._update_frustum()
+
+    def _idle_tip_frame(self, frame: TipFrame) -> None:
+        dets = [d.as_list() for d in self.service.pipeline.tip_detector.detect(frame.image)]
+        self.service.tip.put(encode_tip_jpeg(frame.image, dets))
+        self._update_frustum(frame.image)
+
+    def _update_frustum(self, image: np.ndarray | None = None) -> None:
+        now = time.monotonic()
+        if now - self._last_frustum < FRUSTUM_PERIOD_S:
+            return
+        self._last_frustum = now
+        if image is None:
+            image = self.session.backend.tip_camera.latest().image
+        kin = self.service.pipeline.planner.kinematics
+        T = kin.fk(self.session.backend.arm.joint_state().positions_rad)
+        K = self.session.backend.tip_camera.intrinsics
+        self.scene.show_tip_frustum(T, image[::2, ::2], 2 * float(np.arctan(K.width_px / (2 * K.fx_px))))
 
     async def stream_joints(self) -> None:
         period = 1.0 / self.settings.joint_update_hz
@@ -57,6 +144,7 @@ class Console:
             await asyncio.sleep(period)
 
     def close(self) -> None:
+        self.service.stop()
         self.session.close()
         self.viser_server.stop()
 
@@ -79,13 +167,63 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="Detect2Grasp console",
-        description="Supervised harvesting of cherry tomatoes: watch the robot, its cameras and its plans.",
+        description=(
+            "Supervised harvesting of cherry tomatoes: scan, pick a berry, approve its plan, watch the tip camera, "
+            "tag failures. Send the token as `Authorization: Bearer TOKEN` (or `?token=` once; a cookie keeps it)."
+        ),
         lifespan=lifespan,
     )
+
+    @app.middleware("http")
+    async def require_token(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        if request.url.path in auth.OPEN_PATHS:
+            return await call_next(request)
+        console: Console | None = getattr(request.app.state, "console", None)
+        token, from_query = auth.presented_token(request)
+        if console is None or not auth.valid(token, console.token):
+            return JSONResponse(
+                {"detail": "missing or wrong access token: send 'Authorization: Bearer TOKEN' or open the URL "
+                 "printed at start (it carries ?token=)"},
+                status_code=401,
+            )  # fmt: skip
+        if from_query and request.method == "GET" and not request.url.path.startswith("/api/"):
+            # Drop the token from the address bar; the cookie carries it from now on.
+            response: Response = RedirectResponse(request.url.remove_query_params("token"), status_code=303)
+        else:
+            response = await call_next(request)
+        if from_query:
+            response.set_cookie(auth.COOKIE, console.token, httponly=True, samesite="strict")
+        return response
+
+    async def ws_authorized(ws: WebSocket) -> bool:
+        console: Console = ws.app.state.console
+        token, _ = auth.presented_token(ws)
+        if auth.valid(token, console.token):
+            return True
+        await ws.send_denial_response(PlainTextResponse("missing or wrong access token", status_code=401))
+        return False
+
+    @app.exception_handler(NotFoundError)
+    async def not_found(_: Request, exc: NotFoundError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=404)
+
+    @app.exception_handler(ConflictError)
+    async def conflict(_: Request, exc: ConflictError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(InvalidInput)
+    async def invalid(_: Request, exc: InvalidInput) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=422)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index() -> FileResponse:
         return FileResponse(frontend_file("index.html"))
+
+    @app.get("/assets/{name}", include_in_schema=False)
+    def asset(name: str) -> FileResponse:
+        if name not in ("app.js", "style.css"):
+            raise NotFoundError(f"no asset {name!r}")
+        return FileResponse(frontend_file(name))
 
     @app.get("/viser/", include_in_schema=False)
     def viser_client() -> FileResponse:
@@ -93,23 +231,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.websocket("/viser/ws")
     async def viser_relay(ws: WebSocket) -> None:
+        if not await ws_authorized(ws):
+            return
         console: Console = ws.app.state.console
         await relay(ws, f"ws://127.0.0.1:{console.viser_server.get_port()}")
+
+    @app.websocket("/api/events")
+    async def events(ws: WebSocket) -> None:
+        if not await ws_authorized(ws):
+            return
+        await events_socket(ws, ws.app.state.console.service)
 
     @app.get("/api/health")
     def health() -> dict[str, str]:
         return {"status": "ok"}
 
-    @app.get("/api/state")
-    def state() -> dict[str, object]:
-        console: Console = app.state.console
-        session = console.session
-        return {
-            "backend": session.backend.name,
-            "time_s": session.backend.clock.now(),
-            "joints_rad": session.joint_positions(),
-            "arm_moving": session.backend.arm.is_moving(),
-            "viser_clients": len(console.viser_server.get_clients()),
-        }
-
+    app.include_router(router)
     return app

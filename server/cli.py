@@ -42,7 +42,12 @@ def serve(
         str, typer.Option(help="Address to listen on; keep 127.0.0.1 unless others must reach it.")
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="The one port for the page, the API and the 3D scene.")] = 8000,
-    data_dir: Annotated[Path, typer.Option(help="Where the console keeps its data.")] = Path("data"),
+    data_dir: Annotated[
+        Path, typer.Option(help="Where the console keeps its trial store, keyframes and token.")
+    ] = Path("data"),
+    token: Annotated[
+        str | None, typer.Option(help="Access token (default: a random one, kept in DATA_DIR/token).")
+    ] = None,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
     import uvicorn
@@ -56,9 +61,32 @@ def serve(
         raise typer.BadParameter(f"unknown backend {backend!r}; available: {', '.join(sorted(BACKENDS))}")
     if scenario not in SCENES:
         raise typer.BadParameter(f"unknown scene {scenario!r}; choose one of: {', '.join(SCENES)}")
-    settings = Settings(backend=backend, scene=scenario, seed=seed, host=host, port=port, data_dir=data_dir)
-    typer.echo(f"Detect2Grasp console on http://{host}:{port}/  (backend {backend}, scene {scenario}, seed {seed})")
+    from server.auth import load_or_create_token
+
+    token = load_or_create_token(data_dir, token)
+    settings = Settings(
+        backend=backend, scene=scenario, seed=seed, host=host, port=port, data_dir=data_dir, token=token
+    )
+    typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
+    typer.echo(f"    http://{host}:{port}/?token={token}")
     uvicorn.run(create_app(settings), host=host, port=port, log_level="warning")
+
+
+export_app = typer.Typer(help="Export what the console recorded.", no_args_is_help=True)
+app.add_typer(export_app, name="export", help="Export the console's recordings (tip-camera keyframes as YOLO data).")
+
+
+@export_app.command("dataset")
+def export_dataset(
+    out: Annotated[Path, typer.Option(help="Folder for the YOLO dataset (images/, labels/, classes.txt).")],
+    data_dir: Annotated[Path, typer.Option(help="The console's data directory.")] = Path("data"),
+) -> None:
+    """Write every trial's tip-camera keyframes with the detector's boxes as a YOLO dataset, to correct and
+    fine-tune on (`detect2grasp detector train --data OUT --init perception/weights/berrynet.pt`)."""
+    from server.export import export_yolo
+
+    n_images, n_boxes = export_yolo(data_dir, out)
+    typer.echo(f"wrote {n_images} images with {n_boxes} boxes to {out}")
 
 
 def main() -> None:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 import trimesh
 import viser
@@ -10,11 +13,19 @@ from viser.extras import ViserUrdf
 from perception.camera import depth_to_points
 from robot.description import URDF_PATH
 from robot.interfaces import RGBDFrame
-from robot.transforms import transform_points
+from robot.transforms import FloatArray, transform_points
 from sim.plants import PlantLayout
 
 POINT_CLOUD_STRIDE = 2
 """Keep every second pixel in each direction (a quarter of the points)."""
+STATE_COLORS: dict[str, tuple[int, int, int]] = {
+    "candidate": (255, 140, 0),  # orange, as the paper marks berries the base camera found
+    "selected": (40, 140, 255),
+    "reached": (40, 200, 80),
+    "failed": (200, 40, 40),
+}
+BERRY_MARKER_RADIUS_M = 0.016
+"""A little larger than a berry, so the marker is easy to click and shows through the point cloud."""
 
 
 class ConsoleScene:
@@ -27,8 +38,89 @@ class ConsoleScene:
         server.initial_camera.position = (0.35, -1.0, 1.1)
         server.initial_camera.look_at = (0.05, 0.45, 0.55)
 
+        self._berry_handles: dict[str, Any] = {}
+        self._ghost: ViserUrdf | None = None
+        self.on_berry_click: Callable[[str], None] | None = None
+
     def update_joints(self, q: dict[str, float]) -> None:
         self.urdf.update_cfg(np.array([q.get(name, 0.0) for name in self._joint_names]))
+
+    # ----------------------------------------------------------------- berries and plans
+    def show_berries(self, berries: list[dict[str, Any]]) -> None:
+        """One clickable sphere per berry, coloured by its state, labelled with its id and confidence."""
+        seen = set()
+        for b in berries:
+            seen.add(b["id"])
+            color = STATE_COLORS.get(b["state"], STATE_COLORS["candidate"])
+            handle = self._berry_handles.get(b["id"])
+            if handle is None:
+                handle = self.server.scene.add_icosphere(
+                    f"/berries/{b['id']}", radius=BERRY_MARKER_RADIUS_M, color=color, subdivisions=2,
+                    position=tuple(b["p_base_m"]), opacity=0.85,
+                )  # fmt: skip
+                self._attach_click(handle, b["id"])
+                self.server.scene.add_label(
+                    f"/berries/{b['id']}/label", f"{b['id']} {b['confidence']:.2f}", position=(0.0, 0.0, 0.022)
+                )
+                self._berry_handles[b["id"]] = handle
+            else:
+                handle.color = color
+                handle.position = tuple(b["p_base_m"])
+        for berry_id in list(self._berry_handles):
+            if berry_id not in seen:
+                self._berry_handles.pop(berry_id).remove()
+
+    def _attach_click(self, handle: Any, berry_id: str) -> None:
+        @handle.on_click
+        def _(_event: Any) -> None:
+            if self.on_berry_click is not None:
+                self.on_berry_click(berry_id)
+
+    def show_plan(self, plan: dict[str, Any], q_named: dict[str, float] | None) -> None:
+        """The approach plane (translucent), the approach line, and a ghost of the arm at the proposed pose."""
+        scene = self.server.scene
+        poly = plan.get("plane_polygon_m")
+        if poly is not None:
+            verts = np.asarray(poly, np.float32)
+            faces = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+            color = (90, 200, 255) if plan["status"] == "proposed" else (230, 80, 80)
+            scene.add_mesh_simple("/plan/plane", verts, faces, color=color, opacity=0.3, side="double")
+        line = plan.get("approach_line_m")
+        if line is not None:
+            scene.add_line_segments(
+                "/plan/line", np.asarray(line, np.float32)[None], colors=(255, 230, 60), thickness=0.004
+            )
+        if q_named is not None:
+            if self._ghost is None:
+                self._ghost = ViserUrdf(
+                    self.server, URDF_PATH, root_node_name="/plan/ghost", mesh_color_override=(0.4, 0.8, 1.0, 0.35)
+                )
+            self._ghost.update_cfg(np.array([q_named.get(name, 0.0) for name in self._joint_names]))
+
+    def clear_plan(self) -> None:
+        if self._ghost is not None:
+            self._ghost.remove()
+            self._ghost = None
+        for name in ("/plan/plane", "/plan/line"):
+            self.server.scene.remove_by_name(name)
+
+    def show_tip_frustum(self, T_base_tip: FloatArray, image: np.ndarray, hfov_rad: float) -> None:
+        """The tip camera's frustum at its pose, showing its latest frame."""
+        h, w = image.shape[:2]
+        vfov = 2 * np.arctan(np.tan(hfov_rad / 2) * h / w)
+        wxyz = _wxyz(T_base_tip[:3, :3])
+        self.server.scene.add_camera_frustum(
+            "/tip_camera", fov=float(vfov), aspect=w / h, scale=0.05, image=image, format="jpeg", jpeg_quality=70,
+            wxyz=wxyz, position=tuple(T_base_tip[:3, 3]), color=(255, 255, 255),
+        )  # fmt: skip
+
+    def focus(self, p_base: FloatArray) -> None:
+        """Point every viewer's camera at a point from in front of the row (the robot's side)."""
+        p = np.asarray(p_base, float)
+        for client in self.server.get_clients().values():
+            client.camera.position = tuple(p + np.array([0.0, -0.45, 0.12]))
+            client.camera.look_at = tuple(p)
+            client.camera.up_direction = (0.0, 0.0, 1.0)
 
     def show_point_cloud(self, frame: RGBDFrame, stride: int = POINT_CLOUD_STRIDE) -> int:
         """Coloured points of one RGB-D frame in the base frame; returns how many were drawn."""
@@ -71,3 +163,13 @@ def _colored(mesh: trimesh.Trimesh, rgb: tuple[float, float, float]) -> trimesh.
     color = (np.array([*rgb, 1.0]) * 255).astype(np.uint8)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(color, (len(mesh.vertices), 1)))
     return mesh
+
+
+def _wxyz(R: FloatArray) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of a rotation matrix."""
+    m = np.asarray(R, float)
+    w = np.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
+    return float(w), float(x), float(y), float(z)

@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-from robot.interfaces import RGBDFrame, RobotBackend
+from robot.interfaces import RGBDFrame, RobotBackend, TipFrame
+from robot.model import RobotModel
 from server.settings import Settings
 from sim.backend import make_sim_backend
 from sim.world import SimWorld
 
-BACKENDS = {"sim"}
-"""Backends this console can drive; real hardware adapters register here."""
+
+def _sim(settings: Settings) -> tuple[RobotBackend, SimWorld | None]:
+    return make_sim_backend(settings.scene, settings.seed, realtime=settings.realtime)
+
+
+BACKENDS: dict[str, Callable[[Settings], tuple[RobotBackend, SimWorld | None]]] = {"sim": _sim}
+"""Backends this console can drive, by name; a real-hardware adapter registers its factory here."""
 
 
 @dataclass
@@ -21,15 +29,22 @@ class RobotSession:
     world: SimWorld | None
     tick_s: float = 1.0 / 60.0
     _stop: threading.Event = field(default_factory=threading.Event, init=False)
+    _driving: threading.Event = field(default_factory=threading.Event, init=False)
     _thread: threading.Thread | None = field(default=None, init=False)
     last_scan: RGBDFrame | None = field(default=None, init=False)
+    on_idle_tip_frame: Callable[[TipFrame], None] | None = field(default=None, init=False)
+    """Called with each new tip frame while no trial runs and someone watches (see ``watchers``)."""
+    watchers: int = field(default=0, init=False)
 
     @classmethod
     def create(cls, settings: Settings) -> RobotSession:
         if settings.backend not in BACKENDS:
             raise ValueError(f"unknown backend {settings.backend!r}; available: {', '.join(sorted(BACKENDS))}")
-        backend, world = make_sim_backend(settings.scene, settings.seed, realtime=settings.realtime)
+        backend, world = BACKENDS[settings.backend](settings)
         return cls(backend, world)
+
+    def kinematics_model(self) -> RobotModel:
+        return self.world.model if self.world is not None else RobotModel.from_urdf()
 
     def start(self) -> None:
         """Keep simulated time flowing (the real robot's time flows by itself)."""
@@ -38,9 +53,27 @@ class RobotSession:
         self._thread = threading.Thread(target=self._run, name="sim-clock", daemon=True)
         self._thread.start()
 
+    @contextlib.contextmanager
+    def driving(self) -> Iterator[None]:
+        """The caller advances time itself (the pipeline sleeps on the clock): the idle clock pauses meanwhile."""
+        self._driving.set()
+        try:
+            yield
+        finally:
+            self._driving.clear()
+
     def _run(self) -> None:
+        last_index = -1
         while not self._stop.is_set():
+            if self._driving.is_set():
+                time.sleep(0.005)
+                continue
             self.backend.clock.sleep(self.tick_s)
+            if self.watchers > 0 and self.on_idle_tip_frame is not None:
+                frame = self.backend.tip_camera.latest()
+                if frame.index != last_index:
+                    last_index = frame.index
+                    self.on_idle_tip_frame(frame)
             # Let request handlers take the world's lock between ticks (a lock released and retaken at once
             # starves them when the clock runs faster than real time).
             time.sleep(0.001)

@@ -17,3 +17,5 @@ class Settings:
     realtime: bool = True
     """Pace the simulation against the wall clock (what a person watching expects)."""
     joint_update_hz: float = 30.0
+    token: str | None = None
+    """Access token; None: a random one, kept in data_dir/token."""

@@ -1,39 +1,87 @@
-"""The console app serves its page, the viser client and the relay, all on one port."""
+"""The console app serves its page, the viser client and the relay, all on one port, behind a token."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import viser
 from fastapi.testclient import TestClient
 
 from server.app import create_app
+from server.auth import COOKIE, load_or_create_token
 from server.settings import Settings
+
+TOKEN = "test-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    settings = Settings(seed=2, realtime=False, data_dir=tmp_path_factory.mktemp("data"))
+    settings = Settings(seed=2, realtime=False, data_dir=tmp_path_factory.mktemp("data"), token=TOKEN)
     with TestClient(create_app(settings)) as c:
         yield c
 
 
-def test_health_and_state(client: TestClient) -> None:
+def test_health_is_open_and_state_needs_the_token(client: TestClient) -> None:
     assert client.get("/api/health").json() == {"status": "ok"}
-    state = client.get("/api/state").json()
+    client.cookies.clear()
+    r = client.get("/api/state")
+    assert r.status_code == 401 and "token" in r.json()["detail"]
+    state = client.get("/api/state", headers=AUTH).json()
     assert state["backend"].startswith("sim:base")
     assert set(state["joints_rad"]) >= {"joint1", "joint6", "camera_pan", "camera_tilt"}
+    assert state["state"] == "idle"
+
+
+def test_every_route_but_health_answers_401_without_the_token(client: TestClient) -> None:
+    client.cookies.clear()
+    checked = 0
+    paths = client.app.openapi()["paths"]  # type: ignore[attr-defined]
+    routes = [(m.upper(), p) for p, ops in paths.items() for m in ops]
+    routes += [("GET", "/"), ("GET", "/viser/"), ("GET", "/assets/{name}"), ("GET", "/openapi.json"), ("GET", "/docs")]
+    for method, path in routes:
+        if path == "/api/health":
+            continue
+        url = path.replace("{plan_id}", "p1").replace("{trial_id}", "1").replace("{name}", "app.js")
+        r = client.request(method, url)
+        assert r.status_code == 401, (method, path, r.status_code)
+        checked += 1
+    assert checked >= 20
+    for ws_path in ("/viser/ws", "/api/events"):
+        with pytest.raises(Exception) as err, client.websocket_connect(ws_path):
+            pass
+        assert "401" in repr(err.value) or getattr(err.value, "status_code", None) == 401
+
+
+def test_token_in_the_url_becomes_a_cookie(client: TestClient) -> None:
+    client.cookies.clear()
+    r = client.get(f"/?token={TOKEN}", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"].endswith("/")
+    assert COOKIE in r.cookies
+    client.cookies.set(COOKIE, TOKEN)
+    page = client.get("/")
+    assert page.status_code == 200 and "/assets/app.js" in page.text
+    assert client.get("/api/state").status_code == 200
+    client.cookies.clear()
 
 
 def test_page_and_viser_client(client: TestClient) -> None:
-    page = client.get("/")
-    assert page.status_code == 200 and "/viser/ws" in page.text
-    viser_page = client.get("/viser/")
+    viser_page = client.get("/viser/", headers=AUTH)
     assert viser_page.status_code == 200 and "<html" in viser_page.text.lower()
+    assert "viser/ws" in client.get("/assets/app.js", headers=AUTH).text
 
 
 def test_relay_speaks_to_the_private_viser_server(client: TestClient) -> None:
+    client.cookies.set(COOKIE, TOKEN)
     with client.websocket_connect("/viser/ws", subprotocols=[f"viser-v{viser.__version__}"]) as ws:
         message = ws.receive_bytes()  # the scene's first messages arrive through the relay
         assert len(message) > 0
+    client.cookies.clear()
+
+
+def test_generated_token_is_kept(tmp_path: Path) -> None:
+    a = load_or_create_token(tmp_path, None)
+    assert len(a) >= 24 and load_or_create_token(tmp_path, None) == a
+    assert load_or_create_token(tmp_path, "given") == "given"

@@ -1,0 +1,137 @@
+// The operator page: every button calls the same REST API a script would use.
+const $ = (id) => document.getElementById(id);
+const wsScheme = location.protocol === "https:" ? "wss" : "ws";
+$("scene").src = `/viser/?websocket=${encodeURIComponent(`${wsScheme}://${location.host}/viser/ws`)}`;
+$("tip").src = "/api/tip.mjpg";
+let CAUSES = [];
+let current = { plan: null, berries: [], trials: [], tagging: null };
+
+async function api(method, path, body) {
+  const r = await fetch(path, {
+    method, headers: body ? { "Content-Type": "application/json" } : {}, body: body ? JSON.stringify(body) : undefined,
+  });
+  const data = r.headers.get("content-type")?.includes("json") ? await r.json() : await r.text();
+  if (!r.ok) { flash(data.detail || data); throw new Error(data.detail || r.status); }
+  return data;
+}
+function flash(msg) { $("status").textContent = typeof msg === "string" ? msg : JSON.stringify(msg); }
+const fmt = (x, d = 2) => (x === null || x === undefined ? "–" : Number(x).toFixed(d));
+
+function renderBerries(berries) {
+  current.berries = berries;
+  const tb = $("berries").querySelector("tbody");
+  tb.innerHTML = "";
+  for (const b of berries) {
+    const tr = document.createElement("tr");
+    tr.dataset.berry = b.id;
+    if (b.state === "selected") tr.className = "selected";
+    tr.innerHTML = `<td>${b.id}</td><td>${fmt(b.confidence)}</td><td>${b.ripe ? "yes" : "no"}</td>` +
+      `<td class="s-${b.state}">${b.state}</td><td><button class="small" data-focus="${b.id}" title="Point the 3D view at it">view</button></td>`;
+    tr.addEventListener("click", (e) => {
+      if (e.target.dataset.focus) { api("POST", "/api/view/focus", { berry_id: b.id }); return; }
+      api("POST", "/api/targets", { berry_id: b.id }).then(renderPlan);
+    });
+    tb.appendChild(tr);
+  }
+}
+
+function renderPlan(plan) {
+  current.plan = plan;
+  const el = $("plan");
+  if (!plan) { el.textContent = "No plan yet."; }
+  else {
+    const deg = (r) => (r * 180 / Math.PI).toFixed(0);
+    el.innerHTML = `<b>${plan.id}</b> for berry <b>${plan.berry_id}</b>: <span class="s-${plan.status === "proposed" ? "selected" : "failed"}">${plan.status}</span><br>` +
+      (plan.reason ? `reason: ${plan.reason} – ${plan.detail}<br>` : `${plan.detail}<br>`) +
+      `approach angle ${deg(plan.angle_rad)}°, offset ${fmt(plan.offset_m * 100, 0)} cm` +
+      (plan.min_clearance_m !== null ? `, clearance ${fmt(plan.min_clearance_m * 100, 1)} cm` : "");
+  }
+  const proposed = plan && plan.status === "proposed";
+  $("approve").disabled = !proposed; $("reject").disabled = !proposed; $("replan").disabled = !plan || plan.status === "executed";
+}
+
+function renderTrials(trials) {
+  current.trials = trials;
+  const tb = $("trials").querySelector("tbody");
+  tb.innerHTML = "";
+  for (const t of trials.slice().reverse()) {
+    const tr = document.createElement("tr");
+    tr.dataset.trial = t.id;
+    const cause = t.failure ? `${t.failure.cause}${t.failure.source === "operator" ? " ✎" : ""}` : "";
+    tr.innerHTML = `<td>${t.id}</td><td>${t.berry_id}</td><td class="s-${t.status}">${t.status}</td>` +
+      `<td>${fmt(t.time_to_reach_s, 1)}</td><td>${cause}</td>` +
+      `<td>${t.status === "running" ? "" : `<button class="small" data-tag="${t.id}">tag</button>`}</td>`;
+    tb.appendChild(tr);
+  }
+  tb.querySelectorAll("button[data-tag]").forEach((b) => b.addEventListener("click", (e) => { e.stopPropagation(); openTag(Number(b.dataset.tag)); }));
+}
+
+function openTag(id) {
+  const t = current.trials.find((x) => x.id === id);
+  current.tagging = id;
+  $("tag-trial").textContent = `#${id}`;
+  $("tag-cause").value = (t.failure && t.failure.cause) || t.auto_cause || CAUSES[0];
+  $("tag-note").value = (t.failure && t.failure.source === "operator" && t.failure.note) || "";
+  $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}`;
+  $("tag").hidden = false;
+}
+
+function renderSummary(s) {
+  const rows = s.rows.map((r) => `<tr><td>${r.scenario}</td><td>${(r.success_rate * 100).toFixed(1)}%</td>` +
+    `<td>${r.time_mean_s === null ? "–" : `${fmt(r.time_mean_s)} ± ${fmt(r.time_std_s)}`}</td><td>${r.trials}</td></tr>`).join("");
+  $("summary").innerHTML = `<table><thead><tr><th>scenario</th><th>success</th><th>time to reach (s)</th><th>n</th></tr></thead><tbody>${rows}</tbody></table>`;
+  const entries = Object.entries(s.failures);
+  const max = Math.max(1, ...entries.map(([, n]) => n));
+  const svg = $("chart");
+  svg.innerHTML = entries.length ? "" : `<text class="axis" x="4" y="20">no failures tagged yet</text>`;
+  entries.forEach(([cause, n], i) => {
+    const y = 6 + i * 16, w = (n / max) * 180;
+    svg.innerHTML += `<text class="axis" x="0" y="${y + 10}">${cause}</text><rect class="bar" x="150" y="${y}" width="${w}" height="12"></rect><text class="axis" x="${154 + w}" y="${y + 10}">${n}</text>`;
+  });
+  svg.setAttribute("height", String(Math.max(30, entries.length * 16 + 10)));
+}
+
+async function refresh() {
+  const [state, berries, trials, summary] = await Promise.all([
+    api("GET", "/api/state"), api("GET", "/api/berries"), api("GET", "/api/trials"), api("GET", "/api/summary"),
+  ]);
+  showState(state); renderBerries(berries); renderTrials(trials); renderSummary(summary);
+  renderPlan(state.current_plan);
+}
+function showState(s) {
+  $("state").textContent = s.state;
+  $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}`;
+}
+
+$("scan").addEventListener("click", async () => { $("scan").disabled = true; flash("scanning…"); try { renderBerries((await api("POST", "/api/scan")).berries); flash("scan done"); } finally { $("scan").disabled = false; } });
+$("approve").addEventListener("click", async () => { const r = await api("POST", `/api/plans/${current.plan.id}/approve`); flash(`trial ${r.trial_id} running`); $("approve").disabled = true; });
+$("reject").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/reject`)));
+$("replan").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/replan`, {})));
+$("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState));
+$("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
+$("tag").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  await api("PUT", `/api/trials/${current.tagging}/failure`, { cause: $("tag-cause").value, note: $("tag-note").value });
+  $("tag").hidden = true; flash(`trial ${current.tagging} tagged`); refresh();
+});
+
+function connectEvents() {
+  const ws = new WebSocket(`${wsScheme}://${location.host}/api/events`);
+  ws.onmessage = (m) => {
+    const ev = JSON.parse(m.data);
+    if (ev.kind === "state") { $("state").textContent = ev.data.state; }
+    else if (ev.kind === "berries") renderBerries(ev.data.berries);
+    else if (ev.kind === "plan") renderPlan(ev.data);
+    else if (ev.kind === "servo") $("servo").textContent = `servo: ${ev.data.phase}, box ${(ev.data.box_fraction * 100).toFixed(0)}% of the width`;
+    else if (ev.kind === "trial") refresh();
+  };
+  ws.onclose = () => setTimeout(connectEvents, 1000);
+}
+
+(async () => {
+  CAUSES = await api("GET", "/api/causes");
+  $("tag-cause").innerHTML = CAUSES.map((c) => `<option value="${c}">${c}</option>`).join("");
+  await refresh();
+  connectEvents();
+  setInterval(() => api("GET", "/api/state").then(showState).catch(() => {}), 1000);
+})();

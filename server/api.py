@@ -1,0 +1,164 @@
+"""The REST API: thin routes over the service layer (server/service.py). Documented at /docs."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+from typing import Any
+
+from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import PlainTextResponse, Response, StreamingResponse
+from pydantic import BaseModel, Field
+
+from robot.outcomes import CAUSES
+from server.service import ConsoleService, NotFoundError
+
+router = APIRouter(prefix="/api")
+
+
+class TargetIn(BaseModel):
+    berry_id: str = Field(description="A berry id from GET /api/berries, e.g. 'b3'.")
+
+
+class FailureIn(BaseModel):
+    cause: str = Field(description=f"One of: {', '.join(CAUSES)}.")
+    note: str = Field("", description="Free text: what the operator saw.")
+
+
+class ReplanIn(BaseModel):
+    offset_m: float | None = Field(None, description="Initial tip distance from the berry (0.04-0.25 m).")
+
+
+class FocusIn(BaseModel):
+    berry_id: str
+
+
+def service(request: Request) -> ConsoleService:
+    svc: ConsoleService = request.app.state.console.service
+    return svc
+
+
+@router.get("/state", summary="Pipeline state, joints, current plan and trial")
+def get_state(request: Request) -> dict[str, Any]:
+    return service(request).state()
+
+
+@router.post("/scan", summary="Sweep the base camera; answers when the scan is done, with the berries")
+def post_scan(request: Request) -> dict[str, Any]:
+    return {"berries": service(request).scan()}
+
+
+@router.get("/berries", summary="Berries found so far: id, position in the base frame, confidence, state")
+def get_berries(request: Request) -> list[dict[str, Any]]:
+    return service(request).berries()
+
+
+@router.post("/targets", status_code=201, summary="Select a target berry: plans its approach")
+def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
+    return service(request).select_target(body.berry_id)
+
+
+@router.get("/plans/{plan_id}", summary="One plan: plane polygon, approach line, tip pose, joints")
+def get_plan(plan_id: str, request: Request) -> dict[str, Any]:
+    return service(request).plan(plan_id)
+
+
+@router.post("/plans/{plan_id}/approve", status_code=202, summary="Execute a proposed plan as a new trial")
+def approve(plan_id: str, request: Request) -> dict[str, Any]:
+    return {"trial_id": service(request).approve(plan_id)}
+
+
+@router.post("/plans/{plan_id}/reject", summary="Reject a proposed plan (back to choosing a berry)")
+def reject(plan_id: str, request: Request) -> dict[str, Any]:
+    return service(request).reject(plan_id)
+
+
+@router.post("/plans/{plan_id}/replan", status_code=201, summary="Plan the same berry again")
+def replan(plan_id: str, body: ReplanIn, request: Request) -> dict[str, Any]:
+    return service(request).replan(plan_id, body.offset_m)
+
+
+@router.post("/stop", summary="Halt the arm now, from any state")
+def stop(request: Request) -> dict[str, Any]:
+    return service(request).stop()
+
+
+@router.get("/trials", summary="Every trial, newest last")
+def get_trials(request: Request) -> list[dict[str, Any]]:
+    return service(request).trials()
+
+
+@router.get("/trials.csv", summary="Every trial as CSV", response_class=PlainTextResponse)
+def get_trials_csv(request: Request) -> Response:
+    return Response(service(request).trials_csv(), media_type="text/csv")
+
+
+@router.get("/trials/{trial_id}", summary="One trial with its failure tag and tag history")
+def get_trial(trial_id: int, request: Request) -> dict[str, Any]:
+    return service(request).trial(trial_id)
+
+
+@router.put("/trials/{trial_id}/failure", summary="Tag why a finished trial failed (the automatic cause is kept)")
+def put_failure(trial_id: int, body: FailureIn, request: Request) -> dict[str, Any]:
+    return service(request).tag_failure(trial_id, body.cause, body.note)
+
+
+@router.get("/causes", summary="The failure taxonomy a tag may use")
+def get_causes() -> list[str]:
+    return list(CAUSES)
+
+
+@router.get("/summary", summary="Table I of the paper for the trials in the store, with failure causes")
+def get_summary(request: Request) -> dict[str, Any]:
+    return service(request).summary()
+
+
+@router.post("/view/focus", summary="Point the 3D view at a berry")
+def focus(body: FocusIn, request: Request) -> dict[str, str]:
+    svc = service(request)
+    berry = next((b for b in svc.berries() if b["id"] == body.berry_id), None)
+    if berry is None:
+        raise NotFoundError(f"no berry {body.berry_id!r}")
+    request.app.state.console.scene.focus(berry["p_base_m"])
+    return {"focused": body.berry_id}
+
+
+@router.get("/tip.jpg", summary="The newest tip-camera frame with its detections")
+def tip_jpeg(request: Request) -> Response:
+    svc = service(request)
+    _, jpeg = svc.tip.wait_newer(-1, timeout_s=2.0)
+    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/tip.mjpg", summary="The tip camera as a live MJPEG stream (for an <img>)")
+def tip_stream(request: Request) -> StreamingResponse:
+    svc = service(request)
+    session = request.app.state.console.session
+
+    def frames() -> Iterator[bytes]:
+        session.watchers += 1
+        try:
+            index = -1
+            while True:
+                new, jpeg = svc.tip.wait_newer(index, timeout_s=1.0)
+                if new == index or not jpeg:
+                    continue
+                index = new
+                yield b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg + b"\r\n"
+        finally:
+            session.watchers -= 1
+
+    return StreamingResponse(frames(), media_type="multipart/x-mixed-replace; boundary=frame")
+
+
+async def events_socket(ws: WebSocket, svc: ConsoleService) -> None:
+    await ws.accept()
+    q = svc.subscribe_async(asyncio.get_running_loop())
+    try:
+        await ws.send_json({"kind": "hello", "time_s": 0.0, "data": svc.state()})
+        while True:
+            await ws.send_json(await q.get())
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        svc.unsubscribe_async(q)

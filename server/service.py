@@ -1,0 +1,372 @@
+"""The console's service layer: every operator action is one function here.
+
+The REST routes (server/api.py) and the 3D scene's click handlers (server/scene.py) both call these, so a
+click on a berry sphere and ``POST /api/targets`` do exactly the same thing. The pipeline runs in a worker
+thread; while it does, the session's idle clock is paused (the pipeline drives time itself).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import io
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from perception.detection import Detector
+from robot.calibration import load as load_calibration
+from robot.collision import CollisionModel
+from robot.events import Event
+from robot.kinematics import ArmKinematics
+from robot.outcomes import CAUSES, FailureCause
+from robot.pipeline import Pipeline, PipelineConfig, TrialOutcome
+from robot.planning import Planner
+from robot.states import State
+from server.session import RobotSession
+from server.settings import Settings
+from server.store import FINISHED, Store
+
+log = logging.getLogger(__name__)
+BERRY_STATES = ("candidate", "selected", "reached", "failed")
+KEYFRAME_EVERY = 5
+"""Keep every fifth tip frame of a trial (6 per second) as a JPEG keyframe."""
+
+
+class ConflictError(RuntimeError):
+    """The action does not fit what the robot is doing now (HTTP 409)."""
+
+
+class NotFoundError(KeyError):
+    """No such berry, plan or trial (HTTP 404)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "not found"
+
+
+class InvalidInput(ValueError):
+    """Well-formed but unacceptable input (HTTP 422)."""
+
+
+@dataclass
+class TipStream:
+    """The newest tip-camera frame as JPEG, with a condition for streams that wait for the next one."""
+
+    jpeg: bytes = b""
+    index: int = -1
+    cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def put(self, jpeg: bytes) -> None:
+        with self.cond:
+            self.jpeg, self.index = jpeg, self.index + 1
+            self.cond.notify_all()
+
+    def wait_newer(self, index: int, timeout_s: float = 1.0) -> tuple[int, bytes]:
+        with self.cond:
+            self.cond.wait_for(lambda: self.index > index, timeout=timeout_s)
+            return self.index, self.jpeg
+
+
+def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int = 80) -> bytes:
+    """The tip image with its detection boxes drawn (ripe red, unripe yellow), as JPEG."""
+    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    for x1, y1, x2, y2, score, label in detections:
+        color = (60, 60, 255) if label == "ripe" else (40, 220, 240)
+        cv2.rectangle(bgr, (int(x1), int(y1)), (int(x2), int(y2)), color, 1)
+        cv2.putText(bgr, f"{score:.2f}", (int(x1), max(int(y1) - 2, 8)), cv2.FONT_HERSHEY_PLAIN, 0.8, color, 1)
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return buf.tobytes() if ok else b""
+
+
+class ConsoleService:
+    def __init__(
+        self,
+        settings: Settings,
+        session: RobotSession,
+        store: Store,
+        detector: Detector,
+        tip_detector: Detector | None = None,
+        judge: Callable[[str, list[float], float, str | None], tuple[str | None, float | None, str]] | None = None,
+    ) -> None:
+        """``judge(berry_id, p_base, since_s, pipeline_cause) -> (cause, final_error_m, detail)`` decides a
+        trial's automatic failure cause from ground truth where there is one (the simulator's scorer)."""
+        self.settings = settings
+        self.session = session
+        self.store = store
+        self.judge = judge
+        kin = ArmKinematics(session.kinematics_model())
+        planner = Planner(kin, load_calibration(), CollisionModel.from_urdf(kin.model))
+        self.pipeline = Pipeline(
+            session.backend, detector, planner, PipelineConfig(mode="supervised"), tip_detector=tip_detector
+        )
+        self.run_id = store.new_run(settings.backend, settings.scene, settings.seed)
+        self.berry_states: dict[str, str] = {}
+        self.tip = TipStream()
+        self._lock = threading.RLock()
+        self._worker: threading.Thread | None = None
+        self._trial_id: int | None = None
+        self._frame_count = 0
+        self._listeners: list[Callable[[dict[str, Any]], None]] = []
+        self._async_queues: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue[dict[str, Any]]]] = []
+        self.pipeline.events.subscribe(self._on_event)
+
+    # ----------------------------------------------------------------- events
+    def add_listener(self, fn: Callable[[dict[str, Any]], None]) -> None:
+        """Called (in the publisher's thread) with every JSON-ready event; the 3D scene listens here."""
+        self._listeners.append(fn)
+
+    def subscribe_async(self, loop: asyncio.AbstractEventLoop) -> asyncio.Queue[dict[str, Any]]:
+        q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=256)
+        self._async_queues.append((loop, q))
+        return q
+
+    def unsubscribe_async(self, q: asyncio.Queue[dict[str, Any]]) -> None:
+        self._async_queues = [(lp, x) for lp, x in self._async_queues if x is not q]
+
+    def _emit(self, kind: str, data: dict[str, Any]) -> None:
+        message = {"kind": kind, "time_s": self.session.backend.clock.now(), "data": data}
+        for fn in list(self._listeners):
+            try:
+                fn(message)
+            except Exception:  # a viewer's failure must not stop the robot or the other viewers; it is logged
+                log.exception("event listener %r failed on a %s event", fn, kind)
+        for loop, q in list(self._async_queues):
+
+            def put(q: asyncio.Queue[dict[str, Any]] = q) -> None:
+                if q.full():
+                    q.get_nowait()  # a slow client loses the oldest event, never blocks the robot
+                q.put_nowait(message)
+
+            loop.call_soon_threadsafe(put)
+
+    def _on_event(self, event: Event) -> None:
+        if event.kind == "tip_frame":
+            jpeg = encode_tip_jpeg(event.data["image"], event.data["detections"])
+            self.tip.put(jpeg)
+            self._frame_count += 1
+            if self._trial_id is not None and self._frame_count % KEYFRAME_EVERY == 0:
+                self.store.add_keyframe(
+                    self._trial_id, event.data["index"], jpeg_plain(event.data["image"]), event.time_s,
+                    event.data["detections"],
+                )  # fmt: skip
+            self._emit("tip_frame", {"index": event.data["index"], "detections": event.data["detections"]})
+        elif event.kind == "berries":  # the pipeline's own list lacks the console's berry states
+            self._emit("berries", {"berries": self.berries()})
+        elif event.kind == "scan_view":
+            self._emit("scan_view", {k: v for k, v in event.data.items() if k != "frame"})
+            self.session.last_scan = event.data["frame"]
+        else:
+            self._emit(event.kind, event.data)
+
+    # ----------------------------------------------------------------- reads
+    def state(self) -> dict[str, Any]:
+        s = self.session
+        plan = self.pipeline.current_plan
+        return {
+            "backend": s.backend.name,
+            "scene": self.settings.scene,
+            "time_s": s.backend.clock.now(),
+            "state": self.pipeline.state.value,
+            "busy": self.busy,
+            "joints_rad": s.joint_positions(),
+            "arm_moving": s.backend.arm.is_moving(),
+            "current_plan": None if plan is None else plan.as_dict(),
+            "selected_berry": None if plan is None else plan.berry_id,
+            "trial_id": self._trial_id,
+            "run_id": self.run_id,
+        }
+
+    @property
+    def busy(self) -> bool:
+        return self._worker is not None and self._worker.is_alive()
+
+    def berries(self) -> list[dict[str, Any]]:
+        out = []
+        for b in self.pipeline.berries.all():
+            d = b.as_dict()
+            out.append(
+                {
+                    "id": d["id"],
+                    "p_base_m": d["p_base_m"],
+                    "confidence": d["confidence"],
+                    "ripe": d["ripe"],
+                    "state": self.berry_states.get(b.id, "candidate"),
+                    "n_views": d["n_views"],
+                    "sigma_m": d["sigma_m"],
+                }
+            )
+        return out
+
+    def plan(self, plan_id: str) -> dict[str, Any]:
+        plan = self.pipeline.plans.get(plan_id)
+        if plan is None:
+            raise NotFoundError(f"no plan {plan_id!r}")
+        return plan.as_dict()
+
+    def trials(self) -> list[dict[str, Any]]:
+        return self.store.trials()
+
+    def trial(self, trial_id: int) -> dict[str, Any]:
+        try:
+            return self.store.trial(trial_id)
+        except KeyError:
+            raise NotFoundError(f"no trial {trial_id}") from None
+
+    def summary(self) -> dict[str, Any]:
+        return self.store.summary()
+
+    def trials_csv(self) -> str:
+        buf = io.StringIO()
+        cols = ["id", "run_id", "scene", "berry_id", "plan_id", "status", "time_to_reach_s", "final_error_m"]
+        w = csv.writer(buf)
+        w.writerow([*cols, "failure_cause", "failure_source", "auto_cause", "failure_note"])
+        for t in self.store.trials():
+            f = t["failure"] or {}
+            w.writerow([*(t[c] for c in cols), f.get("cause"), f.get("source"), t["auto_cause"], f.get("note")])
+        return buf.getvalue()
+
+    # ----------------------------------------------------------------- actions
+    def _require_idle(self, action: str) -> None:
+        if self.busy:
+            raise ConflictError(
+                f"cannot {action} while a trial is running (state {self.pipeline.state.value}); stop it first"
+            )
+
+    def scan(self) -> list[dict[str, Any]]:
+        """Sweep the base camera; returns when finished, with every berry known."""
+        with self._lock:
+            self._require_idle("scan")
+            if self.pipeline.state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
+                self.pipeline.reject(self.pipeline.current_plan.id)
+            with self.session.driving():
+                self.pipeline.scan()
+            berries = self.berries()
+            self.store.put_berries(self.run_id, berries)
+            self._emit("berries", {"berries": berries})
+            return berries
+
+    def select_target(self, berry_id: str) -> dict[str, Any]:
+        """Make a berry the target and plan its approach: the plan is "proposed" or "unreachable"."""
+        with self._lock:
+            self._require_idle("select a target")
+            if berry_id not in self.pipeline.berries:
+                known = ", ".join(b.id for b in self.pipeline.berries.all()) or "none (scan first)"
+                raise NotFoundError(f"no berry {berry_id!r}; known berries: {known}")
+            for b, s in list(self.berry_states.items()):
+                if s == "selected":
+                    self.berry_states[b] = "candidate"
+            self.berry_states[berry_id] = "selected"
+            plan = self.pipeline.select(berry_id).as_dict()
+            self.store.put_plan(self.run_id, plan)
+            self._emit("berries", {"berries": self.berries()})
+            return plan
+
+    def approve(self, plan_id: str) -> int:
+        """Start executing a proposed plan; returns the new trial's id at once (the trial runs on)."""
+        with self._lock:
+            self._require_idle("approve a plan")
+            plan = self.pipeline.plans.get(plan_id)
+            if plan is None:
+                raise NotFoundError(f"no plan {plan_id!r}")
+            if plan is not self.pipeline.current_plan or self.pipeline.state != State.AWAIT_APPROVAL:
+                raise ConflictError(f"plan {plan_id} is {plan.status}; only the current proposed plan can be approved")
+            trial_id = self.store.start_trial(self.run_id, plan.berry_id, plan.id, self.settings.scene)
+            self._trial_id = trial_id
+            self._frame_count = 0
+            t_selected = self.session.backend.clock.now()
+            self._worker = threading.Thread(
+                target=self._run_trial, args=(trial_id, plan_id, t_selected), name=f"trial-{trial_id}", daemon=True
+            )
+            self._emit("trial", {"id": trial_id, "status": "running", "plan_id": plan_id})
+            self._worker.start()
+            return trial_id
+
+    def _run_trial(self, trial_id: int, plan_id: str, t_selected: float) -> None:
+        berry_id = self.pipeline.plans[plan_id].berry_id
+        p_base = self.pipeline.plans[plan_id].p_base_berry_m.tolist()
+        outcome: TrialOutcome | None = None
+        detail = ""
+        cause: str | None = FailureCause.PLANNING_FAILURE.value
+        final_error = None
+        with self.session.driving():
+            try:
+                outcome = self.pipeline.approve(plan_id)
+                cause, detail = outcome.cause, outcome.detail
+                if self.judge is not None and cause != FailureCause.ABORTED.value:
+                    cause, final_error, detail = self.judge(berry_id, p_base, t_selected, cause)
+            except Exception as exc:  # the trial must end in the store whatever happened; the error is kept there
+                detail = f"internal error: {exc!r}"
+        status = "succeeded" if cause is None else ("aborted" if cause == FailureCause.ABORTED.value else "failed")
+        ttr = outcome.time_to_reach_s if outcome is not None else None
+        self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
+        self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"
+        with self._lock:
+            self._trial_id = None
+        self.session.backend.arm.open_gripper()
+        self._emit("trial", self.store.trial(trial_id))
+        self._emit("berries", {"berries": self.berries()})
+
+    def reject(self, plan_id: str) -> dict[str, Any]:
+        with self._lock:
+            self._require_idle("reject a plan")
+            if plan_id not in self.pipeline.plans:
+                raise NotFoundError(f"no plan {plan_id!r}")
+            try:
+                self.pipeline.reject(plan_id)
+            except RuntimeError as exc:
+                raise ConflictError(str(exc)) from None
+            plan = self.pipeline.plans[plan_id]
+            self.berry_states[plan.berry_id] = "candidate"
+            self.store.put_plan(self.run_id, plan.as_dict())
+            return plan.as_dict()
+
+    def replan(self, plan_id: str, offset_m: float | None = None) -> dict[str, Any]:
+        with self._lock:
+            self._require_idle("re-plan")
+            if plan_id not in self.pipeline.plans:
+                raise NotFoundError(f"no plan {plan_id!r}")
+            if self.pipeline.current_plan is None or self.pipeline.current_plan.id != plan_id:
+                raise ConflictError(f"plan {plan_id} is not the current plan")
+            if offset_m is not None and not 0.04 <= offset_m <= 0.25:
+                raise InvalidInput(f"offset_m must be within 0.04-0.25 m, got {offset_m}")
+            try:
+                plan = self.pipeline.replan(offset_m).as_dict()
+            except RuntimeError as exc:
+                raise ConflictError(str(exc)) from None
+            self.store.put_plan(self.run_id, plan)
+            return plan
+
+    def stop(self) -> dict[str, Any]:
+        """Halt the arm now (any state); a running trial ends as aborted."""
+        self.pipeline.stop()
+        worker = self._worker
+        if worker is not None:
+            worker.join(timeout=5.0)
+        return self.state()
+
+    def tag_failure(self, trial_id: int, cause: str, note: str = "") -> dict[str, Any]:
+        if cause not in CAUSES:
+            raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}")
+        trial = self.trial(trial_id)
+        if trial["status"] not in FINISHED:
+            raise ConflictError(f"trial {trial_id} is still {trial['status']}; tag it once it has finished")
+        updated = self.store.tag_failure(trial_id, cause, note)
+        self._emit("trial", updated)
+        return updated
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        t0 = time.monotonic()
+        while self.busy and time.monotonic() - t0 < timeout_s:
+            time.sleep(0.02)
+        return not self.busy
+
+
+def jpeg_plain(image: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return buf.tobytes() if ok else b""

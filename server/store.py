@@ -1,0 +1,263 @@
+"""The trial store: SQLite (WAL) in the data directory, plus the tip-camera keyframes of each trial as JPEG.
+
+Tables: runs (one per console start), berries, plans, trials, failure_tags (every tag ever given, with who,
+when and whether it was automatic or an operator's; a trial's current tag is its newest), keyframes.
+Everything survives a restart. One connection per call keeps it safe across the API's and the pipeline's
+threads; WAL lets readers run while a trial writes.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import statistics
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    started_at TEXT NOT NULL, backend TEXT NOT NULL, scene TEXT NOT NULL, seed INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS berries (
+    run_id INTEGER NOT NULL REFERENCES runs(id), id TEXT NOT NULL,
+    x REAL, y REAL, z REAL, confidence REAL, ripe INTEGER, state TEXT NOT NULL,
+    PRIMARY KEY (run_id, id)
+);
+CREATE TABLE IF NOT EXISTS plans (
+    run_id INTEGER NOT NULL REFERENCES runs(id), id TEXT NOT NULL, berry_id TEXT NOT NULL,
+    status TEXT NOT NULL, reason TEXT, body TEXT NOT NULL, created_at TEXT NOT NULL,
+    PRIMARY KEY (run_id, id)
+);
+CREATE TABLE IF NOT EXISTS trials (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    run_id INTEGER NOT NULL REFERENCES runs(id), berry_id TEXT NOT NULL, plan_id TEXT NOT NULL,
+    scene TEXT NOT NULL, status TEXT NOT NULL, started_at TEXT NOT NULL, finished_at TEXT,
+    time_to_reach_s REAL, final_error_m REAL, detail TEXT
+);
+CREATE TABLE IF NOT EXISTS failure_tags (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    trial_id INTEGER NOT NULL REFERENCES trials(id), cause TEXT NOT NULL, note TEXT NOT NULL DEFAULT '',
+    source TEXT NOT NULL CHECK (source IN ('auto', 'operator')), author TEXT NOT NULL, created_at TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS keyframes (
+    trial_id INTEGER NOT NULL REFERENCES trials(id), idx INTEGER NOT NULL, path TEXT NOT NULL,
+    time_s REAL NOT NULL, boxes TEXT NOT NULL, PRIMARY KEY (trial_id, idx)
+);
+"""
+
+FINISHED = ("succeeded", "failed", "aborted")
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+class TrialNotFound(KeyError):
+    pass
+
+
+class Store:
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.data_dir / "detect2grasp.sqlite"
+        self.keyframe_dir = self.data_dir / "keyframes"
+        with self._connect() as db:
+            db.execute("PRAGMA journal_mode=WAL")
+            db.executescript(SCHEMA)
+
+    @contextmanager
+    def _connect(self) -> Iterator[sqlite3.Connection]:
+        db = sqlite3.connect(self.path, timeout=10.0)
+        db.row_factory = sqlite3.Row
+        try:
+            with db:
+                yield db
+        finally:
+            db.close()
+
+    # ------------------------------------------------------------------ writes
+    def new_run(self, backend: str, scene: str, seed: int) -> int:
+        with self._connect() as db:
+            cur = db.execute(
+                "INSERT INTO runs (started_at, backend, scene, seed) VALUES (?, ?, ?, ?)",
+                (now_iso(), backend, scene, seed),
+            )
+            return int(cur.lastrowid or 0)
+
+    def put_berries(self, run_id: int, berries: list[dict[str, Any]]) -> None:
+        with self._connect() as db:
+            db.executemany(
+                "INSERT INTO berries (run_id, id, x, y, z, confidence, ripe, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT (run_id, id) DO UPDATE SET x=excluded.x, y=excluded.y, z=excluded.z, "
+                "confidence=excluded.confidence, ripe=excluded.ripe, state=excluded.state",
+                [(run_id, b["id"], *b["p_base_m"], b["confidence"], int(b["ripe"]), b["state"]) for b in berries],
+            )
+
+    def put_plan(self, run_id: int, plan: dict[str, Any]) -> None:
+        with self._connect() as db:
+            db.execute(
+                "INSERT INTO plans (run_id, id, berry_id, status, reason, body, created_at) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT (run_id, id) DO UPDATE SET status=excluded.status, body=excluded.body",
+                (run_id, plan["id"], plan["berry_id"], plan["status"], plan["reason"], json.dumps(plan), now_iso()),
+            )
+
+    def start_trial(self, run_id: int, berry_id: str, plan_id: str, scene: str) -> int:
+        with self._connect() as db:
+            cur = db.execute(
+                "INSERT INTO trials (run_id, berry_id, plan_id, scene, status, started_at) "
+                "VALUES (?, ?, ?, ?, 'running', ?)",
+                (run_id, berry_id, plan_id, scene, now_iso()),
+            )
+            return int(cur.lastrowid or 0)
+
+    def finish_trial(
+        self,
+        trial_id: int,
+        status: str,
+        time_to_reach_s: float | None,
+        final_error_m: float | None,
+        detail: str,
+        auto_cause: str | None,
+    ) -> None:
+        if status not in FINISHED:
+            raise ValueError(f"a finished trial is one of {FINISHED}, not {status!r}")
+        with self._connect() as db:
+            db.execute(
+                "UPDATE trials SET status=?, finished_at=?, time_to_reach_s=?, final_error_m=?, detail=? WHERE id=?",
+                (status, now_iso(), time_to_reach_s, final_error_m, detail, trial_id),
+            )
+            if auto_cause is not None:
+                db.execute(
+                    "INSERT INTO failure_tags (trial_id, cause, note, source, author, created_at) "
+                    "VALUES (?, ?, ?, 'auto', 'detect2grasp', ?)",
+                    (trial_id, auto_cause, detail, now_iso()),
+                )
+
+    def tag_failure(self, trial_id: int, cause: str, note: str, author: str = "operator") -> dict[str, Any]:
+        with self._connect() as db:
+            db.execute(
+                "INSERT INTO failure_tags (trial_id, cause, note, source, author, created_at) "
+                "VALUES (?, ?, ?, 'operator', ?, ?)",
+                (trial_id, cause, note, author, now_iso()),
+            )
+        return self.trial(trial_id)
+
+    def add_keyframe(self, trial_id: int, idx: int, jpeg: bytes, time_s: float, boxes: list) -> Path:
+        folder = self.keyframe_dir / str(trial_id)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{idx:05d}.jpg"
+        path.write_bytes(jpeg)
+        with self._connect() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO keyframes (trial_id, idx, path, time_s, boxes) VALUES (?, ?, ?, ?, ?)",
+                (trial_id, idx, str(path.relative_to(self.data_dir)), time_s, json.dumps(boxes)),
+            )
+        return path
+
+    # ------------------------------------------------------------------ reads
+    def _trial_row(self, db: sqlite3.Connection, row: sqlite3.Row) -> dict[str, Any]:
+        tags = db.execute(
+            "SELECT cause, note, source, author, created_at FROM failure_tags WHERE trial_id=? ORDER BY id",
+            (row["id"],),
+        ).fetchall()
+        history = [dict(t) for t in tags]
+        auto = next((t for t in history if t["source"] == "auto"), None)
+        n_frames = db.execute("SELECT COUNT(*) FROM keyframes WHERE trial_id=?", (row["id"],)).fetchone()[0]
+        return {
+            "id": row["id"],
+            "run_id": row["run_id"],
+            "berry_id": row["berry_id"],
+            "plan_id": row["plan_id"],
+            "scene": row["scene"],
+            "status": row["status"],
+            "started_at": row["started_at"],
+            "finished_at": row["finished_at"],
+            "time_to_reach_s": row["time_to_reach_s"],
+            "final_error_m": row["final_error_m"],
+            "detail": row["detail"],
+            "failure": None if not history else {k: history[-1][k] for k in ("cause", "note", "source")},
+            "auto_cause": None if auto is None else auto["cause"],
+            "failure_history": history,
+            "keyframes": n_frames,
+        }
+
+    def trial(self, trial_id: int) -> dict[str, Any]:
+        with self._connect() as db:
+            row = db.execute("SELECT * FROM trials WHERE id=?", (trial_id,)).fetchone()
+            if row is None:
+                raise TrialNotFound(f"no trial {trial_id}")
+            return self._trial_row(db, row)
+
+    def trials(self) -> list[dict[str, Any]]:
+        with self._connect() as db:
+            return [self._trial_row(db, r) for r in db.execute("SELECT * FROM trials ORDER BY id").fetchall()]
+
+    def berries(self, run_id: int) -> list[dict[str, Any]]:
+        with self._connect() as db:
+            rows = db.execute("SELECT * FROM berries WHERE run_id=? ORDER BY rowid", (run_id,)).fetchall()
+        return [
+            {
+                "id": r["id"],
+                "p_base_m": [r["x"], r["y"], r["z"]],
+                "confidence": r["confidence"],
+                "ripe": bool(r["ripe"]),
+                "state": r["state"],
+            }
+            for r in rows
+        ]
+
+    def keyframes(self, trial_id: int | None = None) -> list[dict[str, Any]]:
+        with self._connect() as db:
+            q = (
+                "SELECT * FROM keyframes"
+                + (" WHERE trial_id=?" if trial_id is not None else "")
+                + " ORDER BY trial_id, idx"
+            )
+            rows = db.execute(q, () if trial_id is None else (trial_id,)).fetchall()
+        return [
+            {
+                "trial_id": r["trial_id"],
+                "idx": r["idx"],
+                "path": self.data_dir / r["path"],
+                "time_s": r["time_s"],
+                "boxes": json.loads(r["boxes"]),
+            }
+            for r in rows
+        ]
+
+    def summary(self) -> dict[str, Any]:
+        """Table I of the paper for the trials in this store: per scene, success rate, time to reach and the
+        failure causes (the current tag of each failed trial)."""
+        rows: dict[str, dict[str, Any]] = {}
+        for t in self.trials():
+            if t["status"] == "running":
+                continue
+            r = rows.setdefault(
+                t["scene"], {"scenario": t["scene"], "trials": 0, "succeeded": 0, "times": [], "failures": {}}
+            )
+            r["trials"] += 1
+            if t["status"] == "succeeded" and t["failure"] is None:  # an operator's tag overrides a success
+                r["succeeded"] += 1
+                if t["time_to_reach_s"] is not None:
+                    r["times"].append(t["time_to_reach_s"])
+            elif t["failure"] is not None:
+                c = t["failure"]["cause"]
+                r["failures"][c] = r["failures"].get(c, 0) + 1
+        out = []
+        for r in rows.values():
+            times = r.pop("times")
+            r["success_rate"] = r["succeeded"] / r["trials"] if r["trials"] else 0.0
+            r["time_mean_s"] = statistics.fmean(times) if times else None
+            r["time_std_s"] = statistics.stdev(times) if len(times) > 1 else (0.0 if times else None)
+            out.append(r)
+        total: dict[str, int] = {}
+        for r in out:
+            for c, n in r["failures"].items():
+                total[c] = total.get(c, 0) + n
+        return {"rows": out, "failures": total}

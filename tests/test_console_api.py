@@ -1,0 +1,116 @@
+"""The whole operator flow through the REST API of a real uvicorn server, bad input, and a restart."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from server.settings import Settings
+from tests.live_server import live_server
+
+TOKEN = "api-test"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def wait_finished(c: httpx.Client, trial_id: int, timeout_s: float = 90.0) -> dict:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        t = c.get(f"/api/trials/{trial_id}").json()
+        if t["status"] != "running":
+            return t
+        time.sleep(0.2)
+    raise AssertionError(f"trial {trial_id} still running after {timeout_s} s")
+
+
+@pytest.mark.slow
+def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        assert c.post("/api/targets", json={"berry_id": "b1"}).status_code == 404  # nothing scanned yet
+        r = c.post("/api/scan")
+        assert r.status_code == 200
+        berries = r.json()["berries"]
+        assert berries and c.get("/api/berries").json() == berries
+        for b in berries:
+            assert set(b) >= {"id", "p_base_m", "confidence", "ripe", "state"} and len(b["p_base_m"]) == 3
+        # Bad input says what was wrong.
+        missing = c.post("/api/targets", json={})
+        assert missing.status_code == 422 and "berry_id" in missing.text
+        unknown = c.post("/api/targets", json={"berry_id": "nope"})
+        assert unknown.status_code == 404 and "known berries" in unknown.json()["detail"]
+        assert c.get("/api/plans/p999").status_code == 404
+        assert c.get("/api/trials/999").status_code == 404
+        # Plan until one is reachable, approve it, watch it finish.
+        plan = None
+        for b in sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"]):
+            r = c.post("/api/targets", json={"berry_id": b["id"]})
+            assert r.status_code == 201
+            plan = r.json()
+            assert set(plan) >= {"id", "berry_id", "status", "reason"}
+            if plan["status"] == "proposed":
+                break
+            assert plan["status"] == "unreachable" and plan["reason"]
+        assert plan is not None and plan["status"] == "proposed"
+        assert c.get(f"/api/plans/{plan['id']}").json()["plane_polygon_m"] is not None
+        r = c.post(f"/api/plans/{plan['id']}/approve")
+        assert r.status_code == 202
+        trial_id = r.json()["trial_id"]
+        assert c.post(f"/api/plans/{plan['id']}/approve").status_code == 409  # once only
+        running = c.get(f"/api/trials/{trial_id}").json()
+        if running["status"] == "running":
+            assert c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion", "note": ""}).status_code == 409
+        trial = wait_finished(c, trial_id)
+        assert trial["status"] in ("succeeded", "failed", "aborted")
+        assert set(trial) >= {"id", "berry_id", "plan_id", "status", "time_to_reach_s", "failure"}
+        auto = trial["failure"]
+        assert (auto is None) == (trial["status"] == "succeeded")
+        assert trial["keyframes"] > 0
+        # Tagging: the taxonomy only; the automatic cause is kept.
+        bad = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "gremlins", "note": "?"})
+        assert bad.status_code == 422 and "occlusion" in bad.json()["detail"]
+        tagged = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "obstruction_in_gripper", "note": "leaf"})
+        assert tagged.status_code == 200
+        t = tagged.json()
+        assert t["failure"] == {"cause": "obstruction_in_gripper", "note": "leaf", "source": "operator"}
+        assert t["auto_cause"] == (None if auto is None else auto["cause"])
+        summary = c.get("/api/summary").json()
+        assert summary["rows"][0]["trials"] == 1 and summary["failures"] == {"obstruction_in_gripper": 1}
+        csv = c.get("/api/trials.csv")
+        assert csv.status_code == 200 and "obstruction_in_gripper" in csv.text
+        stopped = c.post("/api/stop")
+        assert stopped.status_code == 200 and not stopped.json()["arm_moving"]
+    # A restart keeps the trial and its tag history.
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        t = c.get(f"/api/trials/{trial_id}").json()
+        assert t["failure"]["cause"] == "obstruction_in_gripper"
+        assert [h["source"] for h in t["failure_history"]][-1] == "operator"
+        assert c.get("/api/trials").json()[0]["id"] == trial_id
+
+
+@pytest.mark.slow
+def test_events_stream_reports_the_scan(tmp_path: Path) -> None:
+    import asyncio
+
+    import websockets
+
+    settings = Settings(seed=3, realtime=False, data_dir=tmp_path, token=TOKEN)
+    with live_server(settings) as url:
+        ws_url = url.replace("http", "ws") + "/api/events"
+
+        async def run() -> list[str]:
+            async with websockets.connect(ws_url, additional_headers=AUTH) as ws:
+                kinds = [__import__("json").loads(await ws.recv())["kind"]]
+                scan = asyncio.create_task(asyncio.to_thread(httpx.post, url + "/api/scan", headers=AUTH, timeout=60))
+                while "berries" not in kinds:
+                    kinds.append(__import__("json").loads(await asyncio.wait_for(ws.recv(), 30))["kind"])
+                await scan
+                return kinds
+
+        kinds = asyncio.run(run())
+        assert kinds[0] == "hello" and "state" in kinds and "scan_view" in kinds and "berries" in kinds
+        with pytest.raises(websockets.exceptions.InvalidStatus) as err:
+            asyncio.run(websockets.connect(ws_url).__aenter__())
+        assert err.value.response.status_code == 401
