@@ -1,12 +1,12 @@
 # Two entry points, each sets everything up first:
 #   make console   set up and start the operator console on the simulated robot
-#   make test      set up and run lint, format check, type check and every test
+#   make test      set up and run lint, format check, type check and every test (browser test included)
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PORT ?= 8000
 
-.PHONY: setup console test lint bench clean
+.PHONY: setup console test lint bench clean chromium
 
 setup: $(STAMP)
 
@@ -26,11 +26,18 @@ lint: setup
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
-test: lint
+# The browser test drives Debian's chromium (never `playwright install`); install it when missing (as root).
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }
+
+test: lint chromium
 	$(PY) -m pytest
 
 bench: setup
 	$(PY) bench/sim.py
+	$(PY) bench/detector.py
+	$(PY) bench/localization.py
+	$(PY) bench/console.py
 
 clean:
 	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

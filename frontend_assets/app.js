@@ -107,12 +107,13 @@ $("scan").addEventListener("click", async () => { $("scan").disabled = true; fla
 $("approve").addEventListener("click", async () => { const r = await api("POST", `/api/plans/${current.plan.id}/approve`); flash(`trial ${r.trial_id} running`); $("approve").disabled = true; });
 $("reject").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/reject`)));
 $("replan").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/replan`, {})));
+$("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState));
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag").addEventListener("submit", async (e) => {
   e.preventDefault();
   await api("PUT", `/api/trials/${current.tagging}/failure`, { cause: $("tag-cause").value, note: $("tag-note").value });
-  $("tag").hidden = true; flash(`trial ${current.tagging} tagged`); refresh();
+  $("tag").hidden = true; flash(`trial ${current.tagging} tagged`); refresh().catch(() => {});
 });
 
 function connectEvents() {
@@ -123,7 +124,7 @@ function connectEvents() {
     else if (ev.kind === "berries") renderBerries(ev.data.berries);
     else if (ev.kind === "plan") renderPlan(ev.data);
     else if (ev.kind === "servo") $("servo").textContent = `servo: ${ev.data.phase}, box ${(ev.data.box_fraction * 100).toFixed(0)}% of the width`;
-    else if (ev.kind === "trial") refresh();
+    else if (ev.kind === "trial") refresh().catch(() => {});
   };
   ws.onclose = () => setTimeout(connectEvents, 1000);
 }

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from robot.description import URDF_PATH
-from robot.model import ARM_JOINTS, RobotModel
-from robot.transforms import FloatArray, make_transform, rpy_to_matrix
+from robot.model import ARM_JOINTS, RobotModel, origin_transform
+from robot.transforms import FloatArray
 
 CHAIN_INDEX: dict[str, int] = {
     "link1": 1, "link2": 2, "link3": 3, "link4": 4, "link5": 5, "link6": 5,
@@ -53,14 +53,6 @@ class CollisionReport:
     min_distance_m: float
     pair: tuple[str, str] | None  # the closest (or colliding) pair
     at_fraction: float | None = None  # where along a path, 0..1
-
-
-def _origin(el: ET.Element | None) -> FloatArray:
-    if el is None:
-        return np.eye(4)
-    xyz = np.array([float(v) for v in el.get("xyz", "0 0 0").split()])
-    rpy = [float(v) for v in el.get("rpy", "0 0 0").split()]
-    return make_transform(rpy_to_matrix(*rpy), xyz)
 
 
 def _segment_distance(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray) -> float:
@@ -116,7 +108,7 @@ class CollisionModel:
             if name not in CHAIN_INDEX and name not in BASE_LINKS:
                 continue
             for col in link_el.findall("collision"):
-                T = _origin(col.find("origin"))
+                T = origin_transform(col.find("origin"))
                 geom = col.find("geometry")
                 if geom is None:
                     continue

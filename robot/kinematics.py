@@ -49,6 +49,8 @@ class IKOptions:
     damping: float = 1e-2
     restarts: int = 12
     seed: int = 0
+    diagnose: bool = True
+    """On failure, find out why (two more solves); off when only success matters."""
 
 
 @dataclass
@@ -224,6 +226,8 @@ class ArmKinematics:
             return IKResult(best[1], best[2], best[3])
         assert closest is not None
         _, q, pe, re = closest
+        if not opts.diagnose:
+            return IKResult(q, pe, re, Unreachable.NO_SOLUTION, "not diagnosed")
         # Diagnose: can the position alone be reached?
         _, pe_pos, _ = self._solve_from(T_target, q, opts, position_only=True)
         if pe_pos < 1e-3:

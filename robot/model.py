@@ -47,7 +47,8 @@ class Joint:
         return self.T_parent_joint
 
 
-def _origin(el: ET.Element | None) -> FloatArray:
+def origin_transform(el: ET.Element | None) -> FloatArray:
+    """The transform of a URDF <origin> element (identity when absent)."""
     if el is None:
         return np.eye(4)
     xyz = np.array([float(v) for v in el.get("xyz", "0 0 0").split()])
@@ -92,7 +93,7 @@ class RobotModel:
                 type=el.attrib["type"],
                 parent=_link_of(el, "parent", path),
                 child=_link_of(el, "child", path),
-                T_parent_joint=_origin(el.find("origin")),
+                T_parent_joint=origin_transform(el.find("origin")),
                 axis=axis / np.linalg.norm(axis),
                 lower=float(limit.get("lower", -np.inf)) if limit is not None else -np.inf,
                 upper=float(limit.get("upper", np.inf)) if limit is not None else np.inf,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -151,14 +151,16 @@ class Planner:
         tries = [(0.0, da, f) for da in (0.0, *cfg.angle_alternatives_rad) for f in (flip0, not flip0)]
         tries += [(yaw, da, flip0) for yaw in cfg.yaw_alternatives_rad for da in (0.0, *cfg.angle_alternatives_rad[:2])]
         base_plane = plane
-        for yaw, da, flipped in tries:
+        quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
+        for k, (yaw, da, flipped) in enumerate(tries):
             plane = yawed(base_plane, yaw, p) if yaw else base_plane
             angle = angle0 + da
             T_tip = initial_tip_pose(plane, p, angle, offset, flipped)
-            start = self.solve_pose(T_tip, q_now)
+            start = self.kinematics.ik(T_tip, q_now, cfg.ik if k == 0 else quick)
             if not start.ok:
                 assert start.reason is not None
-                causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
+                if k == 0:  # undiagnosed alternatives would only say "no solution"
+                    causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
                 continue
             grasp = self.solve_pose(initial_tip_pose(plane, p, angle, self.grasp_back_m, flipped), start.q)
             if not grasp.ok:
@@ -181,8 +183,10 @@ class Planner:
                 plane, angle, flipped, offset, inside, T_tip, start.q, grasp.q,
                 min(path.min_distance_m, end.min_distance_m),
             )  # fmt: skip
-        # Name the most telling cause: reach problems outrank a failed collision check only if nothing got further.
-        cause, detail = next(((c, d) for c, d in causes if c == FailureCause.PLANNING_FAILURE), causes[0])
+        # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
+        # the calibrated pose was out of reach.
+        collided = [(c, d) for c, d in causes if "would collide" in d]
+        cause, detail = (collided or causes or [(FailureCause.WORKSPACE_LIMIT, "no candidate pose reachable")])[0]
         return self._unreachable(berry_id, p, base_plane, angle0, flip0, offset, inside, cause, detail)
 
     def _unreachable(

@@ -123,6 +123,12 @@ def focus(body: FocusIn, request: Request) -> dict[str, str]:
     return {"focused": body.berry_id}
 
 
+@router.post("/view/overview", summary="Put the 3D view back to the overview of robot and row")
+def overview(request: Request) -> dict[str, str]:
+    request.app.state.console.scene.overview()
+    return {"view": "overview"}
+
+
 @router.get("/tip.jpg", summary="The newest tip-camera frame with its detections")
 def tip_jpeg(request: Request) -> Response:
     svc = service(request)

@@ -77,6 +77,7 @@ class Console:
     viser_server: viser.ViserServer
     scene: ConsoleScene
     _last_frustum: float = 0.0
+    _idle_boxes: list[list[Any]] | None = None
 
     @classmethod
     def start(cls, settings: Settings) -> Console:
@@ -91,6 +92,7 @@ class Console:
         scene = ConsoleScene(server)
         console = cls(settings, token, session, store, service, server, scene)
         scene.on_berry_click = console._clicked
+        service.viewer_count = lambda: len(server.get_clients())
         service.add_listener(console._on_event)
         session.on_idle_tip_frame = console._idle_tip_frame
         scene.update_joints(session.joint_positions())
@@ -109,8 +111,8 @@ class Console:
         kind, data = message["kind"], message["data"]
         if kind == "berries":
             self.scene.show_berries(data["berries"])
-            if self.session.last_scan is not None and self.service.pipeline.state.value == "select":
-                self.scene.show_point_cloud(self.session.last_scan)
+            if self.service.scan_frames and self.service.pipeline.state.value == "select":
+                self.scene.show_point_cloud(self.service.scan_frames)
         elif kind == "plan":
             q = None
             if data.get("q_rad") is not None:
@@ -121,8 +123,10 @@ class Console:
             self._update_frustum()
 
     def _idle_tip_frame(self, frame: TipFrame) -> None:
-        dets = [d.as_list() for d in self.service.pipeline.tip_detector.detect(frame.image)]
-        self.service.tip.put(encode_tip_jpeg(frame.image, dets))
+        """The live view between trials: boxes from every third frame (the arm is still), every frame shown."""
+        if frame.index % 3 == 0 or self._idle_boxes is None:
+            self._idle_boxes = [d.as_list() for d in self.service.pipeline.tip_detector.detect(frame.image)]
+        self.service.tip.put(encode_tip_jpeg(frame.image, self._idle_boxes))
         self._update_frustum(frame.image)
 
     def _update_frustum(self, image: np.ndarray | None = None) -> None:

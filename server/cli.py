@@ -69,7 +69,8 @@ def serve(
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     typer.echo(f"    http://{host}:{port}/?token={token}")
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="warning")
+    # Streams (the live tip view) never end by themselves: give them 3 s on shutdown.
+    uvicorn.run(create_app(settings), host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
 
 
 export_app = typer.Typer(help="Export what the console recorded.", no_args_is_help=True)

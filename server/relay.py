@@ -36,11 +36,14 @@ async def relay(client: WebSocket, upstream_url: str) -> None:
                 return
 
         async def to_client() -> None:
-            async for message in upstream:
-                if isinstance(message, bytes):
-                    await client.send_bytes(message)
-                else:
-                    await client.send_text(message)
+            try:
+                async for message in upstream:
+                    if isinstance(message, bytes):
+                        await client.send_bytes(message)
+                    else:
+                        await client.send_text(message)
+            except WebSocketDisconnect:  # the browser went away mid-send
+                return
 
         tasks = [asyncio.create_task(to_upstream()), asyncio.create_task(to_client())]
         _, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
@@ -48,5 +51,5 @@ async def relay(client: WebSocket, upstream_url: str) -> None:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, websockets.ConnectionClosed):
                 await task
-    with contextlib.suppress(RuntimeError):
+    with contextlib.suppress(RuntimeError, WebSocketDisconnect):
         await client.close()

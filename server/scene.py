@@ -24,6 +24,9 @@ STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "reached": (40, 200, 80),
     "failed": (200, 40, 40),
 }
+OVERVIEW_POSITION = (-0.75, -0.55, 1.15)
+OVERVIEW_LOOK_AT = (0.05, 0.35, 0.5)
+"""The initial view: from behind, beside and above the robot, looking at the row and the approach planes."""
 BERRY_MARKER_RADIUS_M = 0.016
 """A little larger than a berry, so the marker is easy to click and shows through the point cloud."""
 
@@ -32,11 +35,13 @@ class ConsoleScene:
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
         server.scene.set_up_direction("+z")
+        server.gui.configure_theme(show_share_button=False)
+        server.gui.main_panel.minimize()  # the page has its own panels; the scene tree stays one click away
         server.scene.add_grid("/ground", width=2.5, height=2.0, cell_size=0.1, position=(0.0, 0.3, 0.0))
         self.urdf = ViserUrdf(server, URDF_PATH, root_node_name="/robot")
         self._joint_names = list(self.urdf.get_actuated_joint_names())
-        server.initial_camera.position = (0.35, -1.0, 1.1)
-        server.initial_camera.look_at = (0.05, 0.45, 0.55)
+        server.initial_camera.position = OVERVIEW_POSITION
+        server.initial_camera.look_at = OVERVIEW_LOOK_AT
 
         self._berry_handles: dict[str, Any] = {}
         self._ghost: ViserUrdf | None = None
@@ -60,7 +65,10 @@ class ConsoleScene:
                 )  # fmt: skip
                 self._attach_click(handle, b["id"])
                 self.server.scene.add_label(
-                    f"/berries/{b['id']}/label", f"{b['id']} {b['confidence']:.2f}", position=(0.0, 0.0, 0.022)
+                    f"/berries/{b['id']}/label",
+                    f"{b['id']} {b['confidence']:.2f}",
+                    position=(0.0, 0.0, 0.022),
+                    anchor="bottom-center",
                 )
                 self._berry_handles[b["id"]] = handle
             else:
@@ -83,8 +91,8 @@ class ConsoleScene:
         if poly is not None:
             verts = np.asarray(poly, np.float32)
             faces = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
-            color = (90, 200, 255) if plan["status"] == "proposed" else (230, 80, 80)
-            scene.add_mesh_simple("/plan/plane", verts, faces, color=color, opacity=0.3, side="double")
+            color = (60, 170, 255) if plan["status"] == "proposed" else (230, 80, 80)
+            scene.add_mesh_simple("/plan/plane", verts, faces, color=color, opacity=0.45, side="double")
         line = plan.get("approach_line_m")
         if line is not None:
             scene.add_line_segments(
@@ -114,6 +122,12 @@ class ConsoleScene:
             wxyz=wxyz, position=tuple(T_base_tip[:3, 3]), color=(255, 255, 255),
         )  # fmt: skip
 
+    def overview(self) -> None:
+        for client in self.server.get_clients().values():
+            client.camera.position = OVERVIEW_POSITION
+            client.camera.look_at = OVERVIEW_LOOK_AT
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+
     def focus(self, p_base: FloatArray) -> None:
         """Point every viewer's camera at a point from in front of the row (the robot's side)."""
         p = np.asarray(p_base, float)
@@ -122,15 +136,18 @@ class ConsoleScene:
             client.camera.look_at = tuple(p)
             client.camera.up_direction = (0.0, 0.0, 1.0)
 
-    def show_point_cloud(self, frame: RGBDFrame, stride: int = POINT_CLOUD_STRIDE) -> int:
-        """Coloured points of one RGB-D frame in the base frame; returns how many were drawn."""
-        pts, valid = depth_to_points(frame.intrinsics, frame.depth_m, stride)
-        colors = frame.color[::stride, ::stride].reshape(-1, 3)[valid]
-        p_base = transform_points(frame.T_base_camera, pts[valid])
+    def show_point_cloud(self, frames: RGBDFrame | list[RGBDFrame], stride: int = POINT_CLOUD_STRIDE) -> int:
+        """Coloured points of RGB-D frames (a scan's views) in the base frame; returns how many were drawn."""
+        all_points, all_colors = [], []
+        for frame in frames if isinstance(frames, list) else [frames]:
+            pts, valid = depth_to_points(frame.intrinsics, frame.depth_m, stride)
+            all_colors.append(frame.color[::stride, ::stride].reshape(-1, 3)[valid])
+            all_points.append(transform_points(frame.T_base_camera, pts[valid]))
+        points = np.concatenate(all_points).astype(np.float32)
         self.server.scene.add_point_cloud(
-            "/base_camera/points", points=p_base.astype(np.float32), colors=colors, point_size=0.004
+            "/base_camera/points", points=points, colors=np.concatenate(all_colors), point_size=0.003
         )
-        return int(valid.sum())
+        return len(points)
 
     def show_plants(self, layout: PlantLayout, visible: bool = False) -> None:
         """The simulator's own plant geometry (ground truth), as a layer an operator can toggle."""

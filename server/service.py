@@ -24,6 +24,7 @@ from perception.detection import Detector
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
 from robot.events import Event
+from robot.interfaces import RGBDFrame
 from robot.kinematics import ArmKinematics
 from robot.outcomes import CAUSES, FailureCause
 from robot.pipeline import Pipeline, PipelineConfig, TrialOutcome
@@ -107,6 +108,8 @@ class ConsoleService:
         )
         self.run_id = store.new_run(settings.backend, settings.scene, settings.seed)
         self.berry_states: dict[str, str] = {}
+        self.scan_frames: list[RGBDFrame] = []
+        """The latest scan's views (the 3D scene draws their merged point cloud)."""
         self.tip = TipStream()
         self._lock = threading.RLock()
         self._worker: threading.Thread | None = None
@@ -159,8 +162,11 @@ class ConsoleService:
         elif event.kind == "berries":  # the pipeline's own list lacks the console's berry states
             self._emit("berries", {"berries": self.berries()})
         elif event.kind == "scan_view":
-            self._emit("scan_view", {k: v for k, v in event.data.items() if k != "frame"})
+            if event.data["index"] == 0:
+                self.scan_frames = []
+            self.scan_frames.append(event.data["frame"])
             self.session.last_scan = event.data["frame"]
+            self._emit("scan_view", {k: v for k, v in event.data.items() if k != "frame"})
         else:
             self._emit(event.kind, event.data)
 
@@ -180,7 +186,11 @@ class ConsoleService:
             "selected_berry": None if plan is None else plan.berry_id,
             "trial_id": self._trial_id,
             "run_id": self.run_id,
+            "viewers": self.viewer_count(),
         }
+
+    viewer_count: Callable[[], int] = staticmethod(lambda: 0)
+    """How many browsers show the 3D scene (the app plugs in the viser server's count)."""
 
     @property
     def busy(self) -> bool:

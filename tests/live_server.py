@@ -16,7 +16,10 @@ from server.settings import Settings
 @contextmanager
 def live_server(settings: Settings, timeout_s: float = 60.0) -> Iterator[str]:
     """Serve the console on a free port; yields its base URL, shuts it down afterwards."""
-    config = uvicorn.Config(create_app(settings), host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio")
+    config = uvicorn.Config(
+        create_app(settings), host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio",
+        timeout_graceful_shutdown=3,  # streams (the MJPEG view) do not end by themselves
+    )  # fmt: skip
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
     thread.start()

@@ -1,0 +1,165 @@
+"""Benchmark the console on the simulated robot (real uvicorn server, real HTTP and websocket clients).
+
+Measures, each as the median over ``--repeats`` runs:
+- tip frames per second reaching MJPEG clients (what the page's <img> reads), with one client and five at once;
+- scene updates per second reaching a 3D client through the viser relay (the joints stream at 30 Hz);
+- API latency (median, 99th percentile) of GET /api/state at 50 requests per second while a trial runs.
+
+Run: ``.venv/bin/python bench/console.py [--repeats 3] [--seconds 8]``. Targets (issue 5): >= 25 fps for one
+browser, >= 15 fps each for five, API p99 < 50 ms at 50 requests/s during a trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
+
+import httpx  # noqa: E402
+import uvicorn  # noqa: E402
+import viser  # noqa: E402
+import websockets  # noqa: E402
+
+from server.app import create_app  # noqa: E402
+from server.settings import Settings  # noqa: E402
+
+TOKEN = "bench"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def start_server(data_dir: Path) -> tuple[uvicorn.Server, threading.Thread, str]:
+    settings = Settings(seed=1, realtime=True, data_dir=data_dir, token=TOKEN)
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=0, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    return server, thread, f"http://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
+
+
+async def mjpeg_fps(url: str, clients: int, seconds: float) -> list[float]:
+    """Frames per second each MJPEG client received."""
+
+    async def one(client: httpx.AsyncClient) -> float:
+        n, t0 = 0, time.monotonic()
+        async with client.stream("GET", url + "/api/tip.mjpg", headers=AUTH) as r:
+            tail = b""
+            first = True
+            async for chunk in r.aiter_bytes():
+                if first:  # count from the first frame: the live view starts when someone watches
+                    first, t0 = False, time.monotonic()
+                    continue
+                data = tail + chunk
+                n += data.count(b"Content-Type: image/jpeg")
+                tail = data[-32:]  # a marker split across chunks is counted once, in the next round
+                n -= tail.count(b"Content-Type: image/jpeg")
+                if time.monotonic() - t0 > seconds:
+                    break
+        return n / (time.monotonic() - t0)
+
+    async with httpx.AsyncClient(timeout=30) as client:
+        return list(await asyncio.gather(*(one(client) for _ in range(clients))))
+
+
+async def scene_updates_per_s(url: str, seconds: float) -> float:
+    """Websocket messages per second through the relay while the arm moves (viser sends only what changed)."""
+    async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
+        await c.post("/api/view/overview")
+        state = (await c.get("/api/state")).json()
+        if state["current_plan"] is None or state["current_plan"]["status"] != "proposed":
+            berries = (await c.get("/api/berries")).json() or (await c.post("/api/scan")).json()["berries"]
+            for b in sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"]):
+                if (await c.post("/api/targets", json={"berry_id": b["id"]})).json()["status"] == "proposed":
+                    break
+        plan = (await c.get("/api/state")).json()["current_plan"]
+        await c.post(f"/api/plans/{plan['id']}/approve")
+    ws_url = url.replace("http", "ws") + "/viser/ws"
+    async with websockets.connect(
+        ws_url, additional_headers=AUTH, subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
+        max_size=None,
+    ) as ws:  # fmt: skip
+
+        async def count(duration_s: float) -> int:
+            n, t_end = 0, time.monotonic() + duration_s
+            while (left := t_end - time.monotonic()) > 0:
+                try:
+                    await asyncio.wait_for(ws.recv(), left)
+                except TimeoutError:
+                    break
+                n += 1
+            return n
+
+        await count(1.0)  # the initial scene arrives first
+        return await count(seconds) / seconds
+
+
+async def api_latency_during_trial(url: str, seconds: float, rate_hz: float = 50.0) -> list[float]:
+    """GET /api/state at ``rate_hz`` while trials run (started one after another); latencies in ms."""
+    latencies: list[float] = []
+    async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
+        berries = (await c.post("/api/scan")).json()["berries"]
+        candidates = sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"])
+
+        async def start_trial() -> bool:
+            for b in candidates:
+                plan = (await c.post("/api/targets", json={"berry_id": b["id"]})).json()
+                if plan["status"] == "proposed":
+                    return (await c.post(f"/api/plans/{plan['id']}/approve")).status_code == 202
+            return False
+
+        async def one() -> None:
+            t = time.perf_counter()
+            r = await c.get("/api/state")
+            r.raise_for_status()
+            latencies.append((time.perf_counter() - t) * 1000)
+
+        assert await start_trial(), "no reachable berry to run a trial on"
+        tasks = []
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < seconds:
+            state = (await c.get("/api/state")).json() if k % 25 == 0 else None
+            if state is not None and not state["busy"]:
+                await start_trial()
+            tasks.append(asyncio.create_task(one()))
+            k += 1
+            await asyncio.sleep(max(0.0, t0 + k / rate_hz - time.monotonic()))
+        await asyncio.gather(*tasks)
+        await c.post("/api/stop")
+    return latencies
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=8.0)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        server, thread, url = start_server(Path(tmp))
+        try:
+            one = [statistics.median(asyncio.run(mjpeg_fps(url, 1, args.seconds))) for _ in range(args.repeats)]
+            five = [min(asyncio.run(mjpeg_fps(url, 5, args.seconds))) for _ in range(args.repeats)]
+            scene = [asyncio.run(scene_updates_per_s(url, args.seconds)) for _ in range(args.repeats)]
+            lat_runs = [asyncio.run(api_latency_during_trial(url, args.seconds)) for _ in range(args.repeats)]
+        finally:
+            server.should_exit = True
+            thread.join(timeout=30)
+    p50 = statistics.median(statistics.median(r) for r in lat_runs)
+    p99 = statistics.median(statistics.quantiles(r, n=100)[98] for r in lat_runs)
+    print(f"tip frames/s, one MJPEG client:            {statistics.median(one):.1f}   (target >= 25)")
+    print(f"tip frames/s, slowest of five clients:     {statistics.median(five):.1f}   (target >= 15)")
+    scene_fps = statistics.median(scene)
+    print(f"viser websocket frames/s during a trial:   {scene_fps:.1f}   (batched; joints sent at 30 Hz)")
+    print(f"GET /api/state at 50/s during a trial:     median {p50:.1f} ms, p99 {p99:.1f} ms   (target p99 < 50 ms)")
+    print(f"({args.repeats} repeats of {args.seconds:.0f} s; {sum(len(r) for r in lat_runs)} API requests)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The operator flow in headless Chromium: load the page, wait for the 3D scene, click a berry sphere in the
+canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag.
+
+Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from server.settings import Settings
+from tests.live_server import live_server
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+TOKEN = "browser-test"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+ARTIFACTS = Path(__file__).parent / "artifacts"
+
+
+def until(check, timeout_s: float, what: str, every_s: float = 0.25):  # type: ignore[no-untyped-def]
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        value = check()
+        if value:
+            return value
+        time.sleep(every_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    assert shutil.which(CHROMIUM), "Debian's chromium is needed (make test installs it: apt-get install chromium)"
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    ARTIFACTS.mkdir(exist_ok=True)
+    errors: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
+            page = browser.new_page(viewport={"width": 1400, "height": 860})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{url}/?token={TOKEN}")  # the token becomes a cookie; the iframe and websockets use it
+            canvas = page.frame_locator("#scene").locator("canvas").first
+            canvas.wait_for(state="visible", timeout=60_000)
+            until(lambda: api.get("/api/state").json()["viewers"] >= 1, 60, "the 3D client to connect")
+            page.get_by_test_id("scan").click()
+            page.wait_for_selector("#berries tbody tr", timeout=60_000)
+            berries = api.get("/api/berries").json()
+            ripe = sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"])
+            assert ripe, "the scan found no ripe berry"
+            time.sleep(3.0)  # SwiftShader draws a few frames a second: let the spheres arrive
+            plan = None
+            for berry in ripe[:6]:
+                # Point the view at the berry (a button in its row), then click the middle of the canvas.
+                try:
+                    page.locator(f'#berries tr[data-berry="{berry["id"]}"] button[data-focus]').click(timeout=15_000)
+                except Exception:
+                    page.screenshot(path=str(ARTIFACTS / "console-failure.png"))
+                    raise
+                time.sleep(4.0)
+                box = canvas.bounding_box()
+                assert box is not None
+                # A real mouse click at the centre (force: viser lays transparent overlays over its canvas).
+                canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True)
+                selected = until(
+                    lambda b=berry: api.get("/api/state").json()["selected_berry"] == b["id"], 20, "the click to select"
+                )
+                assert selected
+                plan = api.get("/api/state").json()["current_plan"]
+                if plan["status"] == "proposed":
+                    break
+            assert plan is not None and plan["status"] == "proposed", "no reachable berry among the first six"
+            page.get_by_test_id("overview").click()
+            time.sleep(5.0)
+            page.screenshot(path=str(ARTIFACTS / "console.png"))
+            # Approve from the page and watch the trial finish.
+            until(lambda: page.get_by_test_id("approve").is_enabled(), 10, "the approve button")
+            page.get_by_test_id("approve").click()
+            trial = until(lambda: api.get("/api/trials").json(), 10, "a trial")[-1]
+            done = until(
+                lambda: (t := api.get(f"/api/trials/{trial['id']}").json())["status"] != "running" and t, 120,
+                "the trial to finish",
+            )  # fmt: skip
+            page.wait_for_selector(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]', timeout=20_000)
+            # Tag a failure from the page.
+            page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
+            page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
+            page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
+            page.get_by_test_id("tag-save").click()
+            until(
+                lambda: (api.get(f"/api/trials/{done['id']}").json()["failure"] or {}).get("source") == "operator",
+                10, "the tag to be stored",
+            )  # fmt: skip
+            page.close()
+        # Restart: the tag is still there, on the page too.
+        with live_server(settings) as url:
+            page = browser.new_page(viewport={"width": 1400, "height": 860})
+            page.goto(f"{url}/?token={TOKEN}")
+            row = page.locator(f'#trials tr[data-trial="{done["id"]}"]')
+            row.wait_for(timeout=30_000)
+            assert "obstruction_in_gripper" in row.inner_text()
+            page.close()
+        browser.close()
+    assert not errors, errors
