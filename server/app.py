@@ -142,9 +142,15 @@ class Console:
         self.scene.show_tip_frustum(T, image[::2, ::2], 2 * float(np.arctan(K.width_px / (2 * K.fx_px))))
 
     async def stream_joints(self) -> None:
+        """Joint states to the 3D scene at ``joint_update_hz``, whenever they changed (forward kinematics of every
+        link is the costly part, and a still arm needs none)."""
         period = 1.0 / self.settings.joint_update_hz
+        last: dict[str, float] = {}
         while True:
-            self.scene.update_joints(self.session.joint_positions())
+            q = self.session.joint_positions()
+            if not last or max(abs(q[k] - last.get(k, np.inf)) for k in q) > 1e-6:
+                self.scene.update_joints(q)
+                last = q
             await asyncio.sleep(period)
 
     def close(self) -> None:
