@@ -59,7 +59,7 @@ SCENARIOS: dict[str, Scenario] = {
             "Gaussian noise of 7.5 cm on the target position (paper: 46.7%, 8.55 +- 1.12 s).",
             target_noise_std_m=0.075,
         ),
-        Scenario("light_13x", "Studio lights at 13x (paper: 80%, 8.84 +- 2.94 s).", scene="light_13x"),
+        Scenario("light_13x", "Studio lights at 13x (paper, Table I: 60%, 8.84 +- 2.94 s).", scene="light_13x"),
         Scenario("light_20x", "Studio lights at 20x (paper: 80%, 11.89 +- 7.55 s).", scene="light_20x"),
         Scenario(
             "high_tunnel",
