@@ -29,12 +29,12 @@ def refine_to_disc(
     ``min_radius_fraction`` of the box's half-size is found."""
     h, w = image_rgb.shape[:2]
     bw, bh = det.size_px
-    x0, y0, x1, y1 = 0, 0, w, h  # the whole frame: a close fruit can be several times its box (~1 ms at 320x240)
+    # The whole frame: a close fruit can be several times its box (~1 ms at 320x240).
     mask = color_masks(image_rgb, thresholds)[det.label]
     # Pad with background so the image border does not count as fruit (a disc cut by the border stays cut).
     dist = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    bx0, by0 = max(int(det.x1_px) - x0, 0), max(int(det.y1_px) - y0, 0)
-    bx1, by1 = min(int(np.ceil(det.x2_px)) - x0, x1 - x0), min(int(np.ceil(det.y2_px)) - y0, y1 - y0)
+    bx0, by0 = max(int(det.x1_px), 0), max(int(det.y1_px), 0)
+    bx1, by1 = min(int(np.ceil(det.x2_px)), w), min(int(np.ceil(det.y2_px)), h)
     inside = dist[by0:by1, bx0:bx1]
     if inside.size == 0:
         return det
@@ -50,5 +50,5 @@ def refine_to_disc(
     r = float(dist[v, u])
     if r < min_radius_fraction * min(bw, bh) / 2:
         return det
-    u_c, v_c = u + x0 + 0.5, v + y0 + 0.5
+    u_c, v_c = u + 0.5, v + 0.5
     return Detection(u_c - r, v_c - r, u_c + r, v_c + r, det.score, det.label)

@@ -16,9 +16,9 @@ from functools import partial
 import numpy as np
 from numpy.typing import NDArray
 
+from perception.camera import project
 from perception.detection import Detection, Detector
 from perception.refine import refine_to_disc
-from robot.approach import initial_tip_pose
 from robot.events import Event, EventBus
 from robot.interfaces import RobotBackend
 from robot.outcomes import FailureCause
@@ -342,7 +342,7 @@ class Pipeline:
         p_tip = (np.linalg.inv(T_base_tip) @ np.append(plan.p_base_berry_m, 1.0))[:3]
         if p_tip[2] <= 0:
             return None
-        expected = np.array([K.fx_px * p_tip[0] / p_tip[2] + K.cx_px, K.fy_px * p_tip[1] / p_tip[2] + K.cy_px])
+        expected = project(K, p_tip)[0]
         period = 1.0 / self.backend.tip_camera.rate_hz
         for _ in range(max(1, round(self.config.search.dwell_s / period))):
             self._tick(period)
@@ -385,7 +385,7 @@ class Pipeline:
         K = self.backend.tip_camera.intrinsics
         servo = Servo(cfg, focal_px=K.fx_px)
         servo.lock(target)
-        period = 1.0 / cfg.rate_hz
+        period = 1.0 / self.backend.tip_camera.rate_hz  # one step per tip frame
         last_index = -1
         while True:
             self._check_deadline()
@@ -453,9 +453,3 @@ class Pipeline:
             if self.backend.clock.now() - t0 > self.config.grasp_timeout_s:
                 raise TrialFailed(FailureCause.TIMEOUT, "the gripper did not close")
             self._tick(0.02)
-
-
-def tip_pose_towards(plan: ApproachPlan, offset_m: float) -> FloatArray:
-    """The tip pose on the plan's approach line at ``offset_m`` from the berry (for viewers and tests)."""
-    assert plan.plane is not None
-    return initial_tip_pose(plan.plane, plan.p_base_berry_m, plan.angle_rad, offset_m, plan.flipped)

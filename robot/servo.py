@@ -42,8 +42,6 @@ class ServoConfig:
     """Every gain, speed and threshold of the servo loop, in one place (documented in the README)."""
 
     gains: PIDGains = field(default_factory=PIDGains)
-    rate_hz: float = 30.0
-    """Loop rate: one step per tip-camera frame."""
     center_region: float = 0.15
     """Normalised image error beyond which the loop stops advancing and re-centres (dead band is in gains)."""
     advance_region: float = 0.07

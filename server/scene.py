@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import trimesh
 import viser
+import viser.transforms as vtf
 from viser.extras import ViserUrdf
 
 from perception.camera import depth_to_points
@@ -116,7 +117,7 @@ class ConsoleScene:
         """The tip camera's frustum at its pose, showing its latest frame."""
         h, w = image.shape[:2]
         vfov = 2 * np.arctan(np.tan(hfov_rad / 2) * h / w)
-        wxyz = _wxyz(T_base_tip[:3, :3])
+        wxyz = tuple(vtf.SO3.from_matrix(T_base_tip[:3, :3]).wxyz)
         self.server.scene.add_camera_frustum(
             "/tip_camera", fov=float(vfov), aspect=w / h, scale=0.05, image=image, format="jpeg", jpeg_quality=70,
             wxyz=wxyz, position=tuple(T_base_tip[:3, 3]), color=(255, 255, 255),
@@ -180,13 +181,3 @@ def _colored(mesh: trimesh.Trimesh, rgb: tuple[float, float, float]) -> trimesh.
     color = (np.array([*rgb, 1.0]) * 255).astype(np.uint8)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(color, (len(mesh.vertices), 1)))
     return mesh
-
-
-def _wxyz(R: FloatArray) -> tuple[float, float, float, float]:
-    """Unit quaternion (w, x, y, z) of a rotation matrix."""
-    m = np.asarray(R, float)
-    w = np.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
-    return float(w), float(x), float(y), float(z)

@@ -35,7 +35,6 @@ from server.settings import Settings
 from server.store import FINISHED, Store
 
 log = logging.getLogger(__name__)
-BERRY_STATES = ("candidate", "selected", "reached", "failed")
 KEYFRAME_EVERY = 5
 """Keep every fifth tip frame of a trial (6 per second) as a JPEG keyframe."""
 
@@ -154,10 +153,10 @@ class ConsoleService:
             self.tip.put(jpeg)
             self._frame_count += 1
             if self._trial_id is not None and self._frame_count % KEYFRAME_EVERY == 0:
+                plain = encode_tip_jpeg(event.data["image"], [], quality=90)  # training data: no boxes drawn
                 self.store.add_keyframe(
-                    self._trial_id, event.data["index"], jpeg_plain(event.data["image"]), event.time_s,
-                    event.data["detections"],
-                )  # fmt: skip
+                    self._trial_id, event.data["index"], plain, event.time_s, event.data["detections"]
+                )
             self._emit("tip_frame", {"index": event.data["index"], "detections": event.data["detections"]})
         elif event.kind == "berries":  # the pipeline's own list lacks the console's berry states
             self._emit("berries", {"berries": self.berries()})
@@ -375,8 +374,3 @@ class ConsoleService:
         while self.busy and time.monotonic() - t0 < timeout_s:
             time.sleep(0.02)
         return not self.busy
-
-
-def jpeg_plain(image: np.ndarray, quality: int = 90) -> bytes:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    return buf.tobytes() if ok else b""

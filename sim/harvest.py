@@ -118,10 +118,13 @@ def grasp_reach_m(kin: ArmKinematics) -> float:
     return tool.max_reach_m
 
 
-def choose_target(world: SimWorld, placement: str, cfg: HarvestConfig, rng: np.random.Generator) -> Berry | None:
+def choose_target(
+    world: SimWorld, placement: str, cfg: HarvestConfig, rng: np.random.Generator, grasp_reach: float
+) -> Berry | None:
+    """A target as the protocol wants it; ``grasp_reach`` is ``grasp_reach_m`` of the arm (costly: pass it in)."""
     p_cam = world.T_base_camera_true()[:3, 3]
     shoulder = world.kinematics.shoulder_base
-    reach = grasp_reach_m(world.kinematics) - cfg.reach_margin_m
+    reach = grasp_reach - cfg.reach_margin_m
     lo, hi = cfg.camera_distance_m
     candidates = [
         b
@@ -173,6 +176,7 @@ class Harvester:
         self.cfg = cfg
         self.pipeline_config = replace(cfg.pipeline, use_tip_camera=scenario.use_tip_camera, mode="autonomous")
         self.calibration = load_calibration()
+        self.grasp_reach_m = grasp_reach_m(ArmKinematics.default())
 
     def run_trial(self, seed: int, index: int, placement: str) -> TrialRecord:
         rng = np.random.default_rng([seed, index, 3])
@@ -184,7 +188,7 @@ class Harvester:
             if world is not None:
                 world.close()
             backend, world = make_sim_backend(get_scene(self.scenario.scene), seed=world_seed)
-            target = choose_target(world, placement, self.cfg, rng)
+            target = choose_target(world, placement, self.cfg, rng, self.grasp_reach_m)
             if target is not None:
                 break
         assert world is not None

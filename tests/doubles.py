@@ -18,8 +18,9 @@ from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.kinematics import ArmKinematics
 from robot.model import ARM_JOINTS
 from robot.transforms import FloatArray, invert
+from sim.world import HOME_Q
 
-HOME = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
+HOME = HOME_Q
 
 
 @dataclass

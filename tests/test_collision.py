@@ -10,8 +10,9 @@ from hypothesis import strategies as st
 
 from robot.collision import CollisionModel, _segment_distance
 from robot.model import RobotModel
+from sim.world import HOME_Q
 
-HOME = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
+HOME = HOME_Q
 
 vec = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array)
 
