@@ -80,6 +80,8 @@ class JointGroupController:
             self.mode = Mode.BRAKE
 
     def step(self, dt: float) -> None:
+        if self.mode == Mode.HOLD and not self.qd.any():
+            return  # holding still: nothing to integrate
         if self.mode == Mode.TRAJECTORY:
             assert self._motion is not None
             self._motion_t += dt

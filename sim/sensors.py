@@ -5,6 +5,8 @@ Pure functions of arrays and a seeded generator; sim/README.md documents each ef
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -36,17 +38,29 @@ def add_color_noise(rgb: NDArray[np.uint8], std: float, rng: np.random.Generator
     return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
+_NOISE_BANK_SEED = 20261215
+
+
+@functools.lru_cache(maxsize=4)
+def _gaussian_bank(h: int, w: int) -> NDArray[np.float32]:
+    """Unit Gaussian noise twice the image's size: each frame takes a window at a random offset (drawing a
+    fresh field costs more than the render's own noise budget allows at 30 Hz)."""
+    return np.random.default_rng(_NOISE_BANK_SEED).standard_normal((2 * h, 2 * w), dtype=np.float32)
+
+
 def tip_camera_image(rgb: NDArray[np.uint8], cfg: TipCameraConfig, rng: np.random.Generator) -> NDArray[np.uint8]:
     """Analog camera look: soft optics, luminance and chroma noise, a faint line-to-line jitter."""
-    img: NDArray[np.float32] = rgb.astype(np.float32)
-    if cfg.blur_px > 0:
-        img = np.asarray(cv2.GaussianBlur(img, (0, 0), cfg.blur_px), dtype=np.float32)
+    img = cv2.GaussianBlur(rgb, (0, 0), cfg.blur_px) if cfg.blur_px > 0 else rgb
     h, w = img.shape[:2]
-    luma = cfg.noise_std * rng.standard_normal((h, w, 1), dtype=np.float32)
+    oy, ox = (int(v) for v in rng.integers(0, (h, w)))
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    noise = _gaussian_bank(h, w)[oy : oy + h, ox : ox + w] * np.float32(sign * cfg.noise_std)
+    noise += rng.normal(0.0, cfg.noise_std * 0.4, (h, 1)).astype(np.float32)  # line jitter
     chroma = rng.normal(0.0, cfg.chroma_noise_std, (h // 4 + 1, w // 4 + 1, 3)).astype(np.float32)
-    chroma = np.asarray(cv2.resize(chroma, (w, h), interpolation=cv2.INTER_LINEAR), dtype=np.float32)
-    lines = rng.normal(0.0, cfg.noise_std * 0.4, (h, 1, 1)).astype(np.float32)
-    return np.clip(img + luma + chroma + lines, 0, 255).astype(np.uint8)
+    out = np.asarray(cv2.resize(chroma, (w, h), interpolation=cv2.INTER_LINEAR), dtype=np.float32)
+    out += noise[:, :, None]
+    out += img
+    return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
 
 def axial_sigma_m(depth_m: NDArray[np.floating], cfg: DepthNoise) -> NDArray[np.floating]:

@@ -31,6 +31,11 @@ GROUP_ROBOT, GROUP_PLANT, GROUP_LEAF = 1, 2, 4
 """Collision groups: the plant and its leaves collide with the robot only, never with each other."""
 
 
+LEAF_REST_M_S = 1e-5
+LEAF_REST_RAD_S = 1e-4
+"""Below these speeds a leaf counts as at rest (settled leaves read about 1e-14)."""
+
+
 @dataclass(frozen=True)
 class Contact:
     time_s: float
@@ -123,6 +128,9 @@ class SimWorld:
         p_cam = self.T_base_camera_true()[:3, 3]
         self.truth = WorldTruth(layout=grow_row(scene.row, p_cam, self.rng))
         self._stems_of: dict[int, list[Stem]] = {}
+        self._leaf_bodies: list[int] = []
+        self._at_rest = False
+        """Nothing moves: the robot holds still and every leaf has come to rest (see ``step``)."""
         self._sample_calibration_error()
         self._build_plants()
         self.contacts: list[Contact] = []
@@ -187,6 +195,7 @@ class SimWorld:
         for leaf in truth.layout.leaves:
             body = self._build_leaf(leaf)
             truth.kinds[body] = "leaf"
+            self._leaf_bodies.append(body)
 
     def _plant_collisions(self, body: int) -> None:
         pb.setCollisionFilterGroupMask(body, -1, GROUP_PLANT, GROUP_ROBOT, physicsClientId=self.client)
@@ -197,7 +206,10 @@ class SimWorld:
         pos, quat, length = _cylinder_pose(leaf.petiole)
         R_base = np.array(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)
         T_base_world = invert(make_transform(R_base, pos))
-        mesh = prism(leaf.petiole.p0_m, leaf.petiole.p1_m, leaf.petiole.radius_m).transformed(T_base_world)
+        # Leaves are separate (movable) bodies, and the CPU renderer pays for each body's every triangle even out of
+        # view: the thin petiole gets four sides in 4 cm pieces, each leaflet an octagon.
+        petiole = prism(leaf.petiole.p0_m, leaf.petiole.p1_m, leaf.petiole.radius_m, sides=4, segment_m=0.04)
+        mesh = petiole.transformed(T_base_world)
         # Collision: the petiole as a cylinder, each leaflet as a thin box (parallel lists, as pybullet wants).
         shapes, radii, lengths = [pb.GEOM_CYLINDER], [leaf.petiole.radius_m], [length]
         half_extents: list[list[float]] = [[0.0, 0.0, 0.0]]
@@ -205,7 +217,7 @@ class SimWorld:
         orientations: list[list[float]] = [[0.0, 0.0, 0.0, 1.0]]
         for lf in leaf.leaflets:
             T_base_leaflet = T_base_world @ make_transform(lf.R, lf.base_m)
-            mesh.extend(ellipse(lf.length_m, lf.width_m).transformed(T_base_leaflet))
+            mesh.extend(ellipse(lf.length_m, lf.width_m, n=8).transformed(T_base_leaflet))
             T_box = T_base_leaflet @ make_transform(p=np.array([lf.length_m / 2, 0.0, 0.0]))
             shapes.append(pb.GEOM_BOX)
             radii.append(0.0)
@@ -265,18 +277,42 @@ class SimWorld:
                 ctrl.mode = Mode.HOLD
                 ctrl.q = np.clip(np.asarray(q, float), ctrl.lower, ctrl.upper)
                 ctrl.qd = np.zeros_like(ctrl.q)
+        self._at_rest = False
         self._apply_joint_states()
 
+    def _robot_moving(self) -> bool:
+        return self.arm.joints.moving or self.pan_tilt.moving or self.fingers.moving
+
+    def _leaves_still(self) -> bool:
+        for body in self._leaf_bodies:
+            v, w = pb.getBaseVelocity(body, physicsClientId=self.client)
+            if max(abs(x) for x in v) > LEAF_REST_M_S or max(abs(x) for x in w) > LEAF_REST_RAD_S:
+                return False
+        return True
+
     def step(self, n: int = 1) -> None:
-        """Advance the world by ``n`` physics steps."""
+        """Advance the world by ``n`` physics steps.
+
+        While nothing moves (the robot holds still and the leaves have come to rest) a step changes nothing but
+        the clock, so the physics engine is skipped: an idle robot then costs almost nothing, which leaves the
+        CPU to the cameras and the console. Any motion command wakes the physics at once.
+        """
         for _ in range(n):
+            moving = self._robot_moving()
+            if moving:
+                self._at_rest = False
             self.arm.step(self.dt)
             self.pan_tilt.step(self.dt)
             self.fingers.step(self.dt)
+            if self._at_rest:
+                self.time_s += self.dt
+                continue
             self._apply_joint_states()
             pb.stepSimulation(physicsClientId=self.client)
             self.time_s += self.dt
             self._record_contacts()
+            if not moving and not self._robot_moving():
+                self._at_rest = self._leaves_still()
 
     def advance(self, duration_s: float) -> None:
         self.step(max(0, round(duration_s / self.dt)))
