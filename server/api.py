@@ -39,7 +39,8 @@ def service(request: Request) -> ConsoleService:
 
 
 @router.get("/state", summary="Pipeline state, joints, current plan and trial")
-def get_state(request: Request) -> dict[str, Any]:
+async def get_state(request: Request) -> dict[str, Any]:
+    # On the event loop: state() only reads (no lock, no I/O), and pollers call it most.
     return service(request).state()
 
 

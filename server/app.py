@@ -8,8 +8,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import io
+import logging
+import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -20,6 +22,7 @@ import viser
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from starlette.responses import PlainTextResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from perception.learned import LearnedDetector
 from robot.interfaces import TipFrame
@@ -28,11 +31,12 @@ from server import auth
 from server.api import events_socket, router
 from server.relay import relay
 from server.scene import ConsoleScene
-from server.service import ConflictError, ConsoleService, InvalidInput, NotFoundError, encode_tip_jpeg
+from server.service import ConflictError, ConsoleService, InvalidInput, NotFoundError
 from server.session import RobotSession
 from server.settings import Settings
 from server.store import Store
 
+log = logging.getLogger(__name__)
 VISER_CLIENT = Path(viser.__file__).parent / "client" / "build" / "index.html"
 FRUSTUM_PERIOD_S = 0.2
 """The tip image on the 3D frustum is refreshed at 5 Hz (the 2D panel gets every frame)."""
@@ -77,7 +81,6 @@ class Console:
     viser_server: viser.ViserServer
     scene: ConsoleScene
     _last_frustum: float = 0.0
-    _idle_boxes: list[list[Any]] | None = None
 
     @classmethod
     def start(cls, settings: Settings) -> Console:
@@ -95,6 +98,7 @@ class Console:
         service.viewer_count = lambda: len(server.get_clients())
         service.add_listener(console._on_event)
         session.on_idle_tip_frame = console._idle_tip_frame
+        service.publisher.on_image = console._update_frustum
         scene.update_joints(session.joint_positions())
         scene.show_point_cloud(session.scan())
         if session.world is not None:
@@ -119,44 +123,81 @@ class Console:
                 q = self.session.joint_positions()
                 q.update(zip(ARM_JOINTS, data["q_rad"], strict=True))
             self.scene.show_plan(data, q)
-        elif kind == "tip_frame":
-            self._update_frustum()
 
     def _idle_tip_frame(self, frame: TipFrame) -> None:
-        """The live view between trials: boxes from every third frame (the arm is still), every frame shown."""
-        if frame.index % 3 == 0 or self._idle_boxes is None:
-            self._idle_boxes = [d.as_list() for d in self.service.pipeline.tip_detector.detect(frame.image)]
-        self.service.tip.put(encode_tip_jpeg(frame.image, self._idle_boxes))
-        self._update_frustum(frame.image)
+        """The live view between trials (boxes are added by the publisher, from every third frame)."""
+        self.service.publisher.submit(frame.image, None, frame.index)
 
-    def _update_frustum(self, image: np.ndarray | None = None) -> None:
+    def _update_frustum(self, image: np.ndarray) -> None:
+        """The tip camera's frustum in the 3D scene with its newest image (called by the tip publisher)."""
         now = time.monotonic()
         if now - self._last_frustum < FRUSTUM_PERIOD_S:
             return
         self._last_frustum = now
-        if image is None:
-            image = self.session.backend.tip_camera.latest().image
         kin = self.service.pipeline.planner.kinematics
         T = kin.fk(self.session.backend.arm.joint_state().positions_rad)
         K = self.session.backend.tip_camera.intrinsics
         self.scene.show_tip_frustum(T, image[::2, ::2], 2 * float(np.arctan(K.width_px / (2 * K.fx_px))))
 
-    async def stream_joints(self) -> None:
-        """Joint states to the 3D scene at ``joint_update_hz``, whenever they changed (forward kinematics of every
-        link is the costly part, and a still arm needs none)."""
+    def stream_joints(self, stop: threading.Event) -> None:
+        """Joint states to the 3D scene at ``joint_update_hz`` until ``stop``, on a thread of its own (not the
+        event loop, which must stay free for requests); only joints that moved are sent."""
         period = 1.0 / self.settings.joint_update_hz
-        last: dict[str, float] = {}
-        while True:
-            q = self.session.joint_positions()
-            if not last or max(abs(q[k] - last.get(k, np.inf)) for k in q) > 1e-6:
-                self.scene.update_joints(q)
-                last = q
-            await asyncio.sleep(period)
+        while not stop.wait(period):
+            try:
+                self.scene.update_joints(self.session.joint_positions())
+            except Exception:  # a broken viewer must not end the stream for good
+                log.exception("updating the robot in the 3D scene failed")
 
     def close(self) -> None:
         self.service.stop()
+        self.service.publisher.close()
         self.session.close()
         self.viser_server.stop()
+
+
+class TokenGate:
+    """Every HTTP route but the health check needs the token (websockets check it in their handlers, where a
+    denial can be answered with a proper 401). A plain ASGI middleware: starlette's ``BaseHTTPMiddleware``
+    runs each request through extra tasks and streams, which costs latency under load."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in auth.OPEN_PATHS:
+            await self.app(scope, receive, send)
+            return
+        request = Request(scope)
+        console: Console | None = getattr(request.app.state, "console", None)
+        token, from_query = auth.presented_token(request)
+        if console is None or not auth.valid(token, console.token):
+            denial = JSONResponse(
+                {"detail": "missing or wrong access token: send 'Authorization: Bearer TOKEN' or open the URL "
+                 "printed at start (it carries ?token=)"},
+                status_code=401,
+            )  # fmt: skip
+            await denial(scope, receive, send)
+            return
+        if not from_query:
+            await self.app(scope, receive, send)
+            return
+        cookie = Response()
+        cookie.set_cookie(auth.COOKIE, console.token, httponly=True, samesite="strict")
+        set_cookie = [(k, v) for k, v in cookie.raw_headers if k == b"set-cookie"]
+        if request.method == "GET" and not scope["path"].startswith("/api/"):
+            # Drop the token from the address bar; the cookie carries it from now on.
+            redirect = RedirectResponse(request.url.remove_query_params("token"), status_code=303)
+            redirect.raw_headers.extend(set_cookie)
+            await redirect(scope, receive, send)
+            return
+
+        async def send_with_cookie(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), *set_cookie]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_cookie)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -166,13 +207,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         console = await asyncio.to_thread(Console.start, settings)
         app.state.console = console
-        task = asyncio.create_task(console.stream_joints())
+        stop = threading.Event()
+        joints = threading.Thread(target=console.stream_joints, args=(stop,), name="scene-joints", daemon=True)
+        joints.start()
         try:
             yield
         finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            stop.set()
+            joints.join(timeout=2.0)
             await asyncio.to_thread(console.close)
 
     app = FastAPI(
@@ -184,26 +226,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
 
-    @app.middleware("http")
-    async def require_token(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        if request.url.path in auth.OPEN_PATHS:
-            return await call_next(request)
-        console: Console | None = getattr(request.app.state, "console", None)
-        token, from_query = auth.presented_token(request)
-        if console is None or not auth.valid(token, console.token):
-            return JSONResponse(
-                {"detail": "missing or wrong access token: send 'Authorization: Bearer TOKEN' or open the URL "
-                 "printed at start (it carries ?token=)"},
-                status_code=401,
-            )  # fmt: skip
-        if from_query and request.method == "GET" and not request.url.path.startswith("/api/"):
-            # Drop the token from the address bar; the cookie carries it from now on.
-            response: Response = RedirectResponse(request.url.remove_query_params("token"), status_code=303)
-        else:
-            response = await call_next(request)
-        if from_query:
-            response.set_cookie(auth.COOKIE, console.token, httponly=True, samesite="strict")
-        return response
+    app.add_middleware(TokenGate)
 
     async def ws_authorized(ws: WebSocket) -> bool:
         console: Console = ws.app.state.console

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -69,6 +70,9 @@ def serve(
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     typer.echo(f"    http://{host}:{port}/?token={token}")
+    # The simulation, the tip publisher and the scene thread keep the GIL busy; handing it over every 1 ms
+    # rather than every 5 ms keeps request latency low (bench/console.py measures it).
+    sys.setswitchinterval(0.001)
     # Streams (the live tip view) never end by themselves: give them 3 s on shutdown.
     uvicorn.run(create_app(settings), host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
 

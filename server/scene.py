@@ -32,6 +32,16 @@ BERRY_MARKER_RADIUS_M = 0.016
 """A little larger than a berry, so the marker is easy to click and shows through the point cloud."""
 
 
+def _joint_motion(kind: str, axis: FloatArray, value: float) -> FloatArray:
+    """The motion of a revolute, continuous or prismatic joint about/along its unit ``axis``."""
+    T = np.eye(4)
+    if kind == "prismatic":
+        T[:3, 3] = axis * value
+    else:
+        T[:3, :3] = vtf.SO3.exp(axis * value).as_matrix()
+    return T
+
+
 class ConsoleScene:
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
@@ -44,12 +54,43 @@ class ConsoleScene:
         server.initial_camera.position = OVERVIEW_POSITION
         server.initial_camera.look_at = OVERVIEW_LOOK_AT
 
+        self._last_q: dict[int, float] = {}
+        self._fixed_done: set[int] = set()
         self._berry_handles: dict[str, Any] = {}
         self._ghost: ViserUrdf | None = None
         self.on_berry_click: Callable[[str], None] | None = None
 
     def update_joints(self, q: dict[str, float]) -> None:
-        self.urdf.update_cfg(np.array([q.get(name, 0.0) for name in self._joint_names]))
+        """Move the robot to joint values ``q`` (by joint name; missing joints at 0).
+
+        Each joint's frame in the scene holds the joint's own transform (parent link to child link), so only
+        the frames of joints whose value changed are sent, each from its URDF origin and axis: a few dozen
+        microseconds instead of forward kinematics of the whole tree per update (viser's ``update_cfg``,
+        kept as the fallback should its frame list change shape).
+        """
+        frames = getattr(self.urdf, "_joint_frames", None)
+        joints = getattr(self.urdf, "_joint_map_values", None)
+        if frames is None or joints is None or len(frames) != len(joints):
+            self.urdf.update_cfg(np.array([q.get(name, 0.0) for name in self._joint_names]))
+            return
+        for joint, frame in zip(joints, frames, strict=True):
+            if joint.type == "fixed":
+                if id(frame) not in self._fixed_done:
+                    self._set_frame(frame, joint.origin)
+                    self._fixed_done.add(id(frame))
+                continue
+            value = q.get(joint.mimic.joint, 0.0) * joint.mimic.multiplier + joint.mimic.offset if joint.mimic else (
+                q.get(joint.name, 0.0)
+            )  # fmt: skip
+            if self._last_q.get(id(frame)) == value:
+                continue
+            self._last_q[id(frame)] = value
+            self._set_frame(frame, joint.origin @ _joint_motion(joint.type, np.asarray(joint.axis, float), value))
+
+    def _set_frame(self, frame: Any, T: FloatArray | None) -> None:
+        T = np.eye(4) if T is None else T
+        frame.wxyz = vtf.SO3.from_matrix(T[:3, :3]).wxyz
+        frame.position = T[:3, 3]
 
     # ----------------------------------------------------------------- berries and plans
     def show_berries(self, berries: list[dict[str, Any]]) -> None:

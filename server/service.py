@@ -84,6 +84,99 @@ def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int
     return buf.tobytes() if ok else b""
 
 
+@dataclass
+class _Keyframe:
+    trial_id: int
+    index: int
+    time_s: float
+    image: np.ndarray
+    detections: list[list[Any]]
+
+
+class TipPublisher:
+    """Turns tip frames into what people see, on a thread of its own so the robot's loop never waits for it.
+
+    The live view gets the newest frame as JPEG with its boxes (older ones are dropped when encoding falls
+    behind); trial keyframes are all written to the store, in order. Between trials frames come without boxes
+    and every ``idle_detect_every``-th is run through the detector here (the arm is still; torch and the JPEG
+    encoder release the GIL, so this overlaps with the next render).
+    """
+
+    idle_detect_every = 3
+
+    def __init__(
+        self,
+        tip: TipStream,
+        store: Store,
+        detect: Callable[[np.ndarray], list[list[Any]]],
+        on_image: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
+        self.tip, self.store, self.detect, self.on_image = tip, store, detect, on_image
+        self._cond = threading.Condition()
+        self._frame: tuple[np.ndarray, list[list[Any]] | None, int] | None = None
+        self._keyframes: list[_Keyframe] = []
+        self._idle_boxes: list[list[Any]] = []
+        self._busy = False
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="tip-publisher", daemon=True)
+        self._thread.start()
+
+    def submit(self, image: np.ndarray, detections: list[list[Any]] | None, index: int) -> None:
+        """A new frame; ``detections`` None: an idle frame (boxes from the last idle detection)."""
+        with self._cond:
+            self._frame = (image, detections, index)
+            self._cond.notify()
+
+    def keyframe(self, keyframe: _Keyframe) -> None:
+        with self._cond:
+            self._keyframes.append(keyframe)
+            self._cond.notify()
+
+    def flush(self, timeout_s: float = 5.0) -> bool:
+        """Wait until every submitted frame and keyframe is handled."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: self._frame is None and not self._keyframes and not self._busy, timeout=timeout_s
+            )
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._closed or self._frame is not None or bool(self._keyframes))
+                if self._closed:
+                    return
+                frame, self._frame = self._frame, None
+                keyframes, self._keyframes = self._keyframes, []
+                self._busy = True
+            try:
+                if frame is not None:
+                    self._publish(*frame)
+                for k in keyframes:  # training data: the plain image, no boxes drawn
+                    jpeg = encode_tip_jpeg(k.image, [], quality=90)
+                    self.store.add_keyframe(k.trial_id, k.index, jpeg, k.time_s, k.detections)
+            except Exception:  # a viewer-side failure must never stop the stream for good
+                log.exception("publishing a tip frame failed")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def _publish(self, image: np.ndarray, detections: list[list[Any]] | None, index: int) -> None:
+        if detections is None:
+            if index % self.idle_detect_every == 0 or not self._idle_boxes:
+                self._idle_boxes = self.detect(image)
+            detections = self._idle_boxes
+        self.tip.put(encode_tip_jpeg(image, detections))
+        if self.on_image is not None:
+            self.on_image(image)
+
+
 class ConsoleService:
     def __init__(
         self,
@@ -110,6 +203,9 @@ class ConsoleService:
         self.scan_frames: list[RGBDFrame] = []
         """The latest scan's views (the 3D scene draws their merged point cloud)."""
         self.tip = TipStream()
+        self.publisher = TipPublisher(
+            self.tip, store, lambda image: [d.as_list() for d in self.pipeline.tip_detector.detect(image)]
+        )
         self._lock = threading.RLock()
         self._worker: threading.Thread | None = None
         self._trial_id: int | None = None
@@ -149,15 +245,12 @@ class ConsoleService:
 
     def _on_event(self, event: Event) -> None:
         if event.kind == "tip_frame":
-            jpeg = encode_tip_jpeg(event.data["image"], event.data["detections"])
-            self.tip.put(jpeg)
+            image, detections, index = event.data["image"], event.data["detections"], event.data["index"]
+            self.publisher.submit(image, detections, index)
             self._frame_count += 1
             if self._trial_id is not None and self._frame_count % KEYFRAME_EVERY == 0:
-                plain = encode_tip_jpeg(event.data["image"], [], quality=90)  # training data: no boxes drawn
-                self.store.add_keyframe(
-                    self._trial_id, event.data["index"], plain, event.time_s, event.data["detections"]
-                )
-            self._emit("tip_frame", {"index": event.data["index"], "detections": event.data["detections"]})
+                self.publisher.keyframe(_Keyframe(self._trial_id, index, event.time_s, image, detections))
+            self._emit("tip_frame", {"index": index, "detections": detections})
         elif event.kind == "berries":  # the pipeline's own list lacks the console's berry states
             self._emit("berries", {"berries": self.berries()})
         elif event.kind == "scan_view":
@@ -313,6 +406,7 @@ class ConsoleService:
                 detail = f"internal error: {exc!r}"
         status = "succeeded" if cause is None else ("aborted" if cause == FailureCause.ABORTED.value else "failed")
         ttr = outcome.time_to_reach_s if outcome is not None else None
+        self.publisher.flush()  # the trial's keyframes are in the store before it reads as finished
         self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
         self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"
         with self._lock:

@@ -16,6 +16,7 @@ class Settings:
     data_dir: Path = Path("data")
     realtime: bool = True
     """Pace the simulation against the wall clock (what a person watching expects)."""
-    joint_update_hz: float = 30.0
+    joint_update_hz: float = 25.0
+    """How often the 3D scene gets the robot's joints (the issue asks for 20 Hz or more)."""
     token: str | None = None
     """Access token; None: a random one, kept in data_dir/token."""
