@@ -1,9 +1,13 @@
 """Benchmark the console on the simulated robot (real uvicorn server, real HTTP and websocket clients).
 
 Measures, each as the median over ``--repeats`` runs:
-- tip frames per second reaching MJPEG clients (what the page's <img> reads), with one client and five at once;
-- scene updates per second reaching a 3D client through the viser relay (the joints stream at 30 Hz);
+- tip frames per second reaching MJPEG clients (what the page's <img> reads), with one client and five at once
+  while the arm is still, and with one client while trials run (the view an operator watches the servo in);
+- scene updates per second reaching a 3D client through the viser relay (the joints stream at 25 Hz);
 - API latency (median, 99th percentile) of GET /api/state at 50 requests per second while a trial runs.
+
+The console runs as users run it, ``detect2grasp serve`` in a process of its own; the clients (standing in
+for browsers and scripts) run in this one.
 
 Run: ``.venv/bin/python bench/console.py [--repeats 3] [--seconds 8]``. Targets (issue 5): >= 25 fps for one
 browser, >= 15 fps each for five, API p99 < 50 ms at 50 requests/s during a trial.
@@ -13,35 +17,72 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import socket
 import statistics
+import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
 
 import httpx  # noqa: E402
-import uvicorn  # noqa: E402
 import viser  # noqa: E402
 import websockets  # noqa: E402
-
-from server.app import create_app  # noqa: E402
-from server.settings import Settings  # noqa: E402
 
 TOKEN = "bench"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def start_server(data_dir: Path) -> tuple[uvicorn.Server, threading.Thread, str]:
-    settings = Settings(seed=1, realtime=True, data_dir=data_dir, token=TOKEN)
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=0, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.05)
-    return server, thread, f"http://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """``detect2grasp serve`` in its own process; returns once it answers its health check."""
+    port = free_port()
+    exe = Path(sys.executable).with_name("detect2grasp")
+    cmd = [str(exe), "serve", "--seed", "1", "--port", str(port), "--data-dir", str(data_dir), "--token", TOKEN]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the console exited with {proc.returncode} before it answered: {' '.join(cmd)}")
+        try:
+            if httpx.get(url + "/api/health", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the console did not answer within 120 s")
+
+
+async def wait_idle(c: httpx.AsyncClient, timeout_s: float = 120.0) -> None:
+    """Until no trial runs (a trial started by an earlier round may still be servoing)."""
+    deadline = time.monotonic() + timeout_s
+    while (await c.get("/api/state")).json()["busy"]:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the console stayed busy for {timeout_s:.0f} s")
+        await asyncio.sleep(0.2)
+
+
+async def start_trial(c: httpx.AsyncClient) -> None:
+    """Select ripe berries, most confident first, until one has a plan; approve it (scans if nothing is known)."""
+    await wait_idle(c)
+    berries = (await c.get("/api/berries")).json() or (await c.post("/api/scan")).json()["berries"]
+    for b in sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"]):
+        r = await c.post("/api/targets", json={"berry_id": b["id"]})
+        r.raise_for_status()
+        plan = r.json()
+        if plan["status"] == "proposed":
+            (await c.post(f"/api/plans/{plan['id']}/approve")).raise_for_status()
+            return
+    raise RuntimeError("no reachable ripe berry to run a trial on")
 
 
 async def mjpeg_fps(url: str, clients: int, seconds: float) -> list[float]:
@@ -68,18 +109,33 @@ async def mjpeg_fps(url: str, clients: int, seconds: float) -> list[float]:
         return list(await asyncio.gather(*(one(client) for _ in range(clients))))
 
 
+async def mjpeg_fps_during_trials(url: str, seconds: float) -> float:
+    """Frames per second one MJPEG client receives while trials run one after another (the arm servoing)."""
+    async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
+        await start_trial(c)
+        done = asyncio.Event()
+
+        async def keep_busy() -> None:
+            while not done.is_set():
+                if not (await c.get("/api/state")).json()["busy"]:
+                    await start_trial(c)
+                await asyncio.sleep(0.1)
+
+        busy = asyncio.create_task(keep_busy())
+        try:
+            fps = (await mjpeg_fps(url, 1, seconds))[0]
+        finally:
+            done.set()
+            await busy
+        await c.post("/api/stop")
+    return fps
+
+
 async def scene_updates_per_s(url: str, seconds: float) -> float:
     """Websocket messages per second through the relay while the arm moves (viser sends only what changed)."""
     async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
         await c.post("/api/view/overview")
-        state = (await c.get("/api/state")).json()
-        if state["current_plan"] is None or state["current_plan"]["status"] != "proposed":
-            berries = (await c.get("/api/berries")).json() or (await c.post("/api/scan")).json()["berries"]
-            for b in sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"]):
-                if (await c.post("/api/targets", json={"berry_id": b["id"]})).json()["status"] == "proposed":
-                    break
-        plan = (await c.get("/api/state")).json()["current_plan"]
-        await c.post(f"/api/plans/{plan['id']}/approve")
+        await start_trial(c)
     ws_url = url.replace("http", "ws") + "/viser/ws"
     async with websockets.connect(
         ws_url, additional_headers=AUTH, subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
@@ -104,15 +160,8 @@ async def api_latency_during_trial(url: str, seconds: float, rate_hz: float = 50
     """GET /api/state at ``rate_hz`` while trials run (started one after another); latencies in ms."""
     latencies: list[float] = []
     async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
-        berries = (await c.post("/api/scan")).json()["berries"]
-        candidates = sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"])
-
-        async def start_trial() -> bool:
-            for b in candidates:
-                plan = (await c.post("/api/targets", json={"berry_id": b["id"]})).json()
-                if plan["status"] == "proposed":
-                    return (await c.post(f"/api/plans/{plan['id']}/approve")).status_code == 202
-            return False
+        await wait_idle(c)
+        await c.post("/api/scan")
 
         async def one() -> None:
             t = time.perf_counter()
@@ -120,14 +169,14 @@ async def api_latency_during_trial(url: str, seconds: float, rate_hz: float = 50
             r.raise_for_status()
             latencies.append((time.perf_counter() - t) * 1000)
 
-        assert await start_trial(), "no reachable berry to run a trial on"
+        await start_trial(c)
         tasks = []
         t0 = time.monotonic()
         k = 0
         while time.monotonic() - t0 < seconds:
             state = (await c.get("/api/state")).json() if k % 25 == 0 else None
             if state is not None and not state["busy"]:
-                await start_trial()
+                await start_trial(c)
             tasks.append(asyncio.create_task(one()))
             k += 1
             await asyncio.sleep(max(0.0, t0 + k / rate_hz - time.monotonic()))
@@ -142,21 +191,26 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=8.0)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        server, thread, url = start_server(Path(tmp))
+        proc, url = start_server(Path(tmp))
         try:
             one = [statistics.median(asyncio.run(mjpeg_fps(url, 1, args.seconds))) for _ in range(args.repeats)]
             five = [min(asyncio.run(mjpeg_fps(url, 5, args.seconds))) for _ in range(args.repeats)]
+            servoing = [asyncio.run(mjpeg_fps_during_trials(url, args.seconds)) for _ in range(args.repeats)]
             scene = [asyncio.run(scene_updates_per_s(url, args.seconds)) for _ in range(args.repeats)]
             lat_runs = [asyncio.run(api_latency_during_trial(url, args.seconds)) for _ in range(args.repeats)]
         finally:
-            server.should_exit = True
-            thread.join(timeout=30)
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
     p50 = statistics.median(statistics.median(r) for r in lat_runs)
     p99 = statistics.median(statistics.quantiles(r, n=100)[98] for r in lat_runs)
     print(f"tip frames/s, one MJPEG client:            {statistics.median(one):.1f}   (target >= 25)")
     print(f"tip frames/s, slowest of five clients:     {statistics.median(five):.1f}   (target >= 15)")
+    print(f"tip frames/s, one client during trials:    {statistics.median(servoing):.1f}   (target >= 25)")
     scene_fps = statistics.median(scene)
-    print(f"viser websocket frames/s during a trial:   {scene_fps:.1f}   (batched; joints sent at 30 Hz)")
+    print(f"viser websocket frames/s during a trial:   {scene_fps:.1f}   (batched messages)")
     print(f"GET /api/state at 50/s during a trial:     median {p50:.1f} ms, p99 {p99:.1f} ms   (target p99 < 50 ms)")
     print(f"({args.repeats} repeats of {args.seconds:.0f} s; {sum(len(r) for r in lat_runs)} API requests)")
 
