@@ -3,14 +3,15 @@
 Measures, each as the median over ``--repeats`` runs:
 - tip frames per second reaching MJPEG clients (what the page's <img> reads), with one client and five at once
   while the arm is still, and with one client while trials run (the view an operator watches the servo in);
-- scene updates per second reaching a 3D client through the viser relay (the joints stream at 25 Hz);
+- joint updates per second reaching a 3D client through the viser relay while the arm moves (decoded from
+  viser's own wire format; the console sends them at 25 Hz);
 - API latency (median, 99th percentile) of GET /api/state at 50 requests per second while a trial runs.
 
 The console runs as users run it, ``detect2grasp serve`` in a process of its own; the clients (standing in
 for browsers and scripts) run in this one.
 
 Run: ``.venv/bin/python bench/console.py [--repeats 3] [--seconds 8]``. Targets (issue 5): >= 25 fps for one
-browser, >= 15 fps each for five, API p99 < 50 ms at 50 requests/s during a trial.
+browser, >= 15 fps each for five, joints at >= 20 Hz, API p99 < 50 ms at 50 requests/s during a trial.
 """
 
 from __future__ import annotations
@@ -28,8 +29,10 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
 
 import httpx  # noqa: E402
+import msgspec  # noqa: E402
 import viser  # noqa: E402
 import websockets  # noqa: E402
+import zstandard  # noqa: E402
 
 TOKEN = "bench"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -131,29 +134,56 @@ async def mjpeg_fps_during_trials(url: str, seconds: float) -> float:
     return fps
 
 
-async def scene_updates_per_s(url: str, seconds: float) -> float:
-    """Websocket messages per second through the relay while the arm moves (viser sends only what changed)."""
+def viser_messages(frame: bytes) -> list[dict]:
+    """The messages in one viser websocket frame: two little-endian sizes, zstd-compressed msgpack, then binary
+    buffers (msgspec and zstandard come with viser)."""
+    n_inner = int.from_bytes(frame[:8], "little")
+    n_compressed = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + n_compressed], max_output_size=n_inner)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+async def joint_updates_per_s(url: str, seconds: float) -> float:
+    """Orientation updates per second of the busiest arm link frame reaching a 3D client through the relay,
+    counted only over the time the arm moves (a still arm sends nothing)."""
     async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
         await c.post("/api/view/overview")
         await start_trial(c)
-    ws_url = url.replace("http", "ws") + "/viser/ws"
-    async with websockets.connect(
-        ws_url, additional_headers=AUTH, subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
-        max_size=None,
-    ) as ws:  # fmt: skip
-
-        async def count(duration_s: float) -> int:
-            n, t_end = 0, time.monotonic() + duration_s
+        ws_url = url.replace("http", "ws") + "/viser/ws"
+        async with websockets.connect(
+            ws_url, additional_headers=AUTH, subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
+            max_size=None,
+        ) as ws:  # fmt: skip
+            counts: dict[str, int] = {}
+            moving_s, t_end = 0.0, time.monotonic() + seconds
+            last = time.monotonic()
+            state_task = asyncio.create_task(c.get("/api/state"))
+            moving = False
             while (left := t_end - time.monotonic()) > 0:
                 try:
-                    await asyncio.wait_for(ws.recv(), left)
+                    frame = await asyncio.wait_for(ws.recv(), min(left, 0.1))
                 except TimeoutError:
-                    break
-                n += 1
-            return n
-
-        await count(1.0)  # the initial scene arrives first
-        return await count(seconds) / seconds
+                    frame = None
+                now = time.monotonic()
+                if moving:
+                    moving_s += now - last
+                last = now
+                if state_task.done():
+                    moving = bool(state_task.result().json()["arm_moving"])
+                    state_task = asyncio.create_task(c.get("/api/state"))
+                if frame is None or not moving:
+                    continue
+                for m in viser_messages(frame if isinstance(frame, bytes) else frame.encode()):
+                    name = str(m.get("name", ""))
+                    if (
+                        m.get("type") == "SetOrientationMessage"
+                        and name.startswith("/robot/visual/")
+                        and "link" in name
+                    ):
+                        counts[name] = counts.get(name, 0) + 1
+            await state_task
+        await c.post("/api/stop")
+    return max(counts.values(), default=0) / moving_s if moving_s > 0 else 0.0
 
 
 async def api_latency_during_trial(url: str, seconds: float, rate_hz: float = 50.0) -> list[float]:
@@ -196,7 +226,7 @@ def main() -> None:
             one = [statistics.median(asyncio.run(mjpeg_fps(url, 1, args.seconds))) for _ in range(args.repeats)]
             five = [min(asyncio.run(mjpeg_fps(url, 5, args.seconds))) for _ in range(args.repeats)]
             servoing = [asyncio.run(mjpeg_fps_during_trials(url, args.seconds)) for _ in range(args.repeats)]
-            scene = [asyncio.run(scene_updates_per_s(url, args.seconds)) for _ in range(args.repeats)]
+            joints = [asyncio.run(joint_updates_per_s(url, args.seconds)) for _ in range(args.repeats)]
             lat_runs = [asyncio.run(api_latency_during_trial(url, args.seconds)) for _ in range(args.repeats)]
         finally:
             proc.terminate()
@@ -209,8 +239,8 @@ def main() -> None:
     print(f"tip frames/s, one MJPEG client:            {statistics.median(one):.1f}   (target >= 25)")
     print(f"tip frames/s, slowest of five clients:     {statistics.median(five):.1f}   (target >= 15)")
     print(f"tip frames/s, one client during trials:    {statistics.median(servoing):.1f}   (target >= 25)")
-    scene_fps = statistics.median(scene)
-    print(f"viser websocket frames/s during a trial:   {scene_fps:.1f}   (batched messages)")
+    joint_hz = statistics.median(joints)
+    print(f"joint updates/s in the 3D scene (moving):  {joint_hz:.1f}   (target >= 20)")
     print(f"GET /api/state at 50/s during a trial:     median {p50:.1f} ms, p99 {p99:.1f} ms   (target p99 < 50 ms)")
     print(f"({args.repeats} repeats of {args.seconds:.0f} s; {sum(len(r) for r in lat_runs)} API requests)")
 

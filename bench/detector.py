@@ -1,7 +1,8 @@
 """Benchmark the detectors: per-frame latency at the tip camera's 320x240 and the base camera's 640x480.
 
 Run: ``.venv/bin/python bench/detector.py [--repeats 5] [--frames 40]``. The learned detector and the
-colour baseline run side by side on the same simulator frames; medians over repeats of each statistic.
+colour baseline run side by side on the same simulator frames; medians over repeats of each statistic. The tip
+frame is also timed at the servo's input size (``TIP_MAX_SIDE_PX``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from perception.color import ColorDetector  # noqa: E402
-from perception.learned import DEFAULT_WEIGHTS, LearnedDetector  # noqa: E402
+from perception.learned import DEFAULT_WEIGHTS, TIP_MAX_SIDE_PX, LearnedDetector  # noqa: E402
 from perception.metrics import latency_ms  # noqa: E402
 
 
@@ -44,11 +45,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    detectors = [LearnedDetector(args.weights), ColorDetector()]
+    learned, color = LearnedDetector(args.weights), ColorDetector()
+    servo = LearnedDetector(args.weights, max_side_px=TIP_MAX_SIDE_PX)
     images = frames()
+    rows = [
+        ("320x240 (tip)", [learned, color]),
+        (f"320x240 at {TIP_MAX_SIDE_PX}", [servo]),  # what the servo runs (perception.learned.TIP_MAX_SIDE_PX)
+        ("640x480 (base)", [learned, color]),
+    ]
     print(f"{'resolution':16s} {'detector':10s} {'median ms':>10s} {'p95 ms':>8s} {'boxes':>6s}")
     print("-" * 54)
-    for res, image in images.items():
+    for res, detectors in rows:
+        image = images["320x240 (tip)" if res.startswith("320") else "640x480 (base)"]
         for det in detectors:
             runs = [latency_ms(lambda d=det, im=image: d.detect(im), repeats=args.frames) for _ in range(args.repeats)]
             med = statistics.median(r[0] for r in runs)

@@ -15,6 +15,10 @@ from perception.train import load_weights
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "berrynet.pt"
 DEFAULT_MAX_SIDE_PX = 640
 """Images larger than this are letterboxed down to it; camera frames (320x240, 640x480) run at their own size."""
+TIP_MAX_SIDE_PX = 160
+"""The tip camera's frames are letterboxed to this for the servo: close up a berry spans 20 px or more even at
+half size, and the detector costs a quarter (measured over 20 simulated harvest trials: no trial lost, 3 more
+reached; bench/detector.py times both sizes)."""
 DEFAULT_THRESHOLD = 0.3
 """Operating threshold on the heatmap score (the model card reports precision and recall there)."""
 
@@ -38,6 +42,11 @@ class LearnedDetector:
         self.threshold = threshold
         if threads is not None:
             torch.set_num_threads(threads)
+
+    @classmethod
+    def for_tip_camera(cls, weights: Path = DEFAULT_WEIGHTS) -> LearnedDetector:
+        """The same weights at the servo's input size (``TIP_MAX_SIDE_PX``)."""
+        return cls(weights, max_side_px=TIP_MAX_SIDE_PX)
 
     def detect(self, image_rgb: NDArray[np.uint8], threshold: float | None = None) -> list[Detection]:
         """Boxes in the image's own pixels; any size of image (letterboxed to at most ``max_side_px``)."""

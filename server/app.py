@@ -87,8 +87,9 @@ class Console:
         token = auth.load_or_create_token(settings.data_dir, settings.token)
         session = RobotSession.create(settings)
         store = Store(settings.data_dir)
-        detector = LearnedDetector()
-        service = ConsoleService(settings, session, store, detector, judge=sim_judge(session))
+        service = ConsoleService(
+            settings, session, store, LearnedDetector(), LearnedDetector.for_tip_camera(), judge=sim_judge(session)
+        )
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):
             server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
@@ -143,7 +144,14 @@ class Console:
         """Joint states to the 3D scene at ``joint_update_hz`` until ``stop``, on a thread of its own (not the
         event loop, which must stay free for requests); only joints that moved are sent."""
         period = 1.0 / self.settings.joint_update_hz
-        while not stop.wait(period):
+        due = time.monotonic()
+        while True:
+            due += period
+            late = time.monotonic() - due
+            if late > 0:
+                due += late  # fell behind (a busy CPU): carry on from now rather than burst to catch up
+            if stop.wait(max(0.0, -late)):
+                return
             try:
                 self.scene.update_joints(self.session.joint_positions())
             except Exception:  # a broken viewer must not end the stream for good

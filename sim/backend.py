@@ -56,9 +56,11 @@ class SimArm:
     lock: threading.RLock
 
     def joint_state(self) -> JointState:
-        with self.lock:
-            j = self.world.arm.joints
-            return JointState(ARM_JOINTS, j.q.copy(), j.qd.copy(), self.world.time_s)
+        # Lock-free, like the other reads here: the controller replaces its arrays each step rather than
+        # writing into them, so a reader (the console's request handlers) never waits for a physics step or a
+        # render; the pybullet calls themselves stay under the lock.
+        j = self.world.arm.joints
+        return JointState(ARM_JOINTS, j.q.copy(), j.qd.copy(), self.world.time_s)
 
     def move_to_joints(self, q_rad: FloatArray, speed_scale: float = 1.0) -> None:
         q = np.asarray(q_rad, float)
@@ -93,8 +95,7 @@ class SimArm:
             return bool(np.all(f.q > f.upper - 1e-4)) and not f.moving
 
     def is_moving(self) -> bool:
-        with self.lock:
-            return self.world.arm.joints.moving
+        return self.world.arm.joints.moving
 
     def fault(self) -> str | None:
         return None
@@ -106,17 +107,15 @@ class SimPanTilt:
     lock: threading.RLock
 
     def angles(self) -> tuple[float, float]:
-        with self.lock:
-            reported = self.world.pan_tilt.q + self.world.truth.pan_tilt_offset_rad
-            return float(reported[0]), float(reported[1])
+        reported = self.world.pan_tilt.q + self.world.truth.pan_tilt_offset_rad
+        return float(reported[0]), float(reported[1])
 
     def move_to(self, pan_rad: float, tilt_rad: float) -> None:
         with self.lock:
             self.world.pan_tilt.move_to(np.array([pan_rad, tilt_rad]) - self.world.truth.pan_tilt_offset_rad)
 
     def is_moving(self) -> bool:
-        with self.lock:
-            return self.world.pan_tilt.moving
+        return self.world.pan_tilt.moving
 
 
 @dataclass

@@ -283,8 +283,8 @@ def run_experiment(
     from perception.learned import LearnedDetector
 
     scenario = get_scenario(scenario_name)
+    tip_detector = tip_detector or (detector if detector is not None else LearnedDetector.for_tip_camera())
     detector = detector or LearnedDetector()
-    tip_detector = tip_detector or detector
     harvester = Harvester(scenario, detector, tip_detector, cfg)
     records: list[TrialRecord] = []
     bar = tqdm(placements_for(trials, seed), disable=not progress, unit="trial", desc=f"harvest {scenario.name}")

@@ -107,6 +107,9 @@ class SimWorld:
             pb.setJointMotorControl2(self.robot, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=self.client)
         for j in [-1, *self.joint_index.values()]:
             pb.setCollisionFilterGroupMask(self.robot, j, GROUP_ROBOT, -1, physicsClientId=self.client)
+            pb.changeDynamics(
+                self.robot, j, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=self.client
+            )
         lower, upper = self.model.limits(ARM_JOINTS)
         self.arm = ArmController(
             self.kinematics,
@@ -239,7 +242,12 @@ class SimWorld:
             childFrameOrientation=quat, physicsClientId=c,
         )  # fmt: skip
         pb.changeConstraint(cid, maxForce=self.scene.leaf_hold_force_n * 40, physicsClientId=c)
-        pb.changeDynamics(body, -1, linearDamping=0.9, angularDamping=0.9, physicsClientId=c)
+        # A leaf at rest falls asleep (Bullet skips it until something touches it): resting leaves are most of
+        # a step's cost. The robot itself never sleeps, so its touch always wakes a leaf.
+        pb.changeDynamics(
+            body, -1, linearDamping=0.9, angularDamping=0.9, activationState=pb.ACTIVATION_STATE_ENABLE_SLEEPING,
+            physicsClientId=c,
+        )  # fmt: skip
         return int(body)
 
     def _sample_calibration_error(self) -> None:

@@ -143,3 +143,33 @@ def test_contact_with_a_stem_is_reported(world: SimWorld) -> None:
         world.step()
     kinds = {c.kind for c in world.contacts}
     assert kinds & {"main", "peduncle", "petiole", "pedicel", "leaf", "berry"}, kinds
+
+
+def test_a_sleeping_leaf_wakes_when_the_gripper_pushes_it(world: SimWorld) -> None:
+    # Resting leaves fall asleep (the physics skips them); the robot's touch must still be seen and move them.
+    import pybullet as pb
+
+    from robot.transforms import look_at
+
+    world.advance(3.0)  # long enough for Bullet to put resting leaves to sleep
+    reach = []
+    for body, leaf in zip(world._leaf_bodies, world.truth.layout.leaves, strict=True):
+        for lf in leaf.leaflets:
+            start = lf.center_m + np.array([0.0, -0.10, 0.0])
+            result = world.kinematics.ik(
+                look_at(start, lf.center_m, np.array([0.0, 0.0, 1.0])), q_seed=world.arm.joints.q
+            )
+            if result.ok:
+                reach.append((float(lf.center_m[1]), body, result.q))
+    assert reach, "no leaflet in reach of the arm in this layout"
+    _, body, q = min(reach, key=lambda r: r[0])
+    p0 = np.asarray(pb.getBasePositionAndOrientation(body, physicsClientId=world.client)[0])
+    world.arm.move_to(q)
+    world.advance(6.0)
+    for _ in range(int(1.5 / world.dt)):
+        world.arm.set_tip_twist(np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0]))
+        world.step()
+    world.advance(0.5)
+    p1 = np.asarray(pb.getBasePositionAndOrientation(body, physicsClientId=world.client)[0])
+    assert any(c.kind == "leaf" for c in world.contacts)
+    assert np.linalg.norm(p1 - p0) > 1e-3  # pushed aside, not passed through
