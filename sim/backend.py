@@ -175,7 +175,8 @@ class SimTipCamera:
             K = self.intrinsics
             T = self.world.T_base_frame("tip_camera_optical")
             light = self.world.scene.lighting
-            result = render_scaled(self.world.client, T, K, cfg.near_m, cfg.far_m, light, cfg.render_scale)
+            with self.world.leaves_outside_hidden(T, K, cfg.near_m, cfg.far_m):
+                result = render_scaled(self.world.client, T, K, cfg.near_m, cfg.far_m, light, cfg.render_scale)
         rng = np.random.default_rng([self.world.seed, 2, index])
         image = tip_camera_image(auto_exposure(result.rgb, self.world.scene.lighting), cfg, rng)
         self._cache = (TipFrame(image, index / cfg.rate_hz, index), result)

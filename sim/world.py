@@ -7,12 +7,15 @@ backend in sim/backend.py, which implements robot/'s interfaces.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as pb
 
+from perception.camera import Intrinsics
 from robot.description import URDF_PATH
 from robot.kinematics import ArmKinematics
 from robot.limits import LITE6_LIMITS, ArmLimits
@@ -132,6 +135,8 @@ class SimWorld:
         self.truth = WorldTruth(layout=grow_row(scene.row, p_cam, self.rng))
         self._stems_of: dict[int, list[Stem]] = {}
         self._leaf_bodies: list[int] = []
+        self._leaf_reach_m: list[float] = []
+        """How far each leaf's mesh reaches from its body's origin (a bounding sphere for view culling)."""
         self._at_rest = False
         """Nothing moves: the robot holds still and every leaf has come to rest (see ``step``)."""
         self._sample_calibration_error()
@@ -233,6 +238,7 @@ class SimWorld:
             collisionFramePositions=positions, collisionFrameOrientations=orientations, physicsClientId=c,
         )  # fmt: skip
         vis = self._visual(pb.GEOM_MESH, leaf.leaflets[0].color, **mesh.as_kwargs())
+        self._leaf_reach_m.append(float(np.linalg.norm(np.asarray(mesh.vertices), axis=1).max()))
         mass = 0.004 + 0.002 * len(leaf.leaflets)
         body = pb.createMultiBody(mass, col, vis, pos.tolist(), quat, physicsClientId=c)
         pb.setCollisionFilterGroupMask(body, -1, GROUP_LEAF, GROUP_ROBOT, physicsClientId=c)
@@ -338,6 +344,39 @@ class SimWorld:
             self.contacts.append(
                 Contact(self.time_s, self.link_name.get(cp[3], "?"), kind, obj, float(cp[9]), max(-float(cp[8]), 0.0))
             )
+
+    @contextlib.contextmanager
+    def leaves_outside_hidden(
+        self, T_base_optical: FloatArray, K: Intrinsics, near_m: float, far_m: float
+    ) -> Iterator[int]:
+        """Make the leaves wholly outside a camera's view transparent while it renders. The CPU renderer pays
+        for every triangle of every shape, seen or not, but skips transparent shapes; what is outside the view
+        cannot change the image, so the image is the same (colours are restored after). Yields how many."""
+        R, t = T_base_optical[:3, :3], T_base_optical[:3, 3]
+        tan_x = max(K.cx_px, K.width_px - K.cx_px) / K.fx_px
+        tan_y = max(K.cy_px, K.height_px - K.cy_px) / K.fy_px
+        c = self.client
+        origins = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in self._leaf_bodies])
+        hidden: list[tuple[int, list[float]]] = []
+        if len(origins):
+            p = (origins - t) @ R  # into the optical frame: x right, y down, z forward
+            r = np.asarray(self._leaf_reach_m)
+            x, y, z = np.abs(p[:, 0]), np.abs(p[:, 1]), p[:, 2]
+            outside = (
+                (z + r < near_m)
+                | (z - r > far_m)
+                | ((x - z * tan_x) / math.hypot(1.0, tan_x) > r)
+                | ((y - z * tan_y) / math.hypot(1.0, tan_y) > r)
+            )
+            for body in np.asarray(self._leaf_bodies)[outside]:
+                rgba = list(pb.getVisualShapeData(int(body), physicsClientId=c)[0][7])
+                pb.changeVisualShape(int(body), -1, rgbaColor=[*rgba[:3], 0.0], physicsClientId=c)
+                hidden.append((int(body), rgba))
+        try:
+            yield len(hidden)
+        finally:
+            for body, rgba in hidden:
+                pb.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=c)
 
     def stems_of(self, body: int) -> list[Stem]:
         """The stems a plant's stem body is made of (empty for any other body)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from perception.camera import Intrinsics
 from robot.limits import LITE6_LIMITS
 from sim.config import SCENES, get_scene
 from sim.world import SimWorld
@@ -173,3 +174,18 @@ def test_a_sleeping_leaf_wakes_when_the_gripper_pushes_it(world: SimWorld) -> No
     p1 = np.asarray(pb.getBasePositionAndOrientation(body, physicsClientId=world.client)[0])
     assert any(c.kind == "leaf" for c in world.contacts)
     assert np.linalg.norm(p1 - p0) > 1e-3  # pushed aside, not passed through
+
+
+def test_hiding_leaves_outside_the_view_leaves_the_tip_image_unchanged(world: SimWorld) -> None:
+    from sim.render import render
+
+    cfg = world.scene.tip_camera
+    K = Intrinsics.from_horizontal_fov(cfg.width_px, cfg.height_px, np.radians(cfg.hfov_deg))
+    T = world.T_base_frame("tip_camera_optical")
+    plain = render(world.client, T, K, cfg.near_m, cfg.far_m, world.scene.lighting)
+    with world.leaves_outside_hidden(T, K, cfg.near_m, cfg.far_m) as n_hidden:
+        culled = render(world.client, T, K, cfg.near_m, cfg.far_m, world.scene.lighting)
+    after = render(world.client, T, K, cfg.near_m, cfg.far_m, world.scene.lighting)
+    assert n_hidden > 0  # the test means something: some leaves were out of view
+    assert np.array_equal(plain.rgb, culled.rgb) and np.array_equal(plain.body, culled.body)
+    assert np.array_equal(plain.rgb, after.rgb)  # colours restored
