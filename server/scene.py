@@ -64,9 +64,10 @@ class ConsoleScene:
         """Move the robot to joint values ``q`` (by joint name; missing joints at 0).
 
         Each joint's frame in the scene holds the joint's own transform (parent link to child link), so only
-        the frames of joints whose value changed are sent, each from its URDF origin and axis: a few dozen
-        microseconds instead of forward kinematics of the whole tree per update (viser's ``update_cfg``,
-        kept as the fallback should its frame list change shape).
+        the frames of joints whose value changed are sent, each from its URDF origin and axis, and only the part
+        that moves (a revolute joint's orientation, a prismatic one's position): about half of viser's
+        ``update_cfg``, which runs forward kinematics of the whole tree and sets every frame (kept as the
+        fallback should its frame list change shape).
         """
         frames = getattr(self.urdf, "_joint_frames", None)
         joints = getattr(self.urdf, "_joint_map_values", None)
@@ -82,15 +83,22 @@ class ConsoleScene:
             value = q.get(joint.mimic.joint, 0.0) * joint.mimic.multiplier + joint.mimic.offset if joint.mimic else (
                 q.get(joint.name, 0.0)
             )  # fmt: skip
-            if self._last_q.get(id(frame)) == value:
+            first = id(frame) not in self._last_q
+            if not first and self._last_q[id(frame)] == value:
                 continue
             self._last_q[id(frame)] = value
-            self._set_frame(frame, joint.origin @ _joint_motion(joint.type, np.asarray(joint.axis, float), value))
+            T = (np.eye(4) if joint.origin is None else joint.origin) @ _joint_motion(
+                joint.type, np.asarray(joint.axis, float), value
+            )
+            prismatic = joint.type == "prismatic"
+            self._set_frame(frame, T, rotation=first or not prismatic, translation=first or prismatic)
 
-    def _set_frame(self, frame: Any, T: FloatArray | None) -> None:
+    def _set_frame(self, frame: Any, T: FloatArray | None, rotation: bool = True, translation: bool = True) -> None:
         T = np.eye(4) if T is None else T
-        frame.wxyz = vtf.SO3.from_matrix(T[:3, :3]).wxyz
-        frame.position = T[:3, 3]
+        if rotation:
+            frame.wxyz = vtf.SO3.from_matrix(T[:3, :3]).wxyz
+        if translation:
+            frame.position = T[:3, 3]
 
     # ----------------------------------------------------------------- berries and plans
     def show_berries(self, berries: list[dict[str, Any]]) -> None:
