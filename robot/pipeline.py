@@ -322,8 +322,11 @@ class Pipeline:
                 raise TrialFailed(FailureCause.COLLISION, f"arm fault on the way to the {what}: {fault}")
             self._tick(0.02)
 
-    def _tip_detections(self) -> tuple[list[Detection], int, int, int]:
+    def _tip_detections(self, skip_index: int | None = None) -> tuple[list[Detection], int, int, int] | None:
+        """The newest tip frame's detections (published with the frame); None if it is ``skip_index`` again."""
         frame = self.backend.tip_camera.latest()
+        if frame.index == skip_index:
+            return None
         self._tip_image = frame.image
         h, w = frame.image.shape[:2]
         dets = self.tip_detector.detect(frame.image)
@@ -346,7 +349,9 @@ class Pipeline:
         period = 1.0 / self.backend.tip_camera.rate_hz
         for _ in range(max(1, round(self.config.search.dwell_s / period))):
             self._tick(period)
-            dets, w, _, _ = self._tip_detections()
+            found = self._tip_detections()
+            assert found is not None
+            dets, w, _, _ = found
             near = [
                 (float(np.hypot(*(np.asarray(d.center_px) - expected))), d)
                 for d in dets
@@ -389,11 +394,11 @@ class Pipeline:
         last_index = -1
         while True:
             self._check_deadline()
-            dets, w, h, index = self._tip_detections()
-            if index == last_index:  # no new frame yet
+            found = self._tip_detections(skip_index=last_index)
+            if found is None:  # no new frame yet
                 self._tick(period / 4)
                 continue
-            last_index = index
+            dets, w, h, last_index = found
             outcome.servo_frames += 1
             cmd = servo.step(dets, w, h, period, refine=partial(refine_to_disc, self._tip_image))
             self._publish(

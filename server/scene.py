@@ -143,6 +143,9 @@ class ConsoleScene:
             faces = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
             color = (60, 170, 255) if plan["status"] == "proposed" else (230, 80, 80)
             scene.add_mesh_simple("/plan/plane", verts, faces, color=color, opacity=0.45, side="double")
+            # Its outline, so the plane reads from any angle (edge-on a translucent polygon all but vanishes).
+            edges = np.stack([verts, np.roll(verts, -1, axis=0)], axis=1)
+            scene.add_line_segments("/plan/plane_edge", edges, colors=color, thickness=0.003)
         line = plan.get("approach_line_m")
         if line is not None:
             scene.add_line_segments(
@@ -159,7 +162,7 @@ class ConsoleScene:
         if self._ghost is not None:
             self._ghost.remove()
             self._ghost = None
-        for name in ("/plan/plane", "/plan/line"):
+        for name in ("/plan/plane", "/plan/plane_edge", "/plan/line"):
             self.server.scene.remove_by_name(name)
 
     def show_tip_frustum(self, T_base_tip: FloatArray, image: np.ndarray, hfov_rad: float) -> None:

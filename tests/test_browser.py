@@ -82,6 +82,10 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                     break
             assert plan is not None and plan["status"] == "proposed", "no reachable berry among the first six"
             page.get_by_test_id("overview").click()
+            # viser's notice about software WebGL would cover a corner of the picture: close it if shown.
+            notice = page.frame_locator("#scene").locator(".mantine-Notification-closeButton")
+            for i in range(notice.count()):
+                notice.nth(i).dispatch_event("click")  # no actionability wait: the toast may be sliding in
             time.sleep(5.0)
             page.screenshot(path=str(ARTIFACTS / "console.png"))
             # Approve from the page and watch the trial finish.
