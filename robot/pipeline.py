@@ -388,7 +388,9 @@ class Pipeline:
         cfg = self.config.servo
         arm, kin = self.backend.arm, self.planner.kinematics
         K = self.backend.tip_camera.intrinsics
-        servo = Servo(cfg, focal_px=K.fx_px)
+        plan = self.current_plan
+        berry = self.berries.get(plan.berry_id) if plan is not None and plan.berry_id in self.berries else None
+        servo = Servo(cfg, focal_px=K.fx_px, diameter_m=None if berry is None else 2.0 * berry.radius_m)
         servo.lock(target)
         period = 1.0 / self.backend.tip_camera.rate_hz  # one step per tip frame
         last_index = -1

@@ -21,14 +21,14 @@ def view(p_cam: np.ndarray, radius: float = 0.0125, label: str = "ripe") -> Dete
     return Detection(u - r, v - r, u + r, v + r, 0.9, label)
 
 
-def run(servo: Servo, p0: np.ndarray, hidden=lambda t: False, others=(), steps: int = 900):  # type: ignore[no-untyped-def]
+def run(servo: Servo, p0: np.ndarray, hidden=lambda t: False, others=(), steps: int = 900, radius: float = 0.0125):  # type: ignore[no-untyped-def]
     """Integrate the commanded twist (translation only): the berry moves opposite to the camera."""
     p = p0.astype(float).copy()
     phases = []
     dt = 1 / 30
     for k in range(steps):
         t = k * dt
-        det = view(p)
+        det = view(p, radius)
         dets = [] if det is None or hidden(t) else [det]
         dets += [d for d in (view(p + o) for o in others) if d is not None]
         cmd = servo.step(dets, W, H, dt)
@@ -95,3 +95,17 @@ def test_the_detection_nearest_the_centre_wins_and_a_neighbour_does_not_capture_
     p, phases = run(servo, np.array([0.004, 0.0, 0.10]), others=[np.array([0.035, 0.0, 0.0])])
     assert phases[-1] == ServoPhase.REACHED
     assert abs(p[0]) < 0.004  # ended on the central berry, not its neighbour
+
+
+def test_a_measured_diameter_makes_small_and_large_berries_stop_at_the_same_distance() -> None:
+    sized = ServoConfig(measured_diameter_range_m=(0.018, 0.032))
+    typical_only = ServoConfig(measured_diameter_range_m=None)
+    stops = {}
+    for config in (typical_only, sized):
+        for radius in (0.010, 0.015):
+            servo = Servo(config, focal_px=F, diameter_m=2 * radius)
+            p, phases = run(servo, np.array([0.0, 0.0, 0.12]), radius=radius)
+            assert phases[-1] == ServoPhase.REACHED
+            stops[(config.measured_diameter_range_m is not None, radius)] = float(p[2])
+    assert abs(stops[(True, 0.010)] - stops[(True, 0.015)]) < 0.004
+    assert abs(stops[(False, 0.010)] - stops[(False, 0.015)]) > 0.01  # the typical size alone cannot
