@@ -157,7 +157,12 @@ async def joint_updates_per_s(url: str, seconds: float) -> float:
             counts: dict[str, int] = {}
             moving_s, t_end = 0.0, time.monotonic() + seconds
             last = time.monotonic()
-            state_task = asyncio.create_task(c.get("/api/state"))
+
+            async def poll_state() -> httpx.Response:
+                await asyncio.sleep(0.1)  # ten polls a second say when the arm moves; more would only load the server
+                return await c.get("/api/state")
+
+            state_task = asyncio.create_task(poll_state())
             moving = False
             while (left := t_end - time.monotonic()) > 0:
                 try:
@@ -170,7 +175,7 @@ async def joint_updates_per_s(url: str, seconds: float) -> float:
                 last = now
                 if state_task.done():
                     moving = bool(state_task.result().json()["arm_moving"])
-                    state_task = asyncio.create_task(c.get("/api/state"))
+                    state_task = asyncio.create_task(poll_state())
                 if frame is None or not moving:
                     continue
                 for m in viser_messages(frame if isinstance(frame, bytes) else frame.encode()):

@@ -53,10 +53,10 @@ class ServoConfig:
     creep_speed_m_s: float = 0.01
     creep_timeout_s: float = 1.2
     stop_box_fraction: float = 0.30
-    """Stop when the box's larger side spans this share of the image width: a 25 mm berry is then ~35 mm in
-    front of the camera, between the 40 mm fingers (they reach 10-50 mm ahead of it; a 30 mm berry stops at
-    ~42 mm, a 20 mm one at ~28 mm). Going no deeper than needed keeps the finger tips off what hangs behind
-    the fruit: over 40 simulated trials 0.34 (the grasp centre) reached 72.5%, 0.30 77.5%."""
+    """Stop when the box's larger side spans this share of the image width (for a berry of the typical size;
+    scaled by ``measured_diameter_range_m``): a 25 mm berry is then ~35 mm in front of the camera, between the
+    40 mm fingers (they reach 10-50 mm ahead of it). Going no deeper than needed keeps the finger tips off what
+    hangs behind the fruit: over 40 simulated trials 0.34 (the grasp centre) reached 72.5%, 0.30 77.5%."""
     near_box_fraction: float = 0.22
     """A berry lost after growing past this share is taken to be just ahead: creeping on reaches it."""
     typical_berry_diameter_m: float = 0.025

@@ -125,12 +125,12 @@ class TipPublisher:
         """A new frame; ``detections`` None: an idle frame (boxes from the last idle detection)."""
         with self._cond:
             self._frame = (image, detections, index)
-            self._cond.notify()
+            self._cond.notify_all()  # flush() may wait on the same condition: wake the worker too
 
     def keyframe(self, keyframe: _Keyframe) -> None:
         with self._cond:
             self._keyframes.append(keyframe)
-            self._cond.notify()
+            self._cond.notify_all()
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         """Wait until every submitted frame and keyframe is handled."""
@@ -142,7 +142,7 @@ class TipPublisher:
     def close(self) -> None:
         with self._cond:
             self._closed = True
-            self._cond.notify()
+            self._cond.notify_all()
         self._thread.join(timeout=5.0)
 
     def _run(self) -> None:
