@@ -10,8 +10,10 @@ Measures, each as the median over ``--repeats`` runs:
 The console runs as users run it, ``detect2grasp serve`` in a process of its own; the clients (standing in
 for browsers and scripts) run in this one.
 
-Run: ``.venv/bin/python bench/console.py [--repeats 3] [--seconds 8]``. Targets (issue 5): >= 25 fps for one
-browser, >= 15 fps each for five, joints at >= 20 Hz, API p99 < 50 ms at 50 requests/s during a trial.
+Run: ``.venv/bin/python bench/console.py [--repeats 3] [--seconds 8] [--backends sim,sim-inprocess]``
+(several backends are measured in turn, each round on a fresh console, so they see the same host load).
+Targets (issue 5): >= 25 fps for one browser, >= 15 fps each for five, joints at >= 20 Hz, API p99 < 50 ms at
+50 requests/s during a trial.
 """
 
 from __future__ import annotations
@@ -44,11 +46,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
+def start_server(data_dir: Path, backend: str = "sim") -> tuple[subprocess.Popen[bytes], str]:
     """``detect2grasp serve`` in its own process; returns once it answers its health check."""
     port = free_port()
     exe = Path(sys.executable).with_name("detect2grasp")
     cmd = [str(exe), "serve", "--seed", "1", "--port", str(port), "--data-dir", str(data_dir), "--token", TOKEN]
+    cmd += ["--backend", backend]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
@@ -220,34 +223,60 @@ async def api_latency_during_trial(url: str, seconds: float, rate_hz: float = 50
     return latencies
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--seconds", type=float, default=8.0)
-    args = ap.parse_args()
+def measure(backend: str, seconds: float) -> dict[str, float | list[float]]:
+    """One round of every measurement on a fresh console."""
     with tempfile.TemporaryDirectory() as tmp:
-        proc, url = start_server(Path(tmp))
+        proc, url = start_server(Path(tmp), backend)
         try:
-            one = [statistics.median(asyncio.run(mjpeg_fps(url, 1, args.seconds))) for _ in range(args.repeats)]
-            five = [min(asyncio.run(mjpeg_fps(url, 5, args.seconds))) for _ in range(args.repeats)]
-            servoing = [asyncio.run(mjpeg_fps_during_trials(url, args.seconds)) for _ in range(args.repeats)]
-            joints = [asyncio.run(joint_updates_per_s(url, args.seconds)) for _ in range(args.repeats)]
-            lat_runs = [asyncio.run(api_latency_during_trial(url, args.seconds)) for _ in range(args.repeats)]
+            return {
+                "one": statistics.median(asyncio.run(mjpeg_fps(url, 1, seconds))),
+                "five": min(asyncio.run(mjpeg_fps(url, 5, seconds))),
+                "servoing": asyncio.run(mjpeg_fps_during_trials(url, seconds)),
+                "joints": asyncio.run(joint_updates_per_s(url, seconds)),
+                "latency": asyncio.run(api_latency_during_trial(url, seconds)),
+            }
         finally:
             proc.terminate()
             try:
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    p50 = statistics.median(statistics.median(r) for r in lat_runs)
-    p99 = statistics.median(statistics.quantiles(r, n=100)[98] for r in lat_runs)
-    print(f"tip frames/s, one MJPEG client:            {statistics.median(one):.1f}   (target >= 25)")
-    print(f"tip frames/s, slowest of five clients:     {statistics.median(five):.1f}   (target >= 15)")
-    print(f"tip frames/s, one client during trials:    {statistics.median(servoing):.1f}   (target >= 25)")
-    joint_hz = statistics.median(joints)
-    print(f"joint updates/s in the 3D scene (moving):  {joint_hz:.1f}   (target >= 20)")
-    print(f"GET /api/state at 50/s during a trial:     median {p50:.1f} ms, p99 {p99:.1f} ms   (target p99 < 50 ms)")
-    print(f"({args.repeats} repeats of {args.seconds:.0f} s; {sum(len(r) for r in lat_runs)} API requests)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument(
+        "--backends", default="sim",
+        help="comma-separated console backends, measured in turn each round (e.g. sim,sim-inprocess)",
+    )  # fmt: skip
+    args = ap.parse_args()
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    runs: dict[str, list[dict[str, float | list[float]]]] = {b: [] for b in backends}
+    for r in range(args.repeats):
+        for b in backends:
+            runs[b].append(m := measure(b, args.seconds))
+            print(
+                f"round {r + 1} {b}: one {m['one']:.1f}, five {m['five']:.1f}, during trials {m['servoing']:.1f} fps, "
+                f"joints {m['joints']:.1f} Hz", file=sys.stderr, flush=True,
+            )  # fmt: skip
+    for b in backends:
+        rs = runs[b]
+
+        def med(key: str, rs: list[dict[str, float | list[float]]] = rs) -> float:
+            return statistics.median(float(r[key]) for r in rs)  # type: ignore[arg-type]
+
+        lat = [list(r["latency"]) for r in rs]  # type: ignore[call-overload]
+        p50 = statistics.median(statistics.median(x) for x in lat)
+        p99 = statistics.median(statistics.quantiles(x, n=100)[98] for x in lat)
+        print(f"backend {b}")
+        print(f"  tip frames/s, one MJPEG client:            {med('one'):.1f}   (target >= 25)")
+        print(f"  tip frames/s, slowest of five clients:     {med('five'):.1f}   (target >= 15)")
+        print(f"  tip frames/s, one client during trials:    {med('servoing'):.1f}   (target >= 25)")
+        print(f"  joint updates/s in the 3D scene (moving):  {med('joints'):.1f}   (target >= 20)")
+        print(f"  GET /api/state at 50/s during a trial:     median {p50:.1f} ms, p99 {p99:.1f} ms   (target < 50)")
+        print(f"  ({len(rs)} rounds of {args.seconds:.0f} s; {sum(len(x) for x in lat)} API requests)")
 
 
 if __name__ == "__main__":

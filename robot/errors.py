@@ -14,7 +14,11 @@ class URDFError(RobotError):
 class UnknownFrame(URDFError):
     def __init__(self, frame: str, known: list[str]) -> None:
         self.frame = frame
+        self.known = known
         super().__init__(f"no frame named {frame!r} in the robot description; known frames: {', '.join(sorted(known))}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, list[str]]]:  # so the error crosses process boundaries
+        return (type(self), (self.frame, self.known))
 
 
 class JointLimitViolation(RobotError):
@@ -27,6 +31,9 @@ class JointLimitViolation(RobotError):
             "clip the target or choose another IK solution"
         )
 
+    def __reduce__(self) -> tuple[type, tuple[str, float, float, float]]:
+        return (type(self), (self.joint, self.value_rad, self.lower_rad, self.upper_rad))
+
 
 class TargetOutOfWorkspace(RobotError):
     """A tip pose is farther from the shoulder than the arm can reach."""
@@ -37,6 +44,9 @@ class TargetOutOfWorkspace(RobotError):
             f"target is {distance_m:.3f} m from the shoulder but the arm reaches at most {max_reach_m:.3f} m; "
             "move the base closer or pick another target"
         )
+
+    def __reduce__(self) -> tuple[type, tuple[float, float]]:
+        return (type(self), (self.distance_m, self.max_reach_m))
 
 
 class ArmFault(RobotError):

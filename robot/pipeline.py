@@ -122,6 +122,7 @@ class Pipeline:
         self._t_selected: float | None = None
         self._p_override: dict[str, FloatArray] = {}
         self._tip_image: NDArray[np.uint8] = np.zeros((1, 1, 3), np.uint8)
+        self._shown_tip_index: int | None = None
 
     # ----------------------------------------------------------------- state
     @property
@@ -315,6 +316,7 @@ class Pipeline:
         t0 = self.backend.clock.now()
         self._tick(0.02)
         while arm.is_moving():
+            self._show_tip_view()
             if self.backend.clock.now() - t0 > self.config.move_timeout_s:
                 raise TrialFailed(FailureCause.TIMEOUT, f"the arm did not reach the {what} in time")
             fault = arm.fault()
@@ -330,11 +332,23 @@ class Pipeline:
         self._tip_image = frame.image
         h, w = frame.image.shape[:2]
         dets = self.tip_detector.detect(frame.image)
-        if self.events.has_subscribers:
+        shown, self._shown_tip_index = self._shown_tip_index == frame.index, frame.index
+        if self.events.has_subscribers and not shown:  # the servo's first step looks again at the finder's frame
             self._publish(
                 "tip_frame", {"index": frame.index, "image": frame.image, "detections": [d.as_list() for d in dets]}
             )
         return dets, w, h, frame.index
+
+    def _show_tip_view(self) -> None:
+        """While the arm moves or grasps (no detection needed), pass new tip frames on to whoever watches,
+        without boxes (``detections`` None), so a live view never freezes between servo phases."""
+        if not (self.config.use_tip_camera and self.events.has_subscribers):
+            return
+        frame = self.backend.tip_camera.latest()
+        if frame.index == self._shown_tip_index:
+            return
+        self._shown_tip_index = frame.index
+        self._publish("tip_frame", {"index": frame.index, "image": frame.image, "detections": None})
 
     def _find_target(self, plan: ApproachPlan) -> Detection | None:
         """The selected berry in the tip camera within a few frames: the ripe detection nearest to where the
@@ -349,8 +363,9 @@ class Pipeline:
         period = 1.0 / self.backend.tip_camera.rate_hz
         for _ in range(max(1, round(self.config.search.dwell_s / period))):
             self._tick(period)
-            found = self._tip_detections()
-            assert found is not None
+            found = self._tip_detections(skip_index=self._shown_tip_index)
+            if found is None:  # shown already while the arm arrived: look at the next one
+                continue
             dets, w, _, _ = found
             near = [
                 (float(np.hypot(*(np.asarray(d.center_px) - expected))), d)
@@ -453,10 +468,12 @@ class Pipeline:
         arm = self.backend.arm
         self._tick(0.02)  # let the arm settle from the stop
         while arm.is_moving():
+            self._show_tip_view()
             self._tick(0.01)
         arm.close_gripper()
         t0 = self.backend.clock.now()
         while not arm.gripper_closed():
+            self._show_tip_view()
             if self.backend.clock.now() - t0 > self.config.grasp_timeout_s:
                 raise TrialFailed(FailureCause.TIMEOUT, "the gripper did not close")
             self._tick(0.02)

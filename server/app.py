@@ -51,19 +51,19 @@ Judge = Callable[[str, list[float], float, str | None], tuple[str | None, float 
 
 def sim_judge(session: RobotSession) -> Judge | None:
     """In simulation the scorer decides a trial's automatic cause from ground truth."""
-    world = session.world
-    if world is None:
+    simulator = session.simulator
+    if simulator is None:
         return None
-    from sim.scorer import score
+    berries = simulator.layout().berries
 
     def judge(
         berry_id: str, p_base: list[float], since_s: float, cause: str | None
     ) -> tuple[str | None, float | None, str]:
         p = np.asarray(p_base)
-        truth = min(world.truth.layout.berries, key=lambda b: float(np.linalg.norm(b.center_m - p)))
+        truth = min(berries, key=lambda b: float(np.linalg.norm(b.center_m - p)))
         if np.linalg.norm(truth.center_m - p) > 0.02:
             return cause or "detection_failure", None, "no real berry within 2 cm of the selected estimate"
-        s = score(world, truth.id, since_s, cause)  # called while the trial still holds the clock
+        s = simulator.score(truth.id, since_s, cause)  # called while the trial still holds the clock
         return s.cause, s.final_error_m, s.detail
 
     return judge
@@ -102,8 +102,8 @@ class Console:
         service.publisher.on_image = console._update_frustum
         scene.update_joints(session.joint_positions())
         scene.show_point_cloud(session.scan())
-        if session.world is not None:
-            scene.show_plants(session.world.truth.layout, visible=False)
+        if session.simulator is not None:
+            scene.show_plants(session.simulator.layout(), visible=False)
         session.start()
         return console
 

@@ -36,7 +36,10 @@ app.command("harvest")(harvest_command)
 
 @app.command()
 def serve(
-    backend: Annotated[str, typer.Option(help="Robot backend: sim (pybullet).")] = "sim",
+    backend: Annotated[
+        str,
+        typer.Option(help="Robot backend: sim (pybullet in a process of its own) or sim-inprocess (in this one)."),
+    ] = "sim",
     scenario: Annotated[str, typer.Option("--scenario", "--scene", help="Simulated scene to load.")] = "base",
     seed: Annotated[int, typer.Option(help="Seed of the simulated world.")] = 1,
     host: Annotated[

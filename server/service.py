@@ -246,9 +246,12 @@ class ConsoleService:
     def _on_event(self, event: Event) -> None:
         if event.kind == "tip_frame":
             image, detections, index = event.data["image"], event.data["detections"], event.data["index"]
-            self.publisher.submit(image, detections, index)
+            # A trial's frames carry the boxes the servo saw on that very frame; frames seen while the arm
+            # moves or grasps (detections None) are shown without boxes rather than with stale ones.
+            self.publisher.submit(image, [] if detections is None else detections, index)
             self._frame_count += 1
-            if self._trial_id is not None and self._frame_count % KEYFRAME_EVERY == 0:
+            # Keyframes are training data with the detector's boxes: frames seen while moving have none.
+            if self._trial_id is not None and detections is not None and self._frame_count % KEYFRAME_EVERY == 0:
                 self.publisher.keyframe(_Keyframe(self._trial_id, index, event.time_s, image, detections))
             self._emit("tip_frame", {"index": index, "detections": detections})
         elif event.kind == "berries":  # the pipeline's own list lacks the console's berry states

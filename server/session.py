@@ -1,4 +1,4 @@
-"""One robot session: the backend, the simulated world behind it, and the thread that keeps time flowing."""
+"""One robot session: the backend, the simulator behind it (if any), and the thread that keeps time flowing."""
 
 from __future__ import annotations
 
@@ -7,26 +7,49 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from robot.interfaces import RGBDFrame, RobotBackend, TipFrame
 from robot.model import RobotModel
 from server.settings import Settings
-from sim.backend import make_sim_backend
-from sim.world import SimWorld
+from sim.backend import GroundTruth, make_sim_backend
+from sim.plants import PlantLayout
+from sim.process import make_sim_process_backend
+from sim.scorer import Score
 
 
-def _sim(settings: Settings) -> tuple[RobotBackend, SimWorld | None]:
-    return make_sim_backend(settings.scene, settings.seed, realtime=settings.realtime)
+class Simulator(Protocol):
+    """What the console asks a simulator besides the robot's interfaces (real hardware has none)."""
+
+    def layout(self) -> PlantLayout: ...
+
+    def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score: ...
+
+    def close(self) -> None: ...
 
 
-BACKENDS: dict[str, Callable[[Settings], tuple[RobotBackend, SimWorld | None]]] = {"sim": _sim}
+def _sim(settings: Settings) -> tuple[RobotBackend, Simulator | None]:
+    """The pybullet world in a process of its own (sim/process.py): its renders never stall the server."""
+    return make_sim_process_backend(settings.scene, settings.seed, realtime=settings.realtime)
+
+
+def _sim_inprocess(settings: Settings) -> tuple[RobotBackend, Simulator | None]:
+    """The pybullet world inside the server's process (simpler to debug, but it competes for the GIL)."""
+    backend, world = make_sim_backend(settings.scene, settings.seed, realtime=settings.realtime)
+    return backend, GroundTruth(world)
+
+
+BACKENDS: dict[str, Callable[[Settings], tuple[RobotBackend, Simulator | None]]] = {
+    "sim": _sim,
+    "sim-inprocess": _sim_inprocess,
+}
 """Backends this console can drive, by name; a real-hardware adapter registers its factory here."""
 
 
 @dataclass
 class RobotSession:
     backend: RobotBackend
-    world: SimWorld | None
+    simulator: Simulator | None
     tick_s: float = 1.0 / 60.0
     _stop: threading.Event = field(default_factory=threading.Event, init=False)
     _driving: threading.Event = field(default_factory=threading.Event, init=False)
@@ -40,15 +63,15 @@ class RobotSession:
     def create(cls, settings: Settings) -> RobotSession:
         if settings.backend not in BACKENDS:
             raise ValueError(f"unknown backend {settings.backend!r}; available: {', '.join(sorted(BACKENDS))}")
-        backend, world = BACKENDS[settings.backend](settings)
-        return cls(backend, world)
+        backend, simulator = BACKENDS[settings.backend](settings)
+        return cls(backend, simulator)
 
     def kinematics_model(self) -> RobotModel:
-        return self.world.model if self.world is not None else RobotModel.from_urdf()
+        return RobotModel.from_urdf()
 
     def start(self) -> None:
         """Keep simulated time flowing (the real robot's time flows by itself)."""
-        if self.world is None or self._thread is not None:
+        if self.simulator is None or self._thread is not None:
             return
         self._thread = threading.Thread(target=self._run, name="sim-clock", daemon=True)
         self._thread.start()
@@ -93,5 +116,5 @@ class RobotSession:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        if self.world is not None:
-            self.world.close()
+        if self.simulator is not None:
+            self.simulator.close()

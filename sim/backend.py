@@ -18,7 +18,9 @@ from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.model import ARM_JOINTS
 from robot.transforms import FloatArray
 from sim.config import SceneConfig, get_scene
+from sim.plants import PlantLayout
 from sim.render import RenderResult, render, render_scaled
+from sim.scorer import Score, score
 from sim.sensors import add_color_noise, apply_depth_noise, auto_exposure, tip_camera_image
 from sim.world import SimWorld
 
@@ -185,6 +187,22 @@ class SimTipCamera:
     def latest(self) -> TipFrame:
         """The newest frame: frames arrive at ``rate_hz`` in simulated time, each rendered once when first asked for."""
         return self.latest_with_render()[0]
+
+
+@dataclass
+class GroundTruth:
+    """The simulator's own answers about its world, for scoring trials: never handed to the pipeline."""
+
+    world: SimWorld
+
+    def layout(self) -> PlantLayout:
+        return self.world.truth.layout
+
+    def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
+        return score(self.world, target_id, since_s, pipeline_cause)
+
+    def close(self) -> None:
+        self.world.close()
 
 
 def make_sim_backend(

@@ -61,6 +61,30 @@ def test_autonomous_flow_reaches_the_berry(kin: ArmKinematics) -> None:
     assert any(e.kind == "outcome" and e.data["reached"] for e in events)
 
 
+def test_tip_view_stays_live_while_the_arm_moves_and_grasps(kin: ArmKinematics) -> None:
+    """Someone watching gets every tip frame of a trial: with the servo's boxes while servoing, without boxes
+    (None, never stale ones) while moving to the approach pose."""
+    pipe, _ = make(kin)
+    berries = pipe.scan()
+    seen: list[tuple[str, int, bool]] = []
+    pipe.events.subscribe(
+        lambda e: (
+            seen.append((pipe.state.value, e.data["index"], e.data["detections"] is None))
+            if e.kind == "tip_frame"
+            else None
+        )
+    )
+    assert pipe.harvest(berries[0].id).reached
+    by_state = {s: [no_boxes for st, _, no_boxes in seen if st == s] for s in ("move_to_approach", "servo", "grasp")}
+    moving = by_state["move_to_approach"]  # on the way (no boxes), then looking for the berry on arrival (boxes)
+    assert moving[0] and sum(moving) >= 5 and moving == sorted(moving, reverse=True)
+    assert all(by_state["grasp"])  # the double's gripper closes at once; the simulator's takes a few frames
+    assert by_state["servo"] and not any(by_state["servo"])
+    indices = [i for _, i, _ in seen]
+    assert indices == sorted(set(indices))  # each frame once, in order
+    assert indices[-1] - indices[0] + 1 - len(indices) <= 0.1 * len(indices)  # hardly a frame missed
+
+
 def test_supervised_mode_waits_for_approval_and_reject_goes_back_to_select(kin: ArmKinematics) -> None:
     pipe, world = make(kin, mode="supervised")
     (berry,) = pipe.scan()
