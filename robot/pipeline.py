@@ -16,16 +16,17 @@ from functools import partial
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.camera import project
+from perception.camera import Intrinsics, project
 from perception.detection import Detection, Detector
 from perception.refine import refine_to_disc
+from robot.clearance import ObstacleCloud
 from robot.events import Event, EventBus
 from robot.interfaces import RobotBackend
 from robot.outcomes import FailureCause
 from robot.planning import ApproachPlan, Planner, PlanningConfig
 from robot.scan import BerryEstimate, BerryMap, ScanConfig, ScanView, scan
 from robot.search import SearchConfig, search_poses
-from robot.servo import Servo, ServoConfig, ServoPhase
+from robot.servo import Expectation, Servo, ServoConfig, ServoPhase
 from robot.states import ACTIVE, State, check_transition
 from robot.transforms import FloatArray
 
@@ -123,6 +124,8 @@ class Pipeline:
         self._p_override: dict[str, FloatArray] = {}
         self._tip_image: NDArray[np.uint8] = np.zeros((1, 1, 3), np.uint8)
         self._shown_tip_index: int | None = None
+        self.obstacles = ObstacleCloud()
+        """The last scan's surfaces (base frame), for ranking approaches by clearance."""
 
     # ----------------------------------------------------------------- state
     @property
@@ -160,6 +163,7 @@ class Pipeline:
         """Sweep the base camera; returns every berry known (merged with earlier scans)."""
         self._stop.clear()
         self._enter(State.SCAN)
+        self.obstacles.clear()  # the plant may have moved since the last scan
         try:
             scan(self.backend, self.detector, self.config.scan, self.berries, self._on_view, self._stop.is_set)
         except Exception:
@@ -175,6 +179,7 @@ class Pipeline:
         return berries
 
     def _on_view(self, view: ScanView) -> None:
+        self.obstacles.add_frame(view.frame)
         self._publish(
             "scan_view",
             {
@@ -219,9 +224,11 @@ class Pipeline:
     def _plan(self, berry: BerryEstimate, offset_m: float | None = None) -> ApproachPlan:
         self._enter(State.PLAN)
         p = self._p_override.get(berry.id, berry.p_base_m)
+        reach = (offset_m if offset_m is not None else self.planner.config.offset_m) + 0.12
         plan = self.planner.plan(
-            berry.id, p, self._camera_position(), self.backend.arm.joint_state().positions_rad, offset_m
-        )
+            berry.id, p, self._camera_position(), self.backend.arm.joint_state().positions_rad, offset_m,
+            obstacles_m=self.obstacles.near(p, reach), berry_radius_m=berry.radius_m,
+        )  # fmt: skip
         self.plans[plan.id] = plan
         self.current_plan = plan
         self._publish("plan", plan.as_dict())
@@ -417,7 +424,8 @@ class Pipeline:
                 continue
             dets, w, h, last_index = found
             outcome.servo_frames += 1
-            cmd = servo.step(dets, w, h, period, refine=partial(refine_to_disc, self._tip_image))
+            expected = self._expected_in_tip(K, plan, berry) if servo.lost_s > 0 else None
+            cmd = servo.step(dets, w, h, period, refine=partial(refine_to_disc, self._tip_image), expected=expected)
             self._publish(
                 "servo",
                 {
@@ -439,6 +447,20 @@ class Pipeline:
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, "the servo drove the arm to its joint limits")
             arm.set_tip_velocity(cmd.twist_tip)
             self._tick(period)
+
+    def _expected_in_tip(
+        self, K: Intrinsics, plan: ApproachPlan | None, berry: BerryEstimate | None
+    ) -> Expectation | None:
+        """Where the selected berry's estimate projects in the tip image from the arm's pose now."""
+        if plan is None:
+            return None
+        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
+        p_tip = (np.linalg.inv(T_base_tip) @ np.append(plan.p_base_berry_m, 1.0))[:3]
+        if p_tip[2] <= 0.01:
+            return None
+        radius_m = (berry.radius_m if berry is not None else 0.0125) + self.config.servo.reacquire_margin_m
+        (u, v) = project(K, p_tip)[0]
+        return Expectation((float(u), float(v)), K.fx_px * radius_m / float(p_tip[2]))
 
     def _near_singular(self, q: FloatArray) -> bool:
         J = self.planner.kinematics.jacobian(q)[:3]

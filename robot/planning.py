@@ -23,6 +23,7 @@ from robot.approach import (
     initial_tip_pose,
     yawed,
 )
+from robot.clearance import corridor_hits, hand_capsules
 from robot.collision import CollisionModel
 from robot.kinematics import GRASP_FRAME, TIP_FRAME, ArmKinematics, IKOptions, IKResult, Unreachable
 from robot.outcomes import FailureCause
@@ -35,8 +36,17 @@ class PlanningConfig:
     """Initial tip-camera distance from the berry along the approach line (the calibration's offset)."""
     angle_alternatives_rad: tuple[float, ...] = tuple(math.radians(a) for a in (8.0, -8.0, 16.0, -16.0))
     """Tried, relative to the calibrated angle, when it has no solution."""
-    yaw_alternatives_rad: tuple[float, ...] = tuple(math.radians(a) for a in (12.0, -12.0, 24.0, -24.0))
-    """Then the plane itself turned about the vertical through the berry (an approach a little from the side)."""
+    yaw_alternatives_rad: tuple[float, ...] = tuple(math.radians(a) for a in (12.0, -12.0, 24.0, -24.0, 36.0, -36.0))
+    """Then the plane itself turned about the vertical through the berry (an approach a little from the side);
+    36 degrees reaches berries far to the side whose calibrated approach leaves the wrist's range."""
+    rank_by_clearance: bool = False
+    """With a scan's point cloud, try candidate approaches in order of how few of its points the hand would sweep
+    through (robot/clearance.py), the calibrated angle first among equals; else in the fixed order. Off by
+    default: over 120 simulated trials (seeds 1-3) it reached 92 berries against 91 without, within noise
+    (it trades collisions for neighbours between the fingers). The plan reports its count either way."""
+    clearance_bucket_points: int = 60
+    """Counts within the same bucket of this many points are equals (the cloud is dense on leaves and noisy;
+    of 3, 20, 60 and 150 on seed 1, 60 did best)."""
     speed_scale: float = 1.0
     """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
     ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
@@ -60,6 +70,8 @@ class ApproachPlan:
     q_rad: FloatArray | None
     q_grasp_rad: FloatArray | None
     min_clearance_m: float | None = None
+    clutter_points: int | None = None
+    """Scan points the hand would sweep through along the approach line (None: no cloud was given)."""
 
     @property
     def ok(self) -> bool:
@@ -92,6 +104,7 @@ class ApproachPlan:
             "T_base_tip": arr(self.T_base_tip),
             "q_rad": arr(self.q_rad),
             "min_clearance_m": None if self.min_clearance_m is None else round(self.min_clearance_m, 4),
+            "clutter_points": self.clutter_points,
         }
 
 
@@ -119,6 +132,7 @@ class Planner:
         self.config = config
         self.grasp_back_m = float(kinematics.model.relative({}, TIP_FRAME, GRASP_FRAME)[2, 3])
         """How far behind the berry the tip camera is when the berry sits at the grasp centre."""
+        self.hand = hand_capsules(collisions)
         self._ids = itertools.count(1)
 
     def new_id(self) -> str:
@@ -135,8 +149,11 @@ class Planner:
         q_now: FloatArray,
         offset_m: float | None = None,
         q_other: dict[str, float] | None = None,
+        obstacles_m: FloatArray | None = None,
+        berry_radius_m: float = 0.0125,
     ) -> ApproachPlan:
-        """The approach to a berry, or an unreachable plan that says why."""
+        """The approach to a berry, or an unreachable plan that says why. ``obstacles_m`` (N x 3, base frame):
+        surfaces the scan saw near the berry, to rank the candidate approaches by clearance."""
         p = np.asarray(p_base_berry_m, float)
         offset = self.config.offset_m if offset_m is None else offset_m
         angle0, inside = self.calibration.angle_at(p)
@@ -151,6 +168,24 @@ class Planner:
         tries = [(0.0, da, f) for da in (0.0, *cfg.angle_alternatives_rad) for f in (flip0, not flip0)]
         tries += [(yaw, da, flip0) for yaw in cfg.yaw_alternatives_rad for da in (0.0, *cfg.angle_alternatives_rad[:2])]
         base_plane = plane
+        clutter: dict[tuple[float, float, bool], int] = {}
+        cloud = obstacles_m if obstacles_m is not None and len(obstacles_m) > 0 else None
+
+        def clutter_of(t: tuple[float, float, bool]) -> int:
+            if t not in clutter:
+                assert cloud is not None
+                yaw, da, flipped = t
+                pl = yawed(base_plane, yaw, p) if yaw else base_plane
+                clutter[t] = corridor_hits(
+                    cloud,
+                    initial_tip_pose(pl, p, angle0 + da, offset, flipped),
+                    initial_tip_pose(pl, p, angle0 + da, self.grasp_back_m, flipped),
+                    self.hand, p, berry_radius_m + 0.004,
+                )  # fmt: skip
+            return clutter[t]
+
+        if cloud is not None and cfg.rank_by_clearance:  # a stable sort: the calibrated angle first among equals
+            tries.sort(key=lambda t: clutter_of(t) // max(cfg.clearance_bucket_points, 1))
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
         for k, (yaw, da, flipped) in enumerate(tries):
             plane = yawed(base_plane, yaw, p) if yaw else base_plane
@@ -175,13 +210,15 @@ class Planner:
             if not end.free:
                 causes.append((FailureCause.PLANNING_FAILURE, f"servo towards the berry: {end.pair} would collide"))
                 continue
+            hits = None if cloud is None else clutter_of((yaw, da, flipped))
             return ApproachPlan(
                 self.new_id(), berry_id, p, "proposed", None,
                 f"angle {math.degrees(angle):.0f} deg"
                 + (f", turned {math.degrees(yaw):+.0f} deg from the camera's plane" if yaw else "")
-                + ("" if inside else " (outside the calibration)"),
+                + ("" if inside else " (outside the calibration)")
+                + ("" if hits is None else f", {hits} scan points in the hand's way"),
                 plane, angle, flipped, offset, inside, T_tip, start.q, grasp.q,
-                min(path.min_distance_m, end.min_distance_m),
+                min(path.min_distance_m, end.min_distance_m), hits,
             )  # fmt: skip
         # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
         # the calibrated pose was out of reach.

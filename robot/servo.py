@@ -73,8 +73,22 @@ class ServoConfig:
     acquire_radius: float = 0.3
     """Before servoing, the selected berry is the ripe detection nearest to where its estimate projects in the
     tip image, if within this share of the image width (the estimate is off by the base camera's error)."""
+    reacquire_margin_m: float = 0.008
+    """While the berry is lost (a leaf in front, the view shifted as it was pushed aside), a ripe detection counts
+    as the berry again if its centre lies within the berry's radius plus this margin of where the base camera's
+    estimate projects from the current pose (see ``Expectation``); the track gate alone cannot re-find a berry
+    whose image moved while it was hidden."""
     max_travel_m: float = 0.25
     """Forward travel allowed in one servo run (beyond it the berry is not where it seemed)."""
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """Where the selected berry should appear in the tip image now, from its 3D estimate and the arm's pose."""
+
+    center_px: tuple[float, float]
+    radius_px: float
+    """How far from ``center_px`` a detection's centre may lie and still be taken for the berry."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +104,14 @@ def nearest_to_center(detections: list[Detection], width_px: int, height_px: int
     if not detections:
         return None
     return min(detections, key=lambda d: float(np.hypot(*image_error(d.center_px, width_px, height_px))))
+
+
+def reacquire(detections: list[Detection], expected: Expectation) -> Detection | None:
+    """The detection nearest to where the berry is expected, if within the expectation's radius."""
+    eu, ev = expected.center_px
+    near = [(float(np.hypot(d.center_px[0] - eu, d.center_px[1] - ev)), d) for d in detections]
+    near = [(dist, d) for dist, d in near if dist <= expected.radius_px]
+    return min(near, key=lambda x: x[0])[1] if near else None
 
 
 @dataclass
@@ -148,18 +170,23 @@ class Servo:
         height_px: int,
         dt_s: float,
         refine: Callable[[Detection], Detection] | None = None,
+        expected: Expectation | None = None,
     ) -> ServoCommand:
-        """One tick. ``refine`` (optional) corrects the tracked box's extent (perception/refine.py)."""
+        """One tick. ``refine`` (optional) corrects the tracked box's extent (perception/refine.py); ``expected``
+        (optional) is where the berry should be, used to find it again after it was lost."""
         c = self.config
         zero = np.zeros(6)
         if self.finished:
             return ServoCommand(zero, self.phase, None, None, self.last_fraction)
-        candidates = [d for d in detections if d.score >= c.min_score and d.label in c.track_labels]
+        ripe = [d for d in detections if d.score >= c.min_score and d.label in c.track_labels]
+        candidates = ripe
         if self.last_target is not None:
             (u0, v0), size = self.last_target.center_px, max(self.last_target.size_px)
             gate = c.track_gate * max(size, 0.05 * width_px)
-            candidates = [d for d in candidates if np.hypot(d.center_px[0] - u0, d.center_px[1] - v0) <= gate]
+            candidates = [d for d in ripe if np.hypot(d.center_px[0] - u0, d.center_px[1] - v0) <= gate]
         target = nearest_to_center(candidates, width_px, height_px)
+        if target is None and self.lost_s > 0 and expected is not None:
+            target = reacquire(ripe, expected)
         if target is None:
             self.lost_s += dt_s
             if self.lost_s > c.creep_timeout_s or self.travel_m > c.max_travel_m:

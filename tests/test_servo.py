@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from perception.detection import Detection
-from robot.servo import Servo, ServoConfig, ServoPhase
+from robot.servo import Expectation, Servo, ServoConfig, ServoPhase, reacquire
 
 W, H, F = 320, 240, 134.0
 
@@ -109,3 +109,24 @@ def test_a_measured_diameter_makes_small_and_large_berries_stop_at_the_same_dist
             stops[(config.measured_diameter_range_m is not None, radius)] = float(p[2])
     assert abs(stops[(True, 0.010)] - stops[(True, 0.015)]) < 0.004
     assert abs(stops[(False, 0.010)] - stops[(False, 0.015)]) > 0.01  # the typical size alone cannot
+
+
+def test_a_berry_whose_image_jumped_while_hidden_is_found_again_near_its_expected_place() -> None:
+    """Hidden behind a leaf for a few frames, the berry reappears 40 px from where it was tracked (the view
+    shifted as the leaf was pushed aside): the track gate alone rejects it; near where its estimate projects
+    it is taken again, and a detection far from that place is not."""
+    first = Detection(150, 110, 170, 130, 0.9, "ripe")  # tracked at (160, 120), 20 px
+    moved = Detection(190, 110, 210, 130, 0.9, "ripe")  # reappears at (200, 120)
+
+    def lost_then(expected: Expectation | None, seen: Detection) -> ServoPhase:
+        servo = Servo(ServoConfig(), focal_px=F)
+        servo.lock(first)
+        servo.step([first], W, H, 1 / 30)
+        for _ in range(5):
+            assert servo.step([], W, H, 1 / 30).phase == ServoPhase.CREEP
+        return servo.step([seen], W, H, 1 / 30, expected=expected).phase
+
+    assert lost_then(None, moved) == ServoPhase.CREEP  # the gate: 0.6 x 20 px
+    assert lost_then(Expectation((196.0, 122.0), 12.0), moved) != ServoPhase.CREEP
+    assert lost_then(Expectation((120.0, 122.0), 12.0), moved) == ServoPhase.CREEP  # far from where it should be
+    assert reacquire([first, moved], Expectation((196.0, 122.0), 50.0)) is moved  # the nearest of several
