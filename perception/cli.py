@@ -47,6 +47,9 @@ def train(
     ripe_classes: Annotated[str, typer.Option(help="Dataset class ids that are ripe fruit.")] = "0",
     unripe_classes: Annotated[str, typer.Option(help="Dataset class ids that are unripe fruit.")] = "1",
     max_minutes: Annotated[float | None, typer.Option(help="Stop after the epoch that passes this wall time.")] = None,
+    zoom: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Share of crops enlarged around one fruit (50-150 px across).")
+    ] = 0.0,
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
     from perception.train import TrainConfig
@@ -55,7 +58,7 @@ def train(
     for d in data:
         if not (d / "images").is_dir():
             raise typer.BadParameter(f"{d} has no images/ folder", param_hint="--data")
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, max_minutes=max_minutes)
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, max_minutes=max_minutes, zoom_prob=zoom)
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")
 

@@ -76,13 +76,19 @@ def load_dataset(root: Path, max_side_px: int = 640, class_map: dict[int, int] |
 
 
 def augment(
-    sample: Sample, size: tuple[int, int], rng: np.random.Generator
+    sample: Sample, size: tuple[int, int], rng: np.random.Generator, zoom_prob: float = 0.0
 ) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.int64]]:
-    """Random scale, crop, flip and photometric jitter into a ``size`` (w, h) training image."""
+    """Random scale, crop, flip and photometric jitter into a ``size`` (w, h) training image. With probability
+    ``zoom_prob`` the image is enlarged around one fruit until it is 50-150 px across (close-ups, photos)."""
     W, H = size
     img, boxes = sample.image, sample.boxes_px.copy()
     h, w = img.shape[:2]
-    if rng.random() < 0.5:
+    zoom_on: int | None = None
+    if len(boxes) and rng.random() < zoom_prob:
+        zoom_on = int(rng.integers(len(boxes)))
+        side = float(max(boxes[zoom_on, 2] - boxes[zoom_on, 0], boxes[zoom_on, 3] - boxes[zoom_on, 1], 1.0))
+        scale = float(np.clip(rng.uniform(50.0, 150.0) / side, 0.3, 8.0))
+    elif rng.random() < 0.5:
         # Scale relative to the image's own pixels: the detector runs at native resolution (up to 640 px).
         scale = min(float(np.exp(rng.uniform(np.log(0.3), np.log(1.25)))), 640.0 / max(w, h) * 1.25)
     else:
@@ -91,9 +97,15 @@ def augment(
     nw, nh = max(8, round(w * scale)), max(8, round(h * scale))
     img = np.asarray(cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR))
     boxes = boxes * np.array([nw / w, nh / h, nw / w, nh / h], np.float32)
-    # Crop (or pad) to the training size.
-    x0 = int(rng.integers(min(0, nw - W), max(0, nw - W) + 1))
-    y0 = int(rng.integers(min(0, nh - H), max(0, nh - H) + 1))
+    # Crop (or pad) to the training size; a zoomed crop keeps its fruit inside.
+    if zoom_on is not None:
+        bx = boxes[zoom_on]
+        cx, cy = float(bx[0] + bx[2]) / 2, float(bx[1] + bx[3]) / 2
+        x0 = round(cx - W / 2 + rng.uniform(-0.25, 0.25) * W)
+        y0 = round(cy - H / 2 + rng.uniform(-0.25, 0.25) * H)
+    else:
+        x0 = int(rng.integers(min(0, nw - W), max(0, nw - W) + 1))
+        y0 = int(rng.integers(min(0, nh - H), max(0, nh - H) + 1))
     canvas = np.full((H, W, 3), rng.integers(0, 256, 3), dtype=np.uint8)
     sx0, sy0 = max(0, x0), max(0, y0)
     dx0, dy0 = max(0, -x0), max(0, -y0)

@@ -30,6 +30,8 @@ class TrainConfig:
     threads: int = 2
     size_weight: float = 0.1
     offset_weight: float = 1.0
+    zoom_prob: float = 0.0
+    """Share of training crops enlarged around one fruit (50-150 px across): close-ups and photos."""
     max_minutes: float | None = None
     """Stop (after a finished epoch, with a checkpoint) once this much wall time has passed."""
 
@@ -37,7 +39,7 @@ class TrainConfig:
 def _batch(samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
     imgs, heats, whs, offs, masks = [], [], [], [], []
     for s in samples:
-        img, boxes, classes = augment(s, cfg.input_size, rng)
+        img, boxes, classes = augment(s, cfg.input_size, rng, cfg.zoom_prob)
         heat, wh, off, mask = make_targets(boxes, classes, cfg.input_size)
         imgs.append(img.transpose(2, 0, 1))
         heats.append(heat)

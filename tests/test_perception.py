@@ -216,6 +216,23 @@ def test_augment_keeps_boxes_on_the_berry() -> None:
                 assert (patch[..., 0] > patch[..., 1]).mean() > 0.5
 
 
+def test_zoomed_crops_enlarge_a_fruit_and_keep_it_in_view() -> None:
+    """A small berry (12 px) in a wide image: a zoomed crop shows it 50-150 px across, its box still on it."""
+    image = np.full((480, 640, 3), (40, 110, 40), np.uint8)
+    cv2.circle(image, (500, 90), 6, (200, 20, 20), -1)
+    sample = Sample("x", image, np.array([[494, 84, 506, 96]], np.float32), np.array([0]))
+    rng = np.random.default_rng(1)
+    sides = []
+    for _ in range(20):
+        img, boxes, _ = augment(sample, (192, 160), rng, zoom_prob=1.0)
+        assert len(boxes) == 1  # the zoomed fruit is never cropped away
+        b = boxes[0]
+        sides.append(max(b[2] - b[0], b[3] - b[1]))
+        patch = img[int(b[1]) + 4 : int(b[3]) - 4, int(b[0]) + 4 : int(b[2]) - 4].astype(int)
+        assert (patch[..., 0] > patch[..., 1]).mean() > 0.5
+    assert 45 <= min(sides) and max(sides) <= 155 and max(sides) - min(sides) > 30
+
+
 def test_load_dataset_maps_classes(tmp_path: Path) -> None:
     data = _yolo_folder(tmp_path / "data")
     assert all(len(s.classes) == 1 for s in load_dataset(data))
