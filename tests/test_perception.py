@@ -230,7 +230,7 @@ def test_zoomed_crops_enlarge_a_fruit_and_keep_it_in_view() -> None:
         sides.append(max(b[2] - b[0], b[3] - b[1]))
         patch = img[int(b[1]) + 4 : int(b[3]) - 4, int(b[0]) + 4 : int(b[2]) - 4].astype(int)
         assert (patch[..., 0] > patch[..., 1]).mean() > 0.5
-    assert 45 <= min(sides) and max(sides) <= 155 and max(sides) - min(sides) > 30
+    assert min(sides) >= 45 and max(sides) <= 155 and max(sides) - min(sides) > 30
 
 
 def test_load_dataset_maps_classes(tmp_path: Path) -> None:

@@ -55,11 +55,9 @@ def drive(backend: RobotBackend) -> dict[str, object]:
 
 def test_process_backend_satisfies_the_protocols(remote: tuple[RobotBackend, SimProcess]) -> None:
     backend, _ = remote
-    assert isinstance(backend.arm, Arm)
-    assert isinstance(backend.pan_tilt, PanTilt)
-    assert isinstance(backend.base_camera, RGBDCamera)
-    assert isinstance(backend.tip_camera, TipCamera)
-    assert isinstance(backend.clock, Clock)
+    parts = (backend.arm, backend.pan_tilt, backend.base_camera, backend.tip_camera, backend.clock)
+    for part, protocol in zip(parts, (Arm, PanTilt, RGBDCamera, TipCamera, Clock), strict=True):
+        assert isinstance(part, protocol), f"{type(part).__name__} does not implement {protocol.__name__}"
     assert backend.tip_camera.rate_hz == 30.0
     assert backend.tip_camera.intrinsics.width_px == 320
 
