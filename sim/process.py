@@ -142,6 +142,7 @@ class SimProcess:
         self._conn = Connection(ours.detach())
         self._lock = threading.Lock()
         self._closed = False
+        self._broken = False
         if not self._conn.poll(START_TIMEOUT_S):
             self._process.kill()
             raise SimProcessError(f"the simulator did not start within {START_TIMEOUT_S:.0f} s")
@@ -162,7 +163,10 @@ class SimProcess:
             try:
                 self._conn.send((target, method, args))
                 ok, result = self._conn.recv()
-            except (EOFError, OSError, BrokenPipeError) as exc:
+            except (EOFError, OSError) as exc:
+                self._broken = True
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self._process.wait(timeout=2.0)  # for its exit code
                 raise SimProcessError(
                     f"the simulator process exited (exit code {self._process.poll()}); restart the console"
                 ) from exc
@@ -182,7 +186,7 @@ class SimProcess:
         raise SimProcessError("the simulator's shared readings stayed mid-update")
 
     def alive(self) -> bool:
-        return self._process.poll() is None
+        return not self._broken and self._process.poll() is None
 
     @property
     def pid(self) -> int:
