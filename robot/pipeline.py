@@ -224,6 +224,7 @@ class Pipeline:
     def _plan(self, berry: BerryEstimate, offset_m: float | None = None) -> ApproachPlan:
         self._enter(State.PLAN)
         p = self._p_override.get(berry.id, berry.p_base_m)
+        # The cloud near the berry: the hand starts ``offset`` back and reaches ~12 cm behind the tip camera.
         reach = (offset_m if offset_m is not None else self.planner.config.offset_m) + 0.12
         plan = self.planner.plan(
             berry.id, p, self._camera_position(), self.backend.arm.joint_state().positions_rad, offset_m,
