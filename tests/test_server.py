@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.auth import COOKIE, load_or_create_token
+from server.session import RobotSession
 from server.settings import Settings
 
 TOKEN = "test-token"
@@ -85,3 +86,23 @@ def test_generated_token_is_kept(tmp_path: Path) -> None:
     a = load_or_create_token(tmp_path, None)
     assert len(a) >= 24 and load_or_create_token(tmp_path, None) == a
     assert load_or_create_token(tmp_path, "given") == "given"
+
+
+@pytest.mark.parametrize("backend", ["sim", "sim-inprocess"])
+def test_both_simulated_backends_drive_the_same_session(backend: str, tmp_path: Path) -> None:
+    """The default (simulator in its own process) and the in-process one: same readings, same plants, same
+    judge, and closing the session ends the simulator."""
+    session = RobotSession.create(Settings(backend=backend, seed=2, realtime=False, data_dir=tmp_path))
+    try:
+        assert session.simulator is not None
+        layout = session.simulator.layout()
+        assert len(layout.berries) > 5
+        assert set(session.joint_positions()) >= {"joint1", "joint6", "camera_pan", "camera_tilt"}
+        frame = session.scan()
+        assert frame.color.shape == (480, 640, 3)
+        verdict = session.simulator.score(layout.berries[0].id, 0.0, None)
+        assert not verdict.success and verdict.cause is not None  # the arm is at home, far from any berry
+    finally:
+        session.close()
+    if backend == "sim":
+        assert session.backend.arm.fault() is not None  # its process is gone, and the arm says so
