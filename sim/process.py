@@ -19,6 +19,7 @@ import argparse
 import contextlib
 import mmap
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -107,7 +108,7 @@ def _child_main(conn: Connection, state: np.ndarray, scene: str, seed: int, real
         while True:
             try:
                 message = conn.recv()
-            except EOFError:
+            except (EOFError, OSError):  # the console closed the pipe or died: nobody is left to serve
                 break
             if message is None:
                 break
@@ -117,7 +118,10 @@ def _child_main(conn: Connection, state: np.ndarray, scene: str, seed: int, real
             except Exception as exc:  # sent back and raised in the caller's thread
                 reply = (False, _portable(exc))
             _publish(state, backend)
-            conn.send(reply)
+            try:
+                conn.send(reply)
+            except OSError:
+                break
     finally:
         targets["world"].close()
 
@@ -342,6 +346,9 @@ def _child_entry(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--realtime", action="store_true")
     args = parser.parse_args(argv)
+    # Ctrl-C in a terminal reaches the whole process group: the console shuts down and closes the pipe, which
+    # ends this loop (as does the console dying outright); the signal itself would only print a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     shared = mmap.mmap(args.state_fd, _STATE_BYTES)
     os.close(args.state_fd)
     _child_main(Connection(args.pipe_fd), np.frombuffer(shared, dtype=np.float64), args.scene, args.seed, args.realtime)

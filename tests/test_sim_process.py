@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -115,3 +118,38 @@ def test_a_dead_simulator_is_a_fault_and_a_clear_error() -> None:
         sim.close()
     with pytest.raises(SimProcessError, match="closed"):
         backend.clock.sleep(0.1)
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie waiting to be reaped."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_simulator_ends_when_the_process_that_started_it_dies() -> None:
+    script = "\n".join(
+        ["import time", "from sim.process import SimProcess", "s = SimProcess('base', 1)",
+         "print('PID', s.pid, flush=True)", "time.sleep(60)"]
+    )  # fmt: skip
+    parent = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+    )
+    try:
+        assert parent.stdout is not None
+        line = ""
+        while not line.startswith("PID "):  # the simulator shares this stdout (pybullet prints a banner)
+            line = parent.stdout.readline()
+            assert line, "the parent exited before it started the simulator"
+        pid = int(line.split()[1])
+        assert _running(pid)
+    finally:
+        parent.kill()  # no clean-up code runs: the pipe just breaks
+        parent.wait()
+    deadline = time.monotonic() + 10.0
+    while _running(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _running(pid)
