@@ -27,6 +27,13 @@ def test_weights_are_small_and_have_a_model_card() -> None:
     assert "detect2grasp detector train" in card and "real-tomatoes-large" in card
 
 
+def test_candidate_weights_load_are_small_and_documented() -> None:
+    candidate = DEFAULT_WEIGHTS.with_name("berrynet_zoom_candidate.pt")
+    assert candidate.stat().st_size < 5 * 2**20
+    assert candidate.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
+    assert LearnedDetector(candidate).detect(np.zeros((240, 320, 3), np.uint8)) == []
+
+
 def test_finds_the_ripe_berries_of_a_simulated_scene(detector: LearnedDetector, tmp_path: Path) -> None:
     from sim.snapshot import take_snapshot
 
