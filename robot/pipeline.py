@@ -363,8 +363,7 @@ class Pipeline:
         berry's estimate projects from the current pose (the paper: "if the berry is not detected")."""
         c = self.config.servo
         K = self.backend.tip_camera.intrinsics
-        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
-        p_tip = (np.linalg.inv(T_base_tip) @ np.append(plan.p_base_berry_m, 1.0))[:3]
+        p_tip = self._in_tip_frame(plan.p_base_berry_m)
         if p_tip[2] <= 0:
             return None
         expected = project(K, p_tip)[0]
@@ -449,14 +448,18 @@ class Pipeline:
             arm.set_tip_velocity(cmd.twist_tip)
             self._tick(period)
 
+    def _in_tip_frame(self, p_base_m: FloatArray) -> FloatArray:
+        """A base-frame point in the tip camera's frame at the arm's pose now."""
+        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
+        return (np.linalg.inv(T_base_tip) @ np.append(p_base_m, 1.0))[:3]
+
     def _expected_in_tip(
         self, K: Intrinsics, plan: ApproachPlan | None, berry: BerryEstimate | None
     ) -> Expectation | None:
         """Where the selected berry's estimate projects in the tip image from the arm's pose now."""
         if plan is None:
             return None
-        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
-        p_tip = (np.linalg.inv(T_base_tip) @ np.append(plan.p_base_berry_m, 1.0))[:3]
+        p_tip = self._in_tip_frame(plan.p_base_berry_m)
         if p_tip[2] <= 0.01:
             return None
         radius_m = (berry.radius_m if berry is not None else 0.0125) + self.config.servo.reacquire_margin_m

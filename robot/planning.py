@@ -171,33 +171,36 @@ class Planner:
         clutter: dict[tuple[float, float, bool], int] = {}
         cloud = obstacles_m if obstacles_m is not None and len(obstacles_m) > 0 else None
 
+        def candidate(t: tuple[float, float, bool]) -> tuple[ApproachPlane, float, FloatArray, FloatArray]:
+            """The plane, angle, initial tip pose and grasp tip pose of one try (yaw, angle change, flip)."""
+            yaw, da, flipped = t
+            pl = yawed(base_plane, yaw, p) if yaw else base_plane
+            angle = angle0 + da
+            return (
+                pl, angle,
+                initial_tip_pose(pl, p, angle, offset, flipped),
+                initial_tip_pose(pl, p, angle, self.grasp_back_m, flipped),
+            )  # fmt: skip
+
         def clutter_of(t: tuple[float, float, bool]) -> int:
             if t not in clutter:
                 assert cloud is not None
-                yaw, da, flipped = t
-                pl = yawed(base_plane, yaw, p) if yaw else base_plane
-                clutter[t] = corridor_hits(
-                    cloud,
-                    initial_tip_pose(pl, p, angle0 + da, offset, flipped),
-                    initial_tip_pose(pl, p, angle0 + da, self.grasp_back_m, flipped),
-                    self.hand, p, berry_radius_m + 0.004,
-                )  # fmt: skip
+                _, _, T_start, T_grasp = candidate(t)
+                clutter[t] = corridor_hits(cloud, T_start, T_grasp, self.hand, p, berry_radius_m + 0.004)
             return clutter[t]
 
         if cloud is not None and cfg.rank_by_clearance:  # a stable sort: the calibrated angle first among equals
             tries.sort(key=lambda t: clutter_of(t) // max(cfg.clearance_bucket_points, 1))
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
         for k, (yaw, da, flipped) in enumerate(tries):
-            plane = yawed(base_plane, yaw, p) if yaw else base_plane
-            angle = angle0 + da
-            T_tip = initial_tip_pose(plane, p, angle, offset, flipped)
+            plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
             start = self.kinematics.ik(T_tip, q_now, cfg.ik if k == 0 else quick)
             if not start.ok:
                 assert start.reason is not None
                 if k == 0:  # undiagnosed alternatives would only say "no solution"
                     causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
                 continue
-            grasp = self.solve_pose(initial_tip_pose(plane, p, angle, self.grasp_back_m, flipped), start.q)
+            grasp = self.solve_pose(T_grasp, start.q)
             if not grasp.ok:
                 assert grasp.reason is not None
                 causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))

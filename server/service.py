@@ -193,7 +193,7 @@ class ConsoleService:
         self.session = session
         self.store = store
         self.judge = judge
-        kin = ArmKinematics(session.kinematics_model())
+        kin = ArmKinematics.default()
         planner = Planner(kin, load_calibration(), CollisionModel.from_urdf(kin.model))
         self.pipeline = Pipeline(
             session.backend, detector, planner, PipelineConfig(mode="supervised"), tip_detector=tip_detector

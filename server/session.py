@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from robot.interfaces import RGBDFrame, RobotBackend, TipFrame
-from robot.model import RobotModel
 from server.settings import Settings
 from sim.backend import GroundTruth, make_sim_backend
 from sim.plants import PlantLayout
@@ -65,9 +64,6 @@ class RobotSession:
             raise ValueError(f"unknown backend {settings.backend!r}; available: {', '.join(sorted(BACKENDS))}")
         backend, simulator = BACKENDS[settings.backend](settings)
         return cls(backend, simulator)
-
-    def kinematics_model(self) -> RobotModel:
-        return RobotModel.from_urdf()
 
     def start(self) -> None:
         """Keep simulated time flowing (the real robot's time flows by itself)."""

@@ -25,6 +25,11 @@ from sim.sensors import add_color_noise, apply_depth_noise, auto_exposure, tip_c
 from sim.world import SimWorld
 
 
+def frame_index(time_s: float, rate_hz: float) -> int:
+    """The number of the newest camera frame at ``time_s`` for a camera running at ``rate_hz``."""
+    return int(np.floor(time_s * rate_hz + 1e-9))
+
+
 @dataclass
 class SimClock:
     world: SimWorld
@@ -171,7 +176,7 @@ class SimTipCamera:
     def latest_with_render(self) -> tuple[TipFrame, RenderResult]:
         cfg = self.world.scene.tip_camera
         with self.lock:
-            index = int(np.floor(self.world.time_s * cfg.rate_hz + 1e-9))
+            index = frame_index(self.world.time_s, cfg.rate_hz)
             if self._cache is not None and self._cache[0].index == index:
                 return self._cache
             K = self.intrinsics

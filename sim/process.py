@@ -37,6 +37,7 @@ from robot.errors import RobotError
 from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.model import ARM_JOINTS
 from robot.transforms import FloatArray
+from sim.backend import GroundTruth, frame_index, make_sim_backend
 from sim.plants import PlantLayout
 from sim.scorer import Score
 
@@ -81,8 +82,6 @@ def _portable(exc: BaseException) -> BaseException:
 
 
 def _child_main(conn: Connection, state: np.ndarray, scene: str, seed: int, realtime: bool) -> None:
-    from sim.backend import GroundTruth, make_sim_backend
-
     try:
         backend, world = make_sim_backend(scene, seed, realtime=realtime)
     except Exception as exc:
@@ -171,9 +170,7 @@ class SimProcess:
                 self._broken = True
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     self._process.wait(timeout=2.0)  # for its exit code
-                raise SimProcessError(
-                    f"the simulator process exited (exit code {self._process.poll()}); restart the console"
-                ) from exc
+                raise SimProcessError(self.exit_message()) from exc
         if not ok:
             raise result
         return result
@@ -189,16 +186,15 @@ class SimProcess:
             time.sleep(0)
         raise SimProcessError("the simulator's shared readings stayed mid-update")
 
+    def exit_message(self) -> str:
+        return f"the simulator process exited (exit code {self._process.poll()}); restart the console"
+
     def alive(self) -> bool:
         return not self._broken and self._process.poll() is None
 
     @property
     def pid(self) -> int:
         return self._process.pid
-
-    @property
-    def exitcode(self) -> int | None:
-        return self._process.poll()
 
     def layout(self) -> PlantLayout:
         return self.call("world", "layout")
@@ -265,9 +261,7 @@ class ProcessArm:
         return bool(self.sim.readings()[_ARM_MOVING])
 
     def fault(self) -> str | None:
-        if not self.sim.alive():
-            return f"the simulator process exited (exit code {self.sim.exitcode}); restart the console"
-        return None
+        return None if self.sim.alive() else self.sim.exit_message()
 
 
 @dataclass
@@ -313,7 +307,7 @@ class ProcessTipCamera:
         return float(self.sim.static["tip_rate_hz"])
 
     def latest(self) -> TipFrame:
-        index = int(np.floor(float(self.sim.readings()[_TIME]) * self.rate_hz + 1e-9))
+        index = frame_index(float(self.sim.readings()[_TIME]), self.rate_hz)
         last = self._last
         if last is not None and last.index == index:
             return last
