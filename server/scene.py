@@ -47,6 +47,11 @@ class ConsoleScene:
         self.server = server
         server.scene.set_up_direction("+z")
         server.gui.configure_theme(show_share_button=False)
+        # No shadow pass and no image-based lighting: they add nothing to judging an approach and cost most of
+        # a frame on weak or software-rendered GPUs (headless Chromium's SwiftShader: 5 fps with them, 12
+        # without, and a button click there waits for frames). The default lights still shade the meshes.
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        server.scene.configure_environment_map(None)
         server.gui.main_panel.minimize()  # the page has its own panels; the scene tree stays one click away
         server.scene.add_grid("/ground", width=2.5, height=2.0, cell_size=0.1, position=(0.0, 0.3, 0.0))
         self.urdf = ViserUrdf(server, URDF_PATH, root_node_name="/robot")

@@ -83,11 +83,22 @@ class RobotSession:
 
     def _run(self) -> None:
         last_index = -1
+        due = time.monotonic()
         while not self._stop.is_set():
             if self._driving.is_set():
                 time.sleep(0.005)
+                due = time.monotonic()
                 continue
             self.backend.clock.sleep(self.tick_s)
+            # Idle time flows at the wall clock's pace even when trials run faster than real time: nothing is
+            # gained by fast-forwarding a robot that waits, and a spinning idle loop (rendering tip frames
+            # for the live view as fast as it can) starves the browser and the request handlers.
+            due += self.tick_s
+            ahead = due - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+            else:
+                due = time.monotonic()
             if self.watchers > 0 and self.on_idle_tip_frame is not None:
                 frame = self.backend.tip_camera.latest()
                 if frame.index != last_index:

@@ -64,7 +64,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             for berry in ripe[:6]:
                 # Point the view at the berry (a button in its row), then click the middle of the canvas.
                 try:
-                    page.locator(f'#berries tr[data-berry="{berry["id"]}"] button[data-focus]').click(timeout=15_000)
+                    page.locator(f'#berries tr[data-berry="{berry["id"]}"] button[data-focus]').click(timeout=60_000)
                 except Exception:
                     page.screenshot(path=str(ARTIFACTS / "console-failure.png"))
                     raise
@@ -74,7 +74,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 # A real mouse click at the centre (force: viser lays transparent overlays over its canvas).
                 canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True)
                 selected = until(
-                    lambda b=berry: api.get("/api/state").json()["selected_berry"] == b["id"], 20, "the click to select"
+                    lambda b=berry: api.get("/api/state").json()["selected_berry"] == b["id"], 60, "the click to select"
                 )
                 assert selected
                 plan = api.get("/api/state").json()["current_plan"]
@@ -89,7 +89,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             time.sleep(5.0)
             page.screenshot(path=str(ARTIFACTS / "console.png"))
             # Approve from the page and watch the trial finish.
-            until(lambda: page.get_by_test_id("approve").is_enabled(), 10, "the approve button")
+            until(lambda: page.get_by_test_id("approve").is_enabled(), 30, "the approve button")
             page.get_by_test_id("approve").click()
             trial = until(lambda: api.get("/api/trials").json(), 10, "a trial")[-1]
             done = until(

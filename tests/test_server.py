@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -106,3 +107,20 @@ def test_both_simulated_backends_drive_the_same_session(backend: str, tmp_path: 
         session.close()
     if backend == "sim":
         assert session.backend.arm.fault() is not None  # its process is gone, and the arm says so
+
+
+def test_idle_time_flows_at_the_wall_clock_pace_when_trials_run_fast(tmp_path: Path) -> None:
+    """With ``realtime=False`` trials run as fast as the CPU allows, but a waiting robot is not fast-forwarded:
+    the idle clock once spun flat out (rendering live tip frames nobody needed that often) and starved the
+    browser. Only an upper bound is checked: a busy machine may let idle time lag, never race ahead."""
+    session = RobotSession.create(Settings(backend="sim-inprocess", seed=2, realtime=False, data_dir=tmp_path))
+    try:
+        clock = session.backend.clock
+        session.start()
+        time.sleep(0.3)
+        t0_sim, t0_wall = clock.now(), time.monotonic()
+        time.sleep(1.5)
+        advanced_sim, advanced_wall = clock.now() - t0_sim, time.monotonic() - t0_wall
+        assert 0.0 < advanced_sim <= 1.2 * advanced_wall + 0.1, (advanced_sim, advanced_wall)
+    finally:
+        session.close()
