@@ -284,6 +284,8 @@ class Pipeline:
         outcome = TrialOutcome(plan.berry_id, plan.id, False, None, "", self._selected_at())
         try:
             self._enter(State.MOVE, plan.detail)
+            if plan.q_standoff_rad is not None:
+                self._move_to(plan.q_standoff_rad, "standoff pose")
             self._move_to(plan.q_rad, "initial pose")
             plan.status = "executed"
             if self.config.use_tip_camera:

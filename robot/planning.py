@@ -47,6 +47,12 @@ class PlanningConfig:
     clearance_bucket_points: int = 60
     """Counts within the same bucket of this many points are equals (the cloud is dense on leaves and noisy;
     of 3, 20, 60 and 150 on seed 1, 60 did best)."""
+    standoff_m: float = 0.0
+    """When positive, the arm first goes to a waypoint this much further back along the approach line, then in
+    along the line to the initial pose, so that it enters the plant along the line, not on the arc a joint-space
+    motion sweeps from wherever it was; skipped when the waypoint is out of reach. Off by default: 0.08 m
+    reached 92 of 120 simulated berries (seeds 1-3) against 91 straight, and added 0.4 s; most collisions left
+    are the arm's elbow and wrist links passing through a rigid peduncle (2026-12-15)."""
     speed_scale: float = 1.0
     """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
     ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
@@ -72,6 +78,8 @@ class ApproachPlan:
     min_clearance_m: float | None = None
     clutter_points: int | None = None
     """Scan points the hand would sweep through along the approach line (None: no cloud was given)."""
+    q_standoff_rad: FloatArray | None = None
+    """The waypoint ``PlanningConfig.standoff_m`` behind the initial pose (None: the arm goes there directly)."""
 
     @property
     def ok(self) -> bool:
@@ -107,6 +115,9 @@ class ApproachPlan:
             "clutter_points": self.clutter_points,
         }
 
+
+STANDOFF_MAX_JOINT_STEP_RAD = 0.6
+"""A waypoint whose joints differ more than this from the initial pose's is on another branch: skipped."""
 
 _IK_CAUSE = {
     Unreachable.OUT_OF_REACH: FailureCause.WORKSPACE_LIMIT,
@@ -205,7 +216,8 @@ class Planner:
                 assert grasp.reason is not None
                 causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
                 continue
-            path = self.collisions.check_path(q_now, start.q, q_other)
+            q_standoff = self._standoff(plane, p, angle, offset, flipped, start.q, q_now, q_other)
+            path = self.collisions.check_path(q_now if q_standoff is None else q_standoff, start.q, q_other)
             if not path.free:
                 causes.append((FailureCause.PLANNING_FAILURE, f"path to the initial pose: {path.pair} would collide"))
                 continue
@@ -221,13 +233,37 @@ class Planner:
                 + ("" if inside else " (outside the calibration)")
                 + ("" if hits is None else f", {hits} scan points in the hand's way"),
                 plane, angle, flipped, offset, inside, T_tip, start.q, grasp.q,
-                min(path.min_distance_m, end.min_distance_m), hits,
+                min(path.min_distance_m, end.min_distance_m), hits, q_standoff,
             )  # fmt: skip
         # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
         # the calibrated pose was out of reach.
         collided = [(c, d) for c, d in causes if "would collide" in d]
         cause, detail = (collided or causes or [(FailureCause.WORKSPACE_LIMIT, "no candidate pose reachable")])[0]
         return self._unreachable(berry_id, p, base_plane, angle0, flip0, offset, inside, cause, detail)
+
+    def _standoff(
+        self,
+        plane: ApproachPlane,
+        p: FloatArray,
+        angle: float,
+        offset: float,
+        flipped: bool,
+        q_start: FloatArray,
+        q_now: FloatArray,
+        q_other: dict[str, float] | None,
+    ) -> FloatArray | None:
+        """Joints at the waypoint behind the initial pose, on the same IK branch (seeded from it, and close to it
+        in every joint, so that the short motion in follows the line), with a collision-free path from
+        ``q_now``; None when there is no such waypoint."""
+        if self.config.standoff_m <= 0.0:
+            return None
+        T = initial_tip_pose(plane, p, angle, offset + self.config.standoff_m, flipped)
+        ik = self.kinematics.ik(T, q_start, replace(self.config.ik, diagnose=False, restarts=0))
+        if not ik.ok or float(np.max(np.abs(ik.q - q_start))) > STANDOFF_MAX_JOINT_STEP_RAD:
+            return None
+        if not self.collisions.check_path(q_now, ik.q, q_other).free:
+            return None
+        return ik.q
 
     def _unreachable(
         self,

@@ -33,6 +33,9 @@ from sim.truth import berry_views
 from sim.world import SimWorld
 
 CLASSES = ("ripe", "unripe")
+TURNING_SHARE = 0.25
+"""Share of unripe berries coloured as turning fruit (yellow-orange, labelled unripe): a truss ripens through
+these, and without them a detector calls every orange fruit ripe (half-ripe photos were its false positives)."""
 MIN_VISIBLE_FRACTION = 0.3
 MIN_BOX_PX = 4.0
 
@@ -78,6 +81,8 @@ def randomize_colors(world: SimWorld, rng: np.random.Generator) -> None:
     for body, berry_id in world.truth.berry_bodies.items():
         if by_id[berry_id].ripe:  # from pinkish red through red to orange-red
             color = _hsv(rng.uniform(-12, 20), rng.uniform(0.55, 0.97), rng.uniform(0.45, 1.0))
+        elif rng.random() < TURNING_SHARE:  # breaker to turning: yellow-orange, not ripe yet
+            color = _hsv(rng.uniform(24, 50), rng.uniform(0.45, 0.9), rng.uniform(0.55, 0.95))
         else:  # green to yellow-green, pale or dark
             color = _hsv(rng.uniform(55, 115), rng.uniform(0.3, 0.85), rng.uniform(0.35, 0.85))
         pb.changeVisualShape(body, -1, rgbaColor=color, specularColor=[rng.uniform(0.2, 1.0)] * 3, physicsClientId=c)

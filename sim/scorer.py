@@ -129,13 +129,12 @@ def score(world: SimWorld, target_id: str, since_s: float, pipeline_cause: str |
     T_base_grip = world.T_base_frame("gripper_base")
     p_grip = (invert(T_base_grip) @ np.append(target.center_m, 1.0))[:3]
     error = float(np.linalg.norm(world.T_base_frame("grasp_center")[:3, 3] - target.center_m))
-    hits = sorted(
-        {
-            c.kind
-            for c in world.contacts
-            if c.time_s >= since_s and c.kind in STEM_KINDS and c.penetration_m > STEM_CONTACT_TOLERANCE_M
-        }
-    )
+    stem_contacts = [
+        c
+        for c in world.contacts
+        if c.time_s >= since_s and c.kind in STEM_KINDS and c.penetration_m > STEM_CONTACT_TOLERANCE_M
+    ]
+    hits = sorted({c.kind for c in stem_contacts})
     between = _inside(p_grip, space, slack_y_m=0.4 * target.radius_m)
     others = obstructions(world, target_id, space)
     p_list = [round(float(v), 4) for v in p_grip]
@@ -145,7 +144,13 @@ def score(world: SimWorld, target_id: str, since_s: float, pipeline_cause: str |
         return Score(False, value, error, detail, p_list)
 
     if hits:
-        return fail(FailureCause.COLLISION, f"touched the plant's {', '.join(hits)}")
+        first = stem_contacts[0]
+        deepest = max(c.penetration_m for c in stem_contacts)
+        return fail(
+            FailureCause.COLLISION,
+            f"touched the plant's {', '.join(hits)} (first by {first.robot_link}, {first.time_s - since_s:.2f} s "
+            f"after selection; at most {1000 * deepest:.0f} mm deep)",
+        )
     plant_parts = [o for o in others if not o.startswith("berry:")]
     if between:
         if plant_parts:

@@ -107,3 +107,18 @@ def test_planner_turns_away_from_a_cluttered_calibrated_approach(kin: ArmKinemat
     plain = Planner(kin, load_calibration(), CollisionModel.from_urdf(kin.model))
     unranked = plain.plan("b", BERRY, cam, q0, obstacles_m=wall)
     assert unranked.angle_rad == pytest.approx(clear.angle_rad) and unranked.clutter_points == blocked
+
+
+def test_standoff_waypoint_lies_behind_the_initial_pose_on_the_approach_line(kin: ArmKinematics) -> None:
+    cam = np.array([0.0, 0.0, 0.6])
+    q0 = np.array([1.57079633, -0.7, 0.6, 0.0, 1.3, 0.0])
+    model = CollisionModel.from_urdf(kin.model)
+    direct = Planner(kin, load_calibration(), model).plan("b", BERRY, cam, q0)
+    assert direct.ok and direct.q_standoff_rad is None  # off by default
+    plan = Planner(kin, load_calibration(), model, PlanningConfig(standoff_m=0.08)).plan("b", BERRY, cam, q0)
+    assert plan.ok and plan.q_standoff_rad is not None and plan.T_base_tip is not None
+    axis = plan.T_base_tip[:3, 2]  # the tip camera looks along the approach line, at the berry
+    T_standoff = kin.fk(plan.q_standoff_rad)
+    np.testing.assert_allclose(T_standoff[:3, 3], plan.T_base_tip[:3, 3] - 0.08 * axis, atol=2e-3)
+    np.testing.assert_allclose(T_standoff[:3, 2], axis, atol=1e-2)
+    assert np.max(np.abs(plan.q_standoff_rad - plan.q_rad)) < 0.6  # the same IK branch: a short motion in

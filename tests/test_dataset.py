@@ -51,3 +51,34 @@ def test_same_seed_same_images(dataset: Path, tmp_path: Path) -> None:
     a = cv2.imread(str(sorted((tmp_path / "images").glob("*.jpg"))[0]))
     b = cv2.imread(str(sorted((dataset / "images").glob("*.jpg"))[0]))
     assert np.array_equal(a, b)
+
+
+def test_recolouring_keeps_ripe_red_and_gives_some_unripe_berries_turning_colours() -> None:
+    """Ripe berries stay pinkish to orange-red; unripe ones are green or turning (yellow-orange, hue 24-50 deg),
+    so that a detector learns that an orange fruit is not ripe yet."""
+    import colorsys
+
+    import pybullet as pb
+
+    from sim.config import get_scene
+    from sim.dataset import randomize_colors
+    from sim.world import SimWorld
+
+    world = SimWorld(get_scene("high_tunnel"), seed=3)
+    try:
+        by_id = {b.id: b for b in world.truth.layout.berries}
+        hues: dict[bool, list[float]] = {True: [], False: []}
+        for seed in range(4):
+            randomize_colors(world, np.random.default_rng(seed))
+            for body, berry_id in world.truth.berry_bodies.items():
+                r, g, b, _ = pb.getVisualShapeData(body, physicsClientId=world.client)[0][7]
+                h = colorsys.rgb_to_hsv(r, g, b)[0] * 360.0
+                hues[by_id[berry_id].ripe].append(h if h < 180.0 else h - 360.0)
+    finally:
+        world.close()
+    ripe, unripe = np.array(hues[True]), np.array(hues[False])
+    assert len(ripe) > 10 and len(unripe) > 10
+    assert np.all((ripe >= -12.5) & (ripe <= 20.5))
+    turning = (unripe >= 23.5) & (unripe <= 50.5)
+    assert 0.1 < turning.mean() < 0.45
+    assert np.all(turning | (unripe >= 54.5))  # the rest green to yellow-green

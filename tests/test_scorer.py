@@ -84,6 +84,7 @@ def test_touching_a_stem_is_a_collision(bare_world: SimWorld) -> None:
     result = score(bare_world, berry.id, since_s=0.0, pipeline_cause=None)
     assert not result.success and result.cause == "collision"
     assert "peduncle" in result.detail
+    assert "first by finger_" in result.detail and "after selection" in result.detail  # which part, and when
     # Contacts before the target was selected do not count.
     later = score(bare_world, berry.id, since_s=bare_world.time_s + 1.0, pipeline_cause=None)
     assert later.cause != "collision"
