@@ -19,7 +19,7 @@ def make_detector(name: str, weights: Path | None, max_side_px: int = 640) -> De
     if name == "color":
         from perception.color import ColorDetector
 
-        return ColorDetector(max_side_px=max(max_side_px, 1280))
+        return ColorDetector(max_side_px=max_side_px)
     if name == "berrynet":
         from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
 
@@ -69,7 +69,9 @@ def predict(
     out: Annotated[Path, typer.Option(help="JSON lines file: one line per image with its boxes.")],
     weights: Annotated[Path | None, typer.Option(help="BerryNet weights (default: the shipped ones).")] = None,
     detector: Annotated[str, typer.Option(help=f"One of: {', '.join(DETECTORS)}.")] = "berrynet",
-    max_side: Annotated[int, typer.Option(help="Letterbox larger images down to this many pixels.")] = 640,
+    max_side: Annotated[
+        int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
+    ] = 640,
 ) -> None:
     """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels."""
     from tqdm import tqdm
@@ -97,7 +99,9 @@ def evaluate_cmd(
     min_box_px: Annotated[
         float, typer.Option(help="Ignore labelled boxes with a side shorter than this (neither missed nor false).")
     ] = 0.0,
-    max_side: Annotated[int, typer.Option(help="Letterbox larger images down to this many pixels.")] = 640,
+    max_side: Annotated[
+        int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
+    ] = 640,
 ) -> None:
     """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency."""
     from perception.evaluate import evaluate

@@ -38,3 +38,12 @@ def test_serve_rejects_unknown_backend() -> None:
     result = runner.invoke(app, ["serve", "--backend", "ros"])
     assert result.exit_code != 0
     assert "unknown backend" in result.output
+
+
+def test_max_side_applies_to_either_detector() -> None:
+    """`detector eval --max-side N` compares both detectors on the same input size (the colour baseline once
+    quietly kept 1280 px, which made "at 640 px" comparisons unfair to the learned detector)."""
+    from perception.cli import make_detector
+
+    assert make_detector("color", None, 416).max_side_px == 416  # type: ignore[attr-defined]
+    assert make_detector("berrynet", None, 416).max_side_px == 416  # type: ignore[attr-defined]
