@@ -1,6 +1,6 @@
 """Measure RGB-D localisation error in simulation: detected berries' centres against the truth.
 
-Run: ``.venv/bin/python bench/localization.py [--worlds 8] [--boxes detector|truth]``. Default depth
+Run: ``.venv/bin/python bench/localization.py [--worlds 8] [--boxes detector|truth] [--weights W]``. Default depth
 noise, calibration error off (the issue's condition), base camera at several pan/tilt angles. With
 ``--boxes detector`` the learned detector's boxes are matched to true boxes (IoU >= 0.5) first.
 """
@@ -31,12 +31,13 @@ def main() -> None:
     parser.add_argument("--worlds", type=int, default=8)
     parser.add_argument("--boxes", choices=["detector", "truth"], default="detector")
     parser.add_argument("--min-visible", type=float, default=0.5)
+    parser.add_argument("--weights", type=Path, default=None, help="BerryNet weights (default: the shipped ones)")
     args = parser.parse_args()
     detector = None
     if args.boxes == "detector":
-        from perception.learned import LearnedDetector
+        from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
 
-        detector = LearnedDetector()
+        detector = LearnedDetector(args.weights or DEFAULT_WEIGHTS)
     base = get_scene("base")
     scene = replace(base, base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)))
     errors, failures, missed = [], {}, 0
