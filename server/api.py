@@ -159,13 +159,28 @@ def tip_stream(request: Request) -> StreamingResponse:
 
 
 async def events_socket(ws: WebSocket, svc: ConsoleService) -> None:
+    """Events out until the client leaves or the server shuts down. A second task listens for the close, so the
+    handler ends at once then rather than at its next send (or, at shutdown, when the server cancels it)."""
     await ws.accept()
     q = svc.subscribe_async(asyncio.get_running_loop())
-    try:
+
+    async def send_events() -> None:
         await ws.send_json({"kind": "hello", "time_s": 0.0, "data": svc.state()})
         while True:
             await ws.send_json(await q.get())
-    except (WebSocketDisconnect, RuntimeError):
-        pass
+
+    async def until_closed() -> None:
+        while (await ws.receive())["type"] != "websocket.disconnect":
+            pass  # clients have nothing to say on this socket
+
+    tasks = [asyncio.create_task(send_events()), asyncio.create_task(until_closed())]
+    try:
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            error = task.exception()
+            if error is not None and not isinstance(error, (WebSocketDisconnect, RuntimeError)):
+                raise error
     finally:
+        for task in tasks:
+            task.cancel()
         svc.unsubscribe_async(q)

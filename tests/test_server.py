@@ -124,3 +124,21 @@ def test_idle_time_flows_at_the_wall_clock_pace_when_trials_run_fast(tmp_path: P
         assert 0.0 < advanced_sim <= 1.2 * advanced_wall + 0.1, (advanced_sim, advanced_wall)
     finally:
         session.close()
+
+
+def test_an_open_event_socket_does_not_hold_up_shutdown(tmp_path: Path) -> None:
+    """The handler listens for the close, so an idle event stream ends when the server closes the socket at
+    shutdown (before, it waited on its queue until uvicorn gave up after its grace period and cancelled it,
+    printing a traceback)."""
+    from websockets.sync.client import connect
+
+    from tests.live_server import live_server
+
+    settings = Settings(seed=2, realtime=False, data_dir=tmp_path, token=TOKEN)
+    with live_server(settings) as url:
+        ws = connect(url.replace("http", "ws") + "/api/events", additional_headers={"Authorization": f"Bearer {TOKEN}"})
+        assert '"hello"' in str(ws.recv(timeout=10))
+        t0 = time.monotonic()
+    shutdown_s = time.monotonic() - t0
+    ws.close()
+    assert shutdown_s < 2.5, shutdown_s  # the server's grace period is 3 s
