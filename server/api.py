@@ -183,4 +183,5 @@ async def events_socket(ws: WebSocket, svc: ConsoleService) -> None:
     finally:
         for task in tasks:
             task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)  # let the cancelled one finish before we go
         svc.unsubscribe_async(q)

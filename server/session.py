@@ -90,23 +90,20 @@ class RobotSession:
                 due = time.monotonic()
                 continue
             self.backend.clock.sleep(self.tick_s)
-            # Idle time flows at the wall clock's pace even when trials run faster than real time: nothing is
-            # gained by fast-forwarding a robot that waits, and a spinning idle loop (rendering tip frames
-            # for the live view as fast as it can) starves the browser and the request handlers.
-            due += self.tick_s
-            ahead = due - time.monotonic()
-            if ahead > 0:
-                time.sleep(ahead)
-            else:
-                due = time.monotonic()
             if self.watchers > 0 and self.on_idle_tip_frame is not None:
                 frame = self.backend.tip_camera.latest()
                 if frame.index != last_index:
                     last_index = frame.index
                     self.on_idle_tip_frame(frame)
-            # Let request handlers take the world's lock between ticks (a lock released and retaken at once
-            # starves them when the clock runs faster than real time).
-            time.sleep(0.001)
+            # Idle time flows at the wall clock's pace even when trials run faster than real time: nothing is
+            # gained by fast-forwarding a robot that waits, and a spinning idle loop (rendering tip frames for
+            # the live view as fast as it can) starves the browser and the request handlers. Sleep at least a
+            # little even when late, so that request handlers get the world's lock between ticks.
+            due += self.tick_s
+            now = time.monotonic()
+            if due < now:
+                due = now
+            time.sleep(max(due - now, 0.001))
 
     def scan(self) -> RGBDFrame:
         self.last_scan = self.backend.base_camera.capture()
