@@ -32,6 +32,20 @@ from robot.transforms import FloatArray
 
 
 @dataclass(frozen=True)
+class RetreatConfig:
+    """Leaving the plant after a trial (``Pipeline.retreat``)."""
+
+    speed_m_s: float = 0.05
+    """Backing out along the tip camera's line of sight: the servo's top advance speed, in reverse."""
+    max_back_m: float = 0.15
+    """At most this far back along the line (the approach began ``PlanningConfig.offset_m`` from the berry)."""
+    speed_scale: float = 0.5
+    """The joint motion to the ready pose at this share of the Lite 6's limits."""
+    ready_q_rad: tuple[float, ...] | None = None
+    """The ready pose's arm joints; None: the pose the arm had when the pipeline first scanned."""
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     mode: str = "supervised"
     """"supervised": each plan waits for ``approve``; "autonomous": ``harvest`` approves its own plans."""
@@ -41,6 +55,7 @@ class PipelineConfig:
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
+    retreat: RetreatConfig = field(default_factory=RetreatConfig)
     move_timeout_s: float = 8.0
     trial_timeout_s: float = 45.0
     """From selection to the servo's stop."""
@@ -119,6 +134,8 @@ class Pipeline:
         self.current_plan: ApproachPlan | None = None
         self._state = State.IDLE
         self._stop = threading.Event()
+        self._halted = False
+        """A stop came while nothing ran: ``retreat`` stays put until the next scan or selection."""
         self._lock = threading.RLock()
         self._t_selected: float | None = None
         self._p_override: dict[str, FloatArray] = {}
@@ -126,6 +143,9 @@ class Pipeline:
         self._shown_tip_index: int | None = None
         self.obstacles = ObstacleCloud()
         """The last scan's surfaces (base frame), for ranking approaches by clearance."""
+        ready = config.retreat.ready_q_rad
+        self.q_ready_rad: FloatArray | None = None if ready is None else np.asarray(ready, float)
+        """Where ``retreat`` takes the arm (set by the first scan unless configured)."""
 
     # ----------------------------------------------------------------- state
     @property
@@ -156,13 +176,17 @@ class Pipeline:
                 self._enter(State.IDLE, "stopped while awaiting approval")
             if self._state not in ACTIVE:
                 self._stop.clear()  # nothing is running that would consume the flag
+                self._halted = True  # and a retreat that was about to start stays put
         self._publish("stop", {"state": self._state.value})
 
     # ----------------------------------------------------------------- scan and select
     def scan(self) -> list[BerryEstimate]:
         """Sweep the base camera; returns every berry known (merged with earlier scans)."""
         self._stop.clear()
+        self._halted = False
         self._enter(State.SCAN)
+        if self.q_ready_rad is None:
+            self.q_ready_rad = self.backend.arm.joint_state().positions_rad.copy()
         self.obstacles.clear()  # the plant may have moved since the last scan
         try:
             scan(self.backend, self.detector, self.config.scan, self.berries, self._on_view, self._stop.is_set)
@@ -198,6 +222,7 @@ class Pipeline:
         berry = self.berries.get(berry_id)  # KeyError names the known ids
         if self._state not in (State.SELECT, State.DONE, State.FAILED, State.AWAIT_APPROVAL, State.IDLE):
             raise RuntimeError(f"cannot select a target while {self._state.value}; stop first")
+        self._halted = False
         if self._state == State.AWAIT_APPROVAL:
             self._enter(State.SELECT, "new target")
         if self._state in (State.DONE, State.FAILED, State.IDLE):
@@ -315,14 +340,74 @@ class Pipeline:
         self._publish("outcome", outcome.as_dict())
         return outcome
 
+    def retreat(self) -> bool:
+        """After a trial (DONE or FAILED): back the tip camera out along its line of sight, as far as the approach
+        came in (at most ``RetreatConfig.max_back_m``), then move in joint space to the ready pose. Leaves the
+        gripper as it is. Ends in SELECT; a stop halts the arm where it is (FAILED, "retreat stopped"), and so
+        does a joint limit on the way out or a path to the ready pose that would hit the robot itself. Returns whether
+        the arm reached the ready pose; a stop since the trial ended keeps the arm where it is (False, no motion)."""
+        with self._lock:  # a stop from another thread comes either before (stay put) or after (halt) this
+            if self._state not in (State.DONE, State.FAILED):
+                raise RuntimeError(f"retreat follows a trial; the pipeline is {self._state.value}")
+            if self.q_ready_rad is None:
+                raise RuntimeError("no ready pose to retreat to: scan first, or set RetreatConfig.ready_q_rad")
+            if self._halted:
+                return False
+            self._stop.clear()
+            self._enter(State.RETREAT)
+        try:
+            back = self._back_out()
+            q = self.backend.arm.joint_state().positions_rad
+            path = self.planner.collisions.check_path(q, self.q_ready_rad)
+            if not path.free:
+                detail = f"the way to the ready pose: {path.pair} would collide"
+                raise TrialFailed(FailureCause.PLANNING_FAILURE, detail)
+            self._move_to(self.q_ready_rad, "ready pose", self.config.retreat.speed_scale)
+        except StopRequested:
+            self._stop.clear()
+            self.backend.arm.stop()
+            self._enter(State.FAILED, "retreat stopped")
+            return False
+        except TrialFailed as failure:
+            self.backend.arm.stop()
+            self._enter(State.FAILED, f"retreat: {failure.detail}")
+            return False
+        self._enter(State.SELECT, f"backed out {back * 100:.0f} cm, at the ready pose")
+        return True
+
+    def _back_out(self) -> float:
+        """Drive the tip backwards along its optical axis; returns how far it went (m)."""
+        cfg = self.config.retreat
+        arm, kin = self.backend.arm, self.planner.kinematics
+        plan = self.current_plan
+        T0 = kin.fk(arm.joint_state().positions_rad)
+        if plan is None or plan.status != "executed" or plan.T_base_tip is None:
+            return 0.0  # the arm never went in
+        distance = min(cfg.max_back_m, float(np.linalg.norm(plan.T_base_tip[:3, 3] - T0[:3, 3])))
+        axis = T0[:3, 2]
+        while True:
+            q = arm.joint_state().positions_rad
+            done = float((T0[:3, 3] - kin.fk(q)[:3, 3]) @ axis)
+            if done >= distance - 1e-3:
+                break
+            if not kin.within_limits(q, -self.config.joint_margin_rad) or self._near_singular(q):
+                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, f"a joint limit {done * 100:.0f} cm into backing out")
+            v = min(cfg.speed_m_s, max((distance - done) * 4.0, 0.005))
+            arm.set_tip_velocity(np.array([0.0, 0.0, -v, 0.0, 0.0, 0.0]))
+            self._show_tip_view()
+            self._tick(1.0 / 30.0)
+        arm.stop()
+        self._tick(0.02)
+        return max(done, 0.0)
+
     def _check_deadline(self) -> None:
         if self.backend.clock.now() - self._selected_at() > self.config.trial_timeout_s:
             raise TrialFailed(FailureCause.TIMEOUT, f"over {self.config.trial_timeout_s:.0f} s since selection")
 
-    def _move_to(self, q: FloatArray | None, what: str) -> None:
+    def _move_to(self, q: FloatArray | None, what: str, speed_scale: float | None = None) -> None:
         assert q is not None
         arm = self.backend.arm
-        arm.move_to_joints(q, self.config.planning.speed_scale)
+        arm.move_to_joints(q, self.config.planning.speed_scale if speed_scale is None else speed_scale)
         t0 = self.backend.clock.now()
         self._tick(0.02)
         while arm.is_moving():

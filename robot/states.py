@@ -2,7 +2,7 @@
 
 Why a table and not a library: the paper used Smach, which needs ROS. The maintained pure-Python options
 (python-statemachine, transitions) would add a dependency, callbacks by naming convention and their own
-threading rules, for eleven states and a dozen edges. A dict that a reader (and the console) can print, and
+threading rules, for twelve states and a dozen edges. A dict that a reader (and the console) can print, and
 one ``transition`` that refuses anything not in it, says the same with nothing hidden.
 """
 
@@ -23,10 +23,12 @@ class State(str, enum.Enum):
     GRASP = "grasp"
     DONE = "done"
     FAILED = "failed"
+    RETREAT = "retreat"  # after a trial: back out of the plant, then to the pose the arm scanned from
 
 
-ACTIVE = frozenset({State.SCAN, State.PLAN, State.MOVE, State.SEARCH, State.SERVO, State.GRASP})
-"""States in which the robot is doing something; a stop there ends the trial as aborted."""
+ACTIVE = frozenset({State.SCAN, State.PLAN, State.MOVE, State.SEARCH, State.SERVO, State.GRASP, State.RETREAT})
+"""States in which the robot is doing something; a stop there ends the step as aborted (in RETREAT the trial is
+already over: the arm halts where it is)."""
 
 TRANSITIONS: dict[State, frozenset[State]] = {
     State.IDLE: frozenset({State.SCAN, State.SELECT}),
@@ -38,8 +40,9 @@ TRANSITIONS: dict[State, frozenset[State]] = {
     State.SEARCH: frozenset({State.SERVO}),
     State.SERVO: frozenset({State.GRASP}),
     State.GRASP: frozenset({State.DONE}),
-    State.DONE: frozenset({State.IDLE, State.SCAN, State.SELECT}),
-    State.FAILED: frozenset({State.IDLE, State.SCAN, State.SELECT}),
+    State.DONE: frozenset({State.IDLE, State.SCAN, State.SELECT, State.RETREAT}),
+    State.FAILED: frozenset({State.IDLE, State.SCAN, State.SELECT, State.RETREAT}),
+    State.RETREAT: frozenset({State.SELECT}),
 }
 """Plus, from every state but DONE and FAILED, the edge to FAILED (a failure, or a stop while active)."""
 

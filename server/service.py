@@ -39,6 +39,10 @@ KEYFRAME_EVERY = 5
 """Keep every fifth tip frame of a trial (6 per second) as a JPEG keyframe."""
 
 
+STOP_SETTLE_S = 1.0
+"""How long a stop waits for the arm to come to rest before it answers."""
+
+
 class ConflictError(RuntimeError):
     """The action does not fit what the robot is doing now (HTTP 409)."""
 
@@ -417,6 +421,9 @@ class ConsoleService:
         self.session.backend.arm.open_gripper()
         self._emit("trial", self.store.trial(trial_id))
         self._emit("berries", {"berries": self.berries()})
+        if self.settings.retreat_after_trial and self.pipeline.state in (State.DONE, State.FAILED):
+            with self.session.driving():
+                self.pipeline.retreat()  # ends in SELECT, or FAILED with the reason in the state's detail
 
     def reject(self, plan_id: str) -> dict[str, Any]:
         with self._lock:
@@ -449,11 +456,15 @@ class ConsoleService:
             return plan
 
     def stop(self) -> dict[str, Any]:
-        """Halt the arm now (any state); a running trial ends as aborted."""
+        """Halt the arm now (any state); a running trial ends as aborted, a retreat where the arm is. Answers once the
+        arm is at rest (it brakes at its acceleration limit: tens of milliseconds), or after ``STOP_SETTLE_S``."""
         self.pipeline.stop()
         worker = self._worker
         if worker is not None:
             worker.join(timeout=5.0)
+        t0 = time.monotonic()
+        while self.session.backend.arm.is_moving() and time.monotonic() - t0 < STOP_SETTLE_S:
+            time.sleep(0.01)
         return self.state()
 
     def tag_failure(self, trial_id: int, cause: str, note: str = "") -> dict[str, Any]:

@@ -18,5 +18,8 @@ class Settings:
     """Pace the simulation against the wall clock (what a person watching expects)."""
     joint_update_hz: float = 25.0
     """How often the 3D scene gets the robot's joints (the issue asks for 20 Hz or more)."""
+    retreat_after_trial: bool = True
+    """After each trial, back the arm out of the plant along its line of sight and return it to the pose it scanned
+    from (the gripper opens first). Stoppable like a trial; the console stays busy until the arm is back."""
     token: str | None = None
     """Access token; None: a random one, kept in data_dir/token."""

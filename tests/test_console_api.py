@@ -33,6 +33,7 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         r = c.post("/api/scan")
         assert r.status_code == 200
         berries = r.json()["berries"]
+        q_scan = c.get("/api/state").json()["joints_rad"]
         assert berries and c.get("/api/berries").json() == berries
         for b in berries:
             assert set(b) >= {"id", "p_base_m", "confidence", "ripe", "state"} and len(b["p_base_m"]) == 3
@@ -68,6 +69,13 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         auto = trial["failure"]
         assert (auto is None) == (trial["status"] == "succeeded")
         assert trial["keyframes"] > 0
+        # Then the arm backs out of the plant and returns to where it scanned from, ready for the next target.
+        t0 = time.monotonic()
+        while (state := c.get("/api/state").json())["busy"] and time.monotonic() - t0 < 30:
+            time.sleep(0.2)
+        assert state["state"] == "select", state
+        arm = [k for k in q_scan if k.startswith("joint")]
+        assert arm and max(abs(state["joints_rad"][k] - q_scan[k]) for k in arm) < 0.01
         # Tagging: the taxonomy only; the automatic cause is kept.
         bad = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "gremlins", "note": "?"})
         assert bad.status_code == 422 and "occlusion" in bad.json()["detail"]

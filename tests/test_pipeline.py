@@ -153,6 +153,12 @@ def test_stop_in_every_active_state_halts_within_a_tick_and_aborts(kin: ArmKinem
         pipe.events.subscribe(stop_on_entry)
         pipe.scan()
         assert pipe.state == State.FAILED
+    elif state == State.RETREAT:  # after the trial: the arm halts where it is
+        (berry,) = pipe.scan()
+        assert pipe.harvest(berry.id).reached
+        pipe.events.subscribe(stop_on_entry)
+        pipe.retreat()
+        assert pipe.state == State.FAILED
     else:
         (berry,) = pipe.scan()
         world.tip_visible = state != State.SEARCH  # hidden berry: the pipeline searches
@@ -184,6 +190,47 @@ def test_stop_in_every_resting_state_halts_the_arm(kin: ArmKinematics, state: St
     assert pipe.state == (State.IDLE if state == State.AWAIT_APPROVAL else state)
     # The pipeline is usable again afterwards.
     assert pipe.scan()
+
+
+def test_retreat_backs_out_along_the_line_of_sight_then_returns_to_the_scan_pose(kin: ArmKinematics) -> None:
+    pipe, world = make(kin)
+    q_scan = world.q.copy()
+    (berry,) = pipe.scan()
+    with pytest.raises(RuntimeError, match="retreat follows a trial"):
+        pipe.retreat()
+    assert pipe.harvest(berry.id).reached
+    T_stop = world.T_base_tip()
+    plan = pipe.current_plan
+    assert plan is not None and plan.T_base_tip is not None
+    tips: list[np.ndarray] = []
+    events: list[Event] = []
+    pipe.events.subscribe(events.append)
+    pipe.events.subscribe(lambda e: tips.append(world.T_base_tip()[:3, 3].copy()) if e.kind == "tip_frame" else None)
+    pipe.retreat()
+    assert states_of(events) == ["retreat", "select"]
+    np.testing.assert_allclose(world.q, q_scan, atol=1e-3)
+    # Backing out: along the tip's optical axis at the stop, as far as the approach came in.
+    axis = T_stop[:3, 2]
+    back = [float((T_stop[:3, 3] - p) @ axis) for p in tips]
+    off_line = [float(np.linalg.norm(T_stop[:3, 3] - back_m * axis - p)) for p, back_m in zip(tips, back, strict=True)]
+    went_in = float(np.linalg.norm(plan.T_base_tip[:3, 3] - T_stop[:3, 3]))
+    out = next(k for k, b in enumerate(back) if b >= went_in - 0.002)  # then the joint motion to the ready pose
+    assert out >= 10 and max(off_line[:out]) < 0.002
+    # The pipeline takes the next target from there.
+    assert pipe.state == State.SELECT and pipe.select(berry.id).ok
+
+
+def test_a_stop_between_the_trial_and_the_retreat_keeps_the_arm_where_it_is(kin: ArmKinematics) -> None:
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    assert pipe.harvest(berry.id).reached
+    q_stop = world.q.copy()
+    pipe.stop()  # an operator's stop that lands before the console starts the retreat
+    assert pipe.retreat() is False
+    assert pipe.state == State.DONE
+    np.testing.assert_array_equal(world.q, q_stop)
+    assert pipe.harvest(berry.id).reached  # a new selection lifts the hold
+    assert pipe.retreat() is True and pipe.state == State.SELECT
 
 
 def test_depth_only_goes_straight_to_the_estimate(kin: ArmKinematics) -> None:
