@@ -117,6 +117,9 @@ class RowConfig:
     pedicel_length_m: tuple[float, float] = (0.012, 0.020)
     """From the rachis to the top of a berry (cherry-tomato pedicels with their knuckle: 1-2 cm)."""
     ripe_probability: float = 0.55
+    calyx_probability: float = 0.0
+    """Share of berries drawn with a calyx (green sepals where the pedicel joins; drawn only, no collision). The
+    harvest scenes have none yet (their measured figures predate it); the detector's training data has them."""
     periphery_fraction: float = 0.6
     target_distance_m: tuple[float, float] = (0.30, 0.45)
     """Distance from the base camera to truss centres, as in the paper's tests."""

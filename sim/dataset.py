@@ -1,10 +1,11 @@
 """Synthetic detector training data from the simulator, written as a YOLO dataset.
 
-Domain randomisation, per world: plant layout, berry size, leaf, stem, ground and berry colours (within
-each ripeness class); per image: camera (base camera at random pan and tilt, or the tip camera anywhere
-from 3 to 30 cm of a berry, fingers in view when the arm can get there), light from dim to beyond 20x,
-its direction, colour temperature, a random background where the render is empty, motion blur, sensor
-noise and JPEG artefacts. Labels are the visible parts of berries from the segmentation mask.
+Domain randomisation, per world: plant layout, berry size, calyces on half to all berries, leaf, stem,
+ground and berry colours (within each ripeness class); per image: camera (base camera at random pan and
+tilt, or the tip camera anywhere from 3 to 30 cm of a berry, fingers in view when the arm can get there),
+light from dim to beyond 20x, its direction, colour temperature, a random background where the render is
+empty, motion blur, sensor noise and JPEG artefacts. Labels are the visible parts of berries from the
+segmentation mask.
 
 Layout written: ``DIR/images/NAME.jpg``, ``DIR/labels/NAME.txt`` (``class cx cy w h``, normalised; class 0
 ripe, 1 unripe), ``DIR/classes.txt`` and ``DIR/data.yaml`` for tools that read the YOLO format.
@@ -60,6 +61,7 @@ def randomized_scene(rng: np.random.Generator) -> SceneConfig:
         base.row,
         berry_diameter_m=(lo, lo * rng.uniform(1.1, 1.6)),
         ripe_probability=rng.uniform(0.3, 0.9),
+        calyx_probability=rng.uniform(0.5, 1.0),
         plant_x_offset_m=rng.uniform(-0.25, 0.05),
         stem_offset_from_camera_m=rng.uniform(0.38, 0.5),
     )

@@ -85,6 +85,33 @@ def ellipse(length: float, width: float, n: int = 12) -> Mesh:
     return mesh
 
 
+def calyx(
+    center: FloatArray, radius: float, n_sepals: int, reach_rad: float, width_rad: float, turn_rad: float = 0.0
+) -> Mesh:
+    """A tomato's calyx: ``n_sepals`` narrow sepals from the top of a hanging berry (where its pedicel joins),
+    lying on the fruit's surface down to ``reach_rad`` from the top; two faces each, slightly above the skin."""
+    c = np.asarray(center, float)
+    lift = radius * 1.04
+
+    def on_sphere(polar: float, azimuth: float) -> list[float]:
+        d = np.array([math.sin(polar) * math.cos(azimuth), math.sin(polar) * math.sin(azimuth), math.cos(polar)])
+        return (c + lift * d).tolist()
+
+    mesh = Mesh()
+    for k in range(n_sepals):
+        az = turn_rad + 2 * math.pi * k / n_sepals
+        quad = [on_sphere(0.0, az), on_sphere(reach_rad * 0.35, az - width_rad), on_sphere(reach_rad, az),
+                on_sphere(reach_rad * 0.35, az + width_rad)]  # fmt: skip
+        normal = (np.asarray(quad[1]) + np.asarray(quad[3])) / 2 - c
+        normal = (normal / np.linalg.norm(normal)).tolist()
+        base = len(mesh.vertices)
+        mesh.vertices += quad * 2
+        mesh.normals += [normal] * 4 + [[-v for v in normal]] * 4
+        mesh.indices += [base, base + 1, base + 2, base, base + 2, base + 3]
+        mesh.indices += [base + 4, base + 6, base + 5, base + 4, base + 7, base + 6]
+    return mesh
+
+
 def tiled_rectangle(x_range: tuple[float, float], y_range: tuple[float, float], z: float, tile_m: float = 0.1) -> Mesh:
     """A horizontal rectangle facing up, cut into tiles so no triangle spans the whole image."""
     nx = max(1, math.ceil((x_range[1] - x_range[0]) / tile_m))

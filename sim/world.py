@@ -22,7 +22,7 @@ from robot.limits import LITE6_LIMITS, ArmLimits
 from robot.model import ARM_JOINTS, FINGER_JOINTS, PAN_TILT_JOINTS, RobotModel
 from robot.transforms import FloatArray, invert, make_transform, matrix_to_rpy, rpy_to_matrix
 from sim.config import SceneConfig
-from sim.meshes import Mesh, ellipse, prism, tiled_rectangle
+from sim.meshes import Mesh, calyx, ellipse, prism, tiled_rectangle
 from sim.motion import ArmController, JointGroupController, Mode
 from sim.plants import STEM_GREEN, Leaf, PlantLayout, Stem, distance_to_segment, grow_row
 
@@ -180,6 +180,7 @@ class SimWorld:
             poses = [_cylinder_pose(s) for s in stems]
             for stem in stems:
                 mesh.extend(prism(stem.p0_m, stem.p1_m, stem.radius_m))
+            mesh.extend(self._calyces(stems[0].plant))
             col = pb.createCollisionShapeArray(
                 shapeTypes=[pb.GEOM_CYLINDER] * len(stems),
                 radii=[s.radius_m for s in stems],
@@ -204,6 +205,22 @@ class SimWorld:
             body = self._build_leaf(leaf)
             truth.kinds[body] = "leaf"
             self._leaf_bodies.append(body)
+
+    def _calyces(self, plant: int) -> Mesh:
+        """Calyces of one plant's berries, drawn with its stems. Their own generator (from the world's seed and the
+        plant), so that the layout and everything sampled after it stay the same with or without them."""
+        mesh = Mesh()
+        share = self.scene.row.calyx_probability
+        if share <= 0.0:
+            return mesh
+        rng = np.random.default_rng([self.seed, 31, plant])
+        for berry in self.truth.layout.berries:
+            if berry.plant != plant or rng.random() >= share:
+                continue
+            n = int(rng.integers(5, 7))
+            reach, width, turn = rng.uniform(0.5, 1.1), rng.uniform(0.25, 0.5), rng.uniform(0, 2 * math.pi)
+            mesh.extend(calyx(berry.center_m, berry.radius_m, n, float(reach), float(width), float(turn)))
+        return mesh
 
     def _plant_collisions(self, body: int) -> None:
         pb.setCollisionFilterGroupMask(body, -1, GROUP_PLANT, GROUP_ROBOT, physicsClientId=self.client)

@@ -33,6 +33,32 @@ def test_same_seed_same_world() -> None:
         )
 
 
+def test_calyces_are_drawn_on_top_of_berries_without_changing_the_world() -> None:
+    import math
+    from dataclasses import replace
+
+    from robot.transforms import look_at
+    from sim.render import render
+
+    plain = get_scene("base")
+    with_calyx = replace(plain, row=replace(plain.row, calyx_probability=1.0))
+    K = Intrinsics.from_horizontal_fov(160, 120, math.radians(60))
+    seen = []
+    for scene in (plain, with_calyx):
+        with SimWorld(scene, seed=11) as w:
+            berry = w.truth.layout.berries[0]
+            body = next(b for b, i in w.truth.berry_bodies.items() if i == berry.id)
+            eye = berry.center_m + np.array([0.0, -0.04, 0.06])  # from the front and above: the calyx is on top
+            r = render(w.client, look_at(eye, berry.center_m, np.array([0.0, 0.0, 1.0])), K, 0.01, 2.0, scene.lighting)
+            centers = np.array([b.center_m for b in w.truth.layout.berries])
+            seen.append((centers, w.truth.T_camera_error, r.body == body))
+    (c0, e0, fruit0), (c1, e1, fruit1) = seen
+    np.testing.assert_array_equal(c0, c1)  # the same layout and calibration error: only the drawing differs
+    np.testing.assert_array_equal(e0, e1)
+    assert fruit1.sum() < 0.97 * fruit0.sum()  # sepals cover part of the fruit
+    assert not (fruit1 & ~fruit0).any()
+
+
 def test_berries_in_range_and_placements(world: SimWorld) -> None:
     cam = world.T_base_camera_true()[:3, 3]
     berries = world.truth.layout.berries
