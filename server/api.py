@@ -146,7 +146,7 @@ def tip_stream(request: Request) -> StreamingResponse:
         session.watchers += 1
         try:
             index = -1
-            while True:
+            while not svc.tip.closed:  # closed at shutdown (server.app.ConsoleServer): the response then ends
                 new, jpeg = svc.tip.wait_newer(index, timeout_s=1.0)
                 if new == index or not jpeg:
                     continue

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import uvicorn
 import viser
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
@@ -206,6 +207,29 @@ class TokenGate:
             await send(message)
 
         await self.app(scope, receive, send_with_cookie)
+
+
+class ConsoleServer(uvicorn.Server):
+    """uvicorn's server, which first tells the console's open streams to end when it shuts down. uvicorn waits for
+    open responses to finish before the app's own shutdown runs, and an MJPEG view never finishes by itself: it
+    held every shutdown for the whole grace period, then was cancelled with a traceback."""
+
+    def __init__(self, config: uvicorn.Config, app: FastAPI) -> None:
+        super().__init__(config)
+        self.console_app = app
+
+    async def shutdown(self, sockets: list[Any] | None = None) -> None:
+        console: Console | None = getattr(self.console_app.state, "console", None)
+        if console is not None:
+            console.service.tip.close()
+        await super().shutdown(sockets)
+
+
+def serve(settings: Settings, **uvicorn_options: Any) -> ConsoleServer:
+    """A server for the console on ``settings.host``/``settings.port`` (call ``run()`` on it)."""
+    app = create_app(settings)
+    options = {"log_level": "warning", "timeout_graceful_shutdown": 3, **uvicorn_options}
+    return ConsoleServer(uvicorn.Config(app, host=settings.host, port=settings.port, **options), app)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

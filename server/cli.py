@@ -54,9 +54,7 @@ def serve(
     ] = None,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
-    import uvicorn
-
-    from server.app import create_app
+    from server.app import serve
     from server.session import BACKENDS
     from server.settings import Settings
     from sim.config import SCENES
@@ -76,8 +74,7 @@ def serve(
     # The simulation, the tip publisher and the scene thread keep the GIL busy; handing it over every 1 ms
     # rather than every 5 ms keeps request latency low (bench/console.py measures it).
     sys.setswitchinterval(0.001)
-    # Streams (the live tip view) never end by themselves: give them 3 s on shutdown.
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
+    serve(settings).run()  # live tip views are told to end at shutdown; anything else open gets 3 s
 
 
 export_app = typer.Typer(help="Export what the console recorded.", no_args_is_help=True)

@@ -65,6 +65,8 @@ class TipStream:
     jpeg: bytes = b""
     index: int = -1
     cond: threading.Condition = field(default_factory=threading.Condition)
+    closed: bool = False
+    """The server is going down: streams end instead of waiting for frames."""
 
     def put(self, jpeg: bytes) -> None:
         with self.cond:
@@ -73,8 +75,13 @@ class TipStream:
 
     def wait_newer(self, index: int, timeout_s: float = 1.0) -> tuple[int, bytes]:
         with self.cond:
-            self.cond.wait_for(lambda: self.index > index, timeout=timeout_s)
+            self.cond.wait_for(lambda: self.index > index or self.closed, timeout=timeout_s)
             return self.index, self.jpeg
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify_all()
 
 
 def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int = 80) -> bytes:

@@ -6,21 +6,16 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 
-import uvicorn
-
-from server.app import create_app
+from server.app import serve
 from server.settings import Settings
 
 
 @contextmanager
 def live_server(settings: Settings, timeout_s: float = 60.0) -> Iterator[str]:
     """Serve the console on a free port; yields its base URL, shuts it down afterwards."""
-    config = uvicorn.Config(
-        create_app(settings), host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio",
-        timeout_graceful_shutdown=3,  # streams (the MJPEG view) do not end by themselves
-    )  # fmt: skip
-    server = uvicorn.Server(config)
+    server = serve(replace(settings, host="127.0.0.1", port=0), ws="websockets-sansio")
     thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
     thread.start()
     t0 = time.monotonic()

@@ -142,3 +142,36 @@ def test_an_open_event_socket_does_not_hold_up_shutdown(tmp_path: Path) -> None:
     shutdown_s = time.monotonic() - t0
     ws.close()
     assert shutdown_s < 2.5, shutdown_s  # the server's grace period is 3 s
+
+
+@pytest.mark.slow
+def test_an_open_mjpeg_view_does_not_hold_up_shutdown(tmp_path: Path) -> None:
+    """The server tells the tip stream to end before it waits for open responses (before, the MJPEG view held
+    every shutdown for the 3 s grace period and was then cancelled with a traceback)."""
+    import threading
+
+    import httpx
+
+    from tests.live_server import live_server
+
+    settings = Settings(seed=2, realtime=False, data_dir=tmp_path, token=TOKEN)
+    got: list[int] = []
+    ended = threading.Event()
+
+    def watch(url: str) -> None:
+        with httpx.stream("GET", url + "/api/tip.mjpg", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as r:
+            for chunk in r.iter_bytes():
+                got.append(len(chunk))
+        ended.set()
+
+    with live_server(settings) as url:
+        viewer = threading.Thread(target=watch, args=(url,), daemon=True)
+        viewer.start()
+        t_wait = time.monotonic()
+        while sum(got) < 10_000 and time.monotonic() - t_wait < 20:
+            time.sleep(0.05)
+        assert sum(got) >= 10_000, "no frames came"
+        t0 = time.monotonic()
+    shutdown_s = time.monotonic() - t0
+    assert shutdown_s < 2.5, shutdown_s  # the server's grace period is 3 s
+    assert ended.wait(5), "the stream did not end"
