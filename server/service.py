@@ -351,7 +351,8 @@ class ConsoleService:
     def _require_idle(self, action: str) -> None:
         if self.busy:
             raise ConflictError(
-                f"cannot {action} while a trial is running (state {self.pipeline.state.value}); stop it first"
+                f"cannot {action} while the arm is busy (state {self.pipeline.state.value}: a trial, or the retreat"
+                " after one); wait for it to finish or stop it first"
             )
 
     def scan(self) -> list[dict[str, Any]]:
