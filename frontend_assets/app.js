@@ -98,8 +98,10 @@ async function refresh() {
   showState(state); renderBerries(berries); renderTrials(trials); renderSummary(summary);
   renderPlan(state.current_plan);
 }
+const AFTER_TRIAL = ["done", "failed"];
 function showState(s) {
   $("state").textContent = s.state;
+  $("retreat").disabled = s.busy || !AFTER_TRIAL.includes(s.state);
   $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}`;
 }
 
@@ -109,6 +111,7 @@ $("reject").addEventListener("click", async () => renderPlan(await api("POST", `
 $("replan").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/replan`, {})));
 $("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState));
+$("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag").addEventListener("submit", async (e) => {
   e.preventDefault();
@@ -120,7 +123,7 @@ function connectEvents() {
   const ws = new WebSocket(`${wsScheme}://${location.host}/api/events`);
   ws.onmessage = (m) => {
     const ev = JSON.parse(m.data);
-    if (ev.kind === "state") { $("state").textContent = ev.data.state; }
+    if (ev.kind === "state") { $("state").textContent = ev.data.state; if (!AFTER_TRIAL.includes(ev.data.state)) $("retreat").disabled = true; }
     else if (ev.kind === "berries") renderBerries(ev.data.berries);
     else if (ev.kind === "plan") renderPlan(ev.data);
     else if (ev.kind === "servo") $("servo").textContent = `servo: ${ev.data.phase}, box ${(ev.data.box_fraction * 100).toFixed(0)}% of the width`;

@@ -340,19 +340,21 @@ class Pipeline:
         self._publish("outcome", outcome.as_dict())
         return outcome
 
-    def retreat(self) -> bool:
+    def retreat(self, despite_stop: bool = False) -> bool:
         """After a trial (DONE or FAILED): back the tip camera out along its line of sight, as far as the approach
         came in (at most ``RetreatConfig.max_back_m``), then move in joint space to the ready pose. Leaves the
         gripper as it is. Ends in SELECT; a stop halts the arm where it is (FAILED, "retreat stopped"), and so
         does a joint limit on the way out or a path to the ready pose that would hit the robot itself. Returns whether
-        the arm reached the ready pose; a stop since the trial ended keeps the arm where it is (False, no motion)."""
+        the arm reached the ready pose; a stop since the trial ended keeps the arm where it is (False, no motion)
+        unless ``despite_stop`` (an operator asking for the retreat after that stop)."""
         with self._lock:  # a stop from another thread comes either before (stay put) or after (halt) this
             if self._state not in (State.DONE, State.FAILED):
                 raise RuntimeError(f"retreat follows a trial; the pipeline is {self._state.value}")
             if self.q_ready_rad is None:
                 raise RuntimeError("no ready pose to retreat to: scan first, or set RetreatConfig.ready_q_rad")
-            if self._halted:
+            if self._halted and not despite_stop:
                 return False
+            self._halted = False
             self._stop.clear()
             self._enter(State.RETREAT)
         try:

@@ -84,6 +84,11 @@ def stop(request: Request) -> dict[str, Any]:
     return service(request).stop()
 
 
+@router.post("/retreat", status_code=202, summary="After a trial: back out of the plant, then to the scan pose")
+def retreat(request: Request) -> dict[str, Any]:
+    return service(request).retreat()
+
+
 @router.get("/trials", summary="Every trial, newest last")
 def get_trials(request: Request) -> list[dict[str, Any]]:
     return service(request).trials()

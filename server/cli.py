@@ -52,9 +52,16 @@ def serve(
     token: Annotated[
         str | None, typer.Option(help="Access token (default: a random one, kept in DATA_DIR/token).")
     ] = None,
+    retreat: Annotated[
+        bool,
+        typer.Option(
+            help="After each trial, back the arm out of the plant along its line of sight and return it to the pose "
+            "it scanned from (--no-retreat: leave it where the trial ended; POST /api/retreat does it on request)."
+        ),
+    ] = True,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
-    from server.app import serve
+    from server.app import serve as make_server
     from server.session import BACKENDS
     from server.settings import Settings
     from sim.config import SCENES
@@ -67,14 +74,21 @@ def serve(
 
     token = load_or_create_token(data_dir, token)
     settings = Settings(
-        backend=backend, scene=scenario, seed=seed, host=host, port=port, data_dir=data_dir, token=token
+        backend=backend,
+        scene=scenario,
+        seed=seed,
+        host=host,
+        port=port,
+        data_dir=data_dir,
+        token=token,
+        retreat_after_trial=retreat,
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     typer.echo(f"    http://{host}:{port}/?token={token}")
     # The simulation, the tip publisher and the scene thread keep the GIL busy; handing it over every 1 ms
     # rather than every 5 ms keeps request latency low (bench/console.py measures it).
     sys.setswitchinterval(0.001)
-    serve(settings).run()  # live tip views are told to end at shutdown; anything else open gets 3 s
+    make_server(settings).run()  # live tip views are told to end at shutdown; anything else open gets 3 s
 
 
 export_app = typer.Typer(help="Export what the console recorded.", no_args_is_help=True)

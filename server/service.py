@@ -433,6 +433,22 @@ class ConsoleService:
             with self.session.driving():
                 self.pipeline.retreat()  # ends in SELECT, or FAILED with the reason in the state's detail
 
+    def retreat(self) -> dict[str, Any]:
+        """Back the arm out of the plant and return it to the pose it scanned from, after a trial (also one the
+        console left in place: ``--no-retreat``, or a stop). Returns at once; the arm moves on, stoppable."""
+        with self._lock:
+            self._require_idle("retreat")
+            state = self.pipeline.state
+            if state not in (State.DONE, State.FAILED):
+                raise ConflictError(f"the retreat follows a trial; the pipeline is {state.value}")
+            self._worker = threading.Thread(target=self._run_retreat, name="retreat", daemon=True)
+            self._worker.start()
+            return self.state()
+
+    def _run_retreat(self) -> None:
+        with self.session.driving():
+            self.pipeline.retreat(despite_stop=True)
+
     def reject(self, plan_id: str) -> dict[str, Any]:
         with self._lock:
             self._require_idle("reject a plan")

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 from server.settings import Settings
@@ -23,6 +24,25 @@ def wait_finished(c: httpx.Client, trial_id: int, timeout_s: float = 90.0) -> di
             return t
         time.sleep(0.2)
     raise AssertionError(f"trial {trial_id} still running after {timeout_s} s")
+
+
+def wait_not_busy(c: httpx.Client, timeout_s: float = 30.0) -> dict:
+    t0 = time.monotonic()
+    while (state := c.get("/api/state").json())["busy"] and time.monotonic() - t0 < timeout_s:
+        time.sleep(0.2)
+    return state
+
+
+def arm_joints(state: dict) -> np.ndarray:
+    return np.array([v for k, v in sorted(state["joints_rad"].items()) if k.startswith("joint")])
+
+
+def first_proposed_plan(c: httpx.Client, berries: list[dict]) -> dict:
+    for b in sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"]):
+        plan = c.post("/api/targets", json={"berry_id": b["id"]}).json()
+        if plan["status"] == "proposed":
+            return plan
+    raise AssertionError("no reachable ripe berry")
 
 
 @pytest.mark.slow
@@ -70,9 +90,7 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert (auto is None) == (trial["status"] == "succeeded")
         assert trial["keyframes"] > 0
         # Then the arm backs out of the plant and returns to where it scanned from, ready for the next target.
-        t0 = time.monotonic()
-        while (state := c.get("/api/state").json())["busy"] and time.monotonic() - t0 < 30:
-            time.sleep(0.2)
+        state = wait_not_busy(c)
         assert state["state"] == "select", state
         arm = [k for k in q_scan if k.startswith("joint")]
         assert arm and max(abs(state["joints_rad"][k] - q_scan[k]) for k in arm) < 0.01
@@ -96,6 +114,27 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert t["failure"]["cause"] == "obstruction_in_gripper"
         assert [h["source"] for h in t["failure_history"]][-1] == "operator"
         assert c.get("/api/trials").json()[0]["id"] == trial_id
+
+
+@pytest.mark.slow
+def test_retreat_on_request_when_the_console_leaves_the_arm_in_place(tmp_path: Path) -> None:
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN, retreat_after_trial=False)
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        berries = c.post("/api/scan").json()["berries"]
+        q_scan = arm_joints(c.get("/api/state").json())
+        assert c.post("/api/retreat").status_code == 409  # nothing to retreat from yet
+        plan = first_proposed_plan(c, berries)
+        wait_finished(c, c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"])
+        state = wait_not_busy(c)
+        assert state["state"] in ("done", "failed")
+        assert np.abs(arm_joints(state) - q_scan).max() > 0.05  # left where the trial ended
+        r = c.post("/api/retreat")
+        assert r.status_code == 202, r.text
+        state = wait_not_busy(c)
+        assert state["state"] == "select", state
+        assert np.abs(arm_joints(state) - q_scan).max() < 0.01
+        again = c.post("/api/retreat")
+        assert again.status_code == 409 and "follows a trial" in again.json()["detail"]
 
 
 @pytest.mark.slow
