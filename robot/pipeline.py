@@ -385,6 +385,8 @@ class Pipeline:
         T0 = kin.fk(arm.joint_state().positions_rad)
         if plan is None or plan.status != "executed" or plan.T_base_tip is None:
             return 0.0  # the arm never went in
+        if float(np.linalg.norm(T0[:3, 3] - plan.p_base_berry_m)) > plan.offset_m + 0.02:
+            return 0.0  # not on that approach any more (say, back at the ready pose after a stopped scan)
         distance = min(cfg.max_back_m, float(np.linalg.norm(plan.T_base_tip[:3, 3] - T0[:3, 3])))
         axis = T0[:3, 2]
         while True:

@@ -216,8 +216,22 @@ def test_retreat_backs_out_along_the_line_of_sight_then_returns_to_the_scan_pose
     went_in = float(np.linalg.norm(plan.T_base_tip[:3, 3] - T_stop[:3, 3]))
     out = next(k for k, b in enumerate(back) if b >= went_in - 0.002)  # then the joint motion to the ready pose
     assert out >= 10 and max(off_line[:out]) < 0.002
+    assert pipe.state == State.SELECT
+    # A retreat from the ready pose (after a stopped scan, say) does not back out again.
+    stop_scan = [True]
+
+    def stop_the_scan(e: Event) -> None:
+        if stop_scan[0] and e.kind == "state" and e.data["state"] == "scan":
+            pipe.stop()
+
+    pipe.events.subscribe(stop_the_scan)
+    pipe.scan()
+    assert pipe.state == State.FAILED
+    assert pipe.retreat() is True
+    np.testing.assert_allclose(world.q, q_scan, atol=1e-3)
     # The pipeline takes the next target from there.
-    assert pipe.state == State.SELECT and pipe.select(berry.id).ok
+    stop_scan[0] = False
+    assert pipe.select(berry.id).ok
 
 
 def test_a_stop_between_the_trial_and_the_retreat_keeps_the_arm_where_it_is(kin: ArmKinematics) -> None:
