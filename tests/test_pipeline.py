@@ -218,19 +218,15 @@ def test_retreat_backs_out_along_the_line_of_sight_then_returns_to_the_scan_pose
     assert out >= 10 and max(off_line[:out]) < 0.002
     assert pipe.state == State.SELECT
     # A retreat from the ready pose (after a stopped scan, say) does not back out again.
-    stop_scan = [True]
-
-    def stop_the_scan(e: Event) -> None:
-        if stop_scan[0] and e.kind == "state" and e.data["state"] == "scan":
-            pipe.stop()
-
-    pipe.events.subscribe(stop_the_scan)
+    unsubscribe = pipe.events.subscribe(
+        lambda e: pipe.stop() if e.kind == "state" and e.data["state"] == "scan" else None
+    )
     pipe.scan()
     assert pipe.state == State.FAILED
     assert pipe.retreat() is True
     np.testing.assert_allclose(world.q, q_scan, atol=1e-3)
     # The pipeline takes the next target from there.
-    stop_scan[0] = False
+    unsubscribe()
     assert pipe.select(berry.id).ok
 
 
