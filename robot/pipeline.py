@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -35,7 +36,7 @@ from robot.transforms import FloatArray
 class RetreatConfig:
     """Leaving the plant after a trial (``Pipeline.retreat``)."""
 
-    speed_m_s: float = 0.05
+    speed_m_s: float = ServoConfig.advance_speed_max_m_s
     """Backing out along the tip camera's line of sight: the servo's top advance speed, in reverse."""
     max_back_m: float = 0.15
     """At most this far back along the line (the approach began ``PlanningConfig.offset_m`` from the berry)."""
@@ -388,21 +389,37 @@ class Pipeline:
         if float(np.linalg.norm(T0[:3, 3] - plan.p_base_berry_m)) > plan.offset_m + 0.02:
             return 0.0  # not on that approach any more (say, back at the ready pose after a stopped scan)
         distance = min(cfg.max_back_m, float(np.linalg.norm(plan.T_base_tip[:3, 3] - T0[:3, 3])))
-        axis = T0[:3, 2]
+
+        def within_limits(q: FloatArray, done: float) -> None:
+            if self._at_workspace_edge(q):
+                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, f"a joint limit {done * 100:.0f} cm into backing out")
+
+        done = self._drive_tip(T0[:3, 2], distance, -cfg.speed_m_s, within_limits)
+        self._tick(0.02)
+        return max(done, 0.0)
+
+    def _drive_tip(
+        self, axis: FloatArray, distance_m: float, speed_m_s: float, check: Callable[[FloatArray, float], None]
+    ) -> float:
+        """Drive the tip along its optical axis (forwards for a positive ``speed_m_s``, backwards for a negative one)
+        until it has gone ``distance_m`` along ``axis``, slowing over the last centimetres, then stop the arm.
+        ``check(q, done_m)`` runs at every control tick before the distance is judged (deadlines, limits).
+        Returns how far it went."""
+        arm, kin = self.backend.arm, self.planner.kinematics
+        sign = 1.0 if speed_m_s > 0 else -1.0
+        start = kin.fk(arm.joint_state().positions_rad)[:3, 3]
         while True:
             q = arm.joint_state().positions_rad
-            done = float((T0[:3, 3] - kin.fk(q)[:3, 3]) @ axis)
-            if done >= distance - 1e-3:
+            done = sign * float((kin.fk(q)[:3, 3] - start) @ axis)
+            check(q, done)
+            if done >= distance_m - 1e-3:
                 break
-            if not kin.within_limits(q, -self.config.joint_margin_rad) or self._near_singular(q):
-                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, f"a joint limit {done * 100:.0f} cm into backing out")
-            v = min(cfg.speed_m_s, max((distance - done) * 4.0, 0.005))
-            arm.set_tip_velocity(np.array([0.0, 0.0, -v, 0.0, 0.0, 0.0]))
+            v = min(abs(speed_m_s), max((distance_m - done) * 4.0, 0.005))
+            arm.set_tip_velocity(np.array([0.0, 0.0, sign * v, 0.0, 0.0, 0.0]))
             self._show_tip_view()
             self._tick(1.0 / 30.0)
         arm.stop()
-        self._tick(0.02)
-        return max(done, 0.0)
+        return done
 
     def _check_deadline(self) -> None:
         if self.backend.clock.now() - self._selected_at() > self.config.trial_timeout_s:
@@ -499,7 +516,7 @@ class Pipeline:
 
     def _servo(self, outcome: TrialOutcome, target: Detection) -> None:
         cfg = self.config.servo
-        arm, kin = self.backend.arm, self.planner.kinematics
+        arm = self.backend.arm
         K = self.backend.tip_camera.intrinsics
         plan = self.current_plan
         berry = self.berries.get(plan.berry_id) if plan is not None and plan.berry_id in self.berries else None
@@ -533,7 +550,7 @@ class Pipeline:
                     raise TrialFailed(FailureCause.OCCLUSION, "lost the berry and creeping did not find it again")
                 return
             q = arm.joint_state().positions_rad
-            if not kin.within_limits(q, -self.config.joint_margin_rad) or self._near_singular(q):
+            if self._at_workspace_edge(q):
                 arm.stop()
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, "the servo drove the arm to its joint limits")
             arm.set_tip_velocity(cmd.twist_tip)
@@ -557,6 +574,10 @@ class Pipeline:
         (u, v) = project(K, p_tip)[0]
         return Expectation((float(u), float(v)), K.fx_px * radius_m / float(p_tip[2]))
 
+    def _at_workspace_edge(self, q: FloatArray) -> bool:
+        """A joint within ``joint_margin_rad`` of its limit, or the arm near a singularity."""
+        return not self.planner.kinematics.within_limits(q, -self.config.joint_margin_rad) or self._near_singular(q)
+
     def _near_singular(self, q: FloatArray) -> bool:
         J = self.planner.kinematics.jacobian(q)[:3]
         return math.sqrt(max(float(np.linalg.det(J @ J.T)), 0.0)) < self.config.min_manipulability
@@ -564,21 +585,10 @@ class Pipeline:
     def _straight_in(self, plan: ApproachPlan) -> None:
         """Depth-only: drive the tip straight along the approach line until the estimate is at the grasp centre."""
         assert plan.T_base_tip is not None
-        arm, kin = self.backend.arm, self.planner.kinematics
         distance = plan.offset_m - self.planner.grasp_back_m
-        start = kin.fk(arm.joint_state().positions_rad)[:3, 3]
-        axis = plan.T_base_tip[:3, 2]
-        speed = self.config.straight_speed_m_s
-        while True:
-            self._check_deadline()
-            p = kin.fk(arm.joint_state().positions_rad)[:3, 3]
-            done = float((p - start) @ axis)
-            if done >= distance - 1e-3:
-                break
-            v = min(speed, max((distance - done) * 4.0, 0.005))
-            arm.set_tip_velocity(np.array([0.0, 0.0, v, 0.0, 0.0, 0.0]))
-            self._tick(1.0 / 30.0)
-        arm.stop()
+        self._drive_tip(
+            plan.T_base_tip[:3, 2], distance, self.config.straight_speed_m_s, lambda q, done: self._check_deadline()
+        )
         self._tick(0.05)
 
     def _grasp(self) -> None:
