@@ -53,7 +53,7 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         r = c.post("/api/scan")
         assert r.status_code == 200
         berries = r.json()["berries"]
-        q_scan = c.get("/api/state").json()["joints_rad"]
+        q_scan = arm_joints(c.get("/api/state").json())
         assert berries and c.get("/api/berries").json() == berries
         for b in berries:
             assert set(b) >= {"id", "p_base_m", "confidence", "ripe", "state"} and len(b["p_base_m"]) == 3
@@ -92,8 +92,7 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         # Then the arm backs out of the plant and returns to where it scanned from, ready for the next target.
         state = wait_not_busy(c)
         assert state["state"] == "select", state
-        arm = [k for k in q_scan if k.startswith("joint")]
-        assert arm and max(abs(state["joints_rad"][k] - q_scan[k]) for k in arm) < 0.01
+        assert len(q_scan) == 6 and np.abs(arm_joints(state) - q_scan).max() < 0.01
         # Tagging: the taxonomy only; the automatic cause is kept.
         bad = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "gremlins", "note": "?"})
         assert bad.status_code == 422 and "occlusion" in bad.json()["detail"]
