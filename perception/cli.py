@@ -102,6 +102,13 @@ def evaluate_cmd(
     max_side: Annotated[
         int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
     ] = 640,
+    ignore: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of YOLO files of ignore regions (our synthetic sets have DIR/ignore): fruit too hidden or "
+            "small to label, where a detection is neither right nor wrong."
+        ),
+    ] = None,
 ) -> None:
     """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency."""
     from perception.evaluate import evaluate
@@ -109,7 +116,9 @@ def evaluate_cmd(
     det = make_detector(detector, weights, max_side)
     ripe = {int(c) for c in ripe_classes.split(",") if c.strip()}
     threshold = getattr(det, "threshold", 0.0)
-    report = evaluate(det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px)
+    report = evaluate(
+        det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px, ignore_dir=ignore
+    )
     for key, value in report.as_dict().items():
         typer.echo(f"{key:22s} {value:.4f}" if isinstance(value, float) else f"{key:22s} {value}")
     if json_out is not None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -13,6 +13,16 @@ from numpy.typing import NDArray
 from perception.model import NUM_CLASSES, STRIDE
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+IGNORE_DIR = "ignore"
+"""Beside ``labels/``: optional YOLO files of ignore regions (fruit too hidden or small to label), where a
+detection is neither right nor wrong. Our synthetic datasets write them; other datasets simply lack them."""
+KEEP_CROPPED_SHARE = 0.45
+"""A box cut by a training crop stays a label when this share of it is inside; less, and it becomes an ignore
+region (a detector that finds a half-cut berry is not wrong)."""
+
+
+def _no_boxes() -> NDArray[np.float32]:
+    return np.zeros((0, 4), np.float32)
 
 
 @dataclass
@@ -21,6 +31,8 @@ class Sample:
     image: NDArray[np.uint8]  # RGB
     boxes_px: NDArray[np.float32]  # (N, 4) x1 y1 x2 y2
     classes: NDArray[np.int64]  # (N,)
+    ignore_px: NDArray[np.float32] = field(default_factory=_no_boxes)
+    """(M, 4): ignore regions, any class."""
 
 
 def list_images(images_dir: Path) -> list[Path]:
@@ -55,7 +67,8 @@ def read_yolo_labels(path: Path, width_px: int, height_px: int) -> tuple[NDArray
 
 
 def load_dataset(root: Path, max_side_px: int = 640, class_map: dict[int, int] | None = None) -> list[Sample]:
-    """Every image under ``root/images`` with its labels from ``root/labels``, shrunk to ``max_side_px``.
+    """Every image under ``root/images`` with its labels from ``root/labels`` (and ignore regions from
+    ``root/ignore`` where there is one), shrunk to ``max_side_px``.
 
     ``class_map`` maps the dataset's class ids to ours (0 ripe, 1 unripe); ids it lacks are dropped.
     """
@@ -64,28 +77,32 @@ def load_dataset(root: Path, max_side_px: int = 640, class_map: dict[int, int] |
         image = read_rgb(path)
         h, w = image.shape[:2]
         boxes, classes = read_yolo_labels(root / "labels" / f"{path.stem}.txt", w, h)
+        ignore, _ = read_yolo_labels(root / IGNORE_DIR / f"{path.stem}.txt", w, h)
         if class_map is not None:
             keep = np.array([c in class_map for c in classes], bool)
             boxes, classes = boxes[keep], np.array([class_map[int(c)] for c in classes[keep]], np.int64)
         scale = min(1.0, max_side_px / max(h, w))
         if scale < 1.0:
             image = np.asarray(cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA))
-            boxes = boxes * scale
-        samples.append(Sample(path.stem, image, boxes.astype(np.float32), classes))
+            boxes, ignore = boxes * scale, ignore * scale
+        samples.append(Sample(path.stem, image, boxes.astype(np.float32), classes, ignore.astype(np.float32)))
     return samples
 
 
 def augment(
     sample: Sample, size: tuple[int, int], rng: np.random.Generator, zoom_prob: float = 0.0
-) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.int64]]:
-    """Random scale, crop, flip and photometric jitter into a ``size`` (w, h) training image. With probability
-    ``zoom_prob`` the image is enlarged around one fruit until it is 50-150 px across (close-ups, photos)."""
+) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.int64], NDArray[np.float32]]:
+    """Random scale, crop, flip and photometric jitter into a ``size`` (w, h) training image: the image, its
+    boxes, their classes and the ignore regions (the sample's, and labels the crop cut to less than
+    ``KEEP_CROPPED_SHARE``). With probability ``zoom_prob`` the image is enlarged around one fruit until it is
+    50-150 px across (close-ups, photos)."""
     W, H = size
-    img, boxes = sample.image, sample.boxes_px.copy()
+    n_labels = len(sample.boxes_px)
+    img, boxes = sample.image, np.concatenate([sample.boxes_px, sample.ignore_px]).astype(np.float32)
     h, w = img.shape[:2]
     zoom_on: int | None = None
-    if len(boxes) and rng.random() < zoom_prob:
-        zoom_on = int(rng.integers(len(boxes)))
+    if n_labels and rng.random() < zoom_prob:
+        zoom_on = int(rng.integers(n_labels))
         side = float(max(boxes[zoom_on, 2] - boxes[zoom_on, 0], boxes[zoom_on, 3] - boxes[zoom_on, 1], 1.0))
         scale = float(np.clip(rng.uniform(50.0, 150.0) / side, 0.3, 8.0))
     elif rng.random() < 0.5:
@@ -117,15 +134,20 @@ def augment(
     clipped[:, [0, 2]] = clipped[:, [0, 2]].clip(0, W)
     clipped[:, [1, 3]] = clipped[:, [1, 3]].clip(0, H)
     kept_area = (clipped[:, 2] - clipped[:, 0]).clip(0) * (clipped[:, 3] - clipped[:, 1]).clip(0)
+    inside = kept_area > 0
     keep = (
-        (kept_area > 0.45 * np.maximum(area, 1e-6))
+        (kept_area > KEEP_CROPPED_SHARE * np.maximum(area, 1e-6))
         & (clipped[:, 2] - clipped[:, 0] >= 3)
         & (clipped[:, 3] - clipped[:, 1] >= 3)
     )
-    boxes, classes = clipped[keep], sample.classes[keep]
+    is_label = np.arange(len(clipped)) < n_labels
+    ignore = clipped[inside & ~(keep & is_label)]
+    boxes, classes = clipped[keep & is_label], sample.classes[keep[:n_labels]]
     if rng.random() < 0.5:
         canvas = canvas[:, ::-1].copy()
-        boxes = boxes[:, [2, 1, 0, 3]] * np.array([-1, 1, -1, 1], np.float32) + np.array([W, 0, W, 0], np.float32)
+        flip = np.array([-1, 1, -1, 1], np.float32), np.array([W, 0, W, 0], np.float32)
+        boxes = boxes[:, [2, 1, 0, 3]] * flip[0] + flip[1]
+        ignore = ignore[:, [2, 1, 0, 3]] * flip[0] + flip[1]
     # Photometric jitter that keeps ripe red and unripe green apart: small hue shifts only.
     hsv = cv2.cvtColor(canvas, cv2.COLOR_RGB2HSV).astype(np.float32)
     hsv[..., 0] = (hsv[..., 0] + rng.uniform(-4, 4)) % 180
@@ -139,7 +161,18 @@ def augment(
         ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, quality])
         if ok:
             canvas = np.asarray(cv2.imdecode(buf, cv2.IMREAD_COLOR), dtype=np.uint8)
-    return canvas, boxes.astype(np.float32), classes
+    return canvas, boxes.astype(np.float32), classes, ignore.astype(np.float32)
+
+
+def ignore_weights(ignore_px: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float32]:
+    """(H/4, W/4): 0 on the heatmap cells an ignore region touches, 1 elsewhere (weights of the negatives)."""
+    W, H = size[0] // STRIDE, size[1] // STRIDE
+    weights = np.ones((H, W), np.float32)
+    for x1, y1, x2, y2 in np.asarray(ignore_px, np.float32).reshape(-1, 4) / STRIDE:
+        c0, r0 = max(0, math.floor(x1)), max(0, math.floor(y1))
+        c1, r1 = min(W, math.ceil(x2)), min(H, math.ceil(y2))
+        weights[r0:r1, c0:c1] = 0.0
+    return weights
 
 
 def make_targets(

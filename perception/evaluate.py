@@ -28,6 +28,8 @@ class EvalReport:
     operating_threshold: float
     min_box_px: float
     """Labelled boxes with a side shorter than this are ignored (neither missed nor false positives)."""
+    ignore_regions: int
+    """Boxes read from the ignore folder (0 without one)."""
     ripe_boxes: int
     all_boxes: int
     latency_median_ms: float
@@ -45,12 +47,18 @@ def evaluate(
     operating_threshold: float = 0.3,
     progress: bool = True,
     min_box_px: float = 0.0,
+    ignore_dir: Path | None = None,
 ) -> EvalReport:
+    """``ignore_dir``: YOLO files of ignore regions (fruit too hidden or small to label); a detection matching
+    one and no label is neither a true nor a false positive, for ripe AP the ripe ones only."""
+    if ignore_dir is not None and not ignore_dir.is_dir():
+        raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
     ripe_truth: dict[str, np.ndarray] = {}
     all_truth: dict[str, np.ndarray] = {}
     ripe_ignore: dict[str, np.ndarray] = {}
     all_ignore: dict[str, np.ndarray] = {}
     preds: dict[str, list[Detection]] = {}
+    n_ignore = 0
     paths = list_images(images_dir)
     if not paths:
         raise ValueError(f"no images in {images_dir}")
@@ -63,6 +71,12 @@ def evaluate(
         ripe = np.isin(classes, list(ripe_classes))
         ripe_truth[path.stem], ripe_ignore[path.stem] = boxes[ripe & ~small], boxes[ripe & small]
         all_truth[path.stem], all_ignore[path.stem] = boxes[~small], boxes[small]
+        if ignore_dir is not None:
+            regions, region_classes = read_yolo_labels(ignore_dir / f"{path.stem}.txt", image.shape[1], image.shape[0])
+            n_ignore += len(regions)
+            region_ripe = regions[np.isin(region_classes, list(ripe_classes))]
+            ripe_ignore[path.stem] = np.concatenate([ripe_ignore[path.stem], region_ripe])
+            all_ignore[path.stem] = np.concatenate([all_ignore[path.stem], regions])
         preds[path.stem] = detector.detect(image, threshold=AP_SCORE_FLOOR)
     ripe_preds = {k: by_label(v, "ripe") for k, v in preds.items()}
     all_preds = {k: by_label(v, None) for k, v in preds.items()}
@@ -74,6 +88,7 @@ def evaluate(
     return EvalReport(
         detector=detector.name, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
         ripe_precision=precision, ripe_recall=recall, operating_threshold=operating_threshold, min_box_px=min_box_px,
+        ignore_regions=n_ignore,
         ripe_boxes=ripe_ap.n_ground_truth, all_boxes=all_ap.n_ground_truth,
         latency_median_ms=med, latency_p95_ms=p95,
     )  # fmt: skip

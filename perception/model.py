@@ -95,11 +95,14 @@ def decode(
     return out
 
 
-def focal_loss(heat_logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """CenterNet's penalty-reduced focal loss against Gaussian-splatted targets."""
+def focal_loss(heat_logits: torch.Tensor, target: torch.Tensor, neg_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss against Gaussian-splatted targets. ``neg_weight`` (B, H, W), if
+    given, scales the penalty for firing away from a centre (0 in ignore regions)."""
     pred = torch.sigmoid(heat_logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1).float()
     neg = 1.0 - pos
+    if neg_weight is not None:
+        neg = neg * neg_weight.unsqueeze(1)
     pos_loss = torch.log(pred) * (1 - pred) ** 2 * pos
     neg_loss = torch.log(1 - pred) * pred**2 * (1 - target) ** 4 * neg
     n = pos.sum().clamp(min=1.0)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from perception.data import Sample, augment, load_dataset, make_targets
+from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
 from perception.model import BerryNet, focal_loss
 
 
@@ -37,25 +37,26 @@ class TrainConfig:
 
 
 def _batch(samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
-    imgs, heats, whs, offs, masks = [], [], [], [], []
+    imgs, heats, whs, offs, masks, neg_weights = [], [], [], [], [], []
     for s in samples:
-        img, boxes, classes = augment(s, cfg.input_size, rng, cfg.zoom_prob)
+        img, boxes, classes, ignore = augment(s, cfg.input_size, rng, cfg.zoom_prob)
         heat, wh, off, mask = make_targets(boxes, classes, cfg.input_size)
         imgs.append(img.transpose(2, 0, 1))
         heats.append(heat)
         whs.append(wh)
         offs.append(off)
         masks.append(mask)
+        neg_weights.append(ignore_weights(ignore, cfg.input_size))
     x = torch.from_numpy(np.stack(imgs)).float().div_(255.0)
-    return x, *(torch.from_numpy(np.stack(a)) for a in (heats, whs, offs, masks))
+    return x, *(torch.from_numpy(np.stack(a)) for a in (heats, whs, offs, masks, neg_weights))
 
 
 def loss_terms(
     model: BerryNet, batch: tuple[torch.Tensor, ...], cfg: TrainConfig
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    x, heat, wh, off, mask = batch
+    x, heat, wh, off, mask, neg_weight = batch
     p_heat, p_wh, p_off = model(x)
-    l_heat = focal_loss(p_heat, heat)
+    l_heat = focal_loss(p_heat, heat, neg_weight)
     m = mask.unsqueeze(1)
     n = mask.sum().clamp(min=1.0)
     l_wh = (F.l1_loss(p_wh, wh, reduction="none") * m).sum() / n

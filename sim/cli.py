@@ -40,7 +40,9 @@ def snapshot(
 
 
 def dataset(
-    out: Annotated[Path, typer.Option(help="Folder for the YOLO dataset (images/, labels/, classes.txt, data.yaml).")],
+    out: Annotated[
+        Path, typer.Option(help="Folder for the YOLO dataset (images/, labels/, ignore/, classes.txt, data.yaml).")
+    ],
     images: Annotated[int, typer.Option(min=1, help="How many images to render.")] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of worlds, cameras and randomisation; new seeds give new data.")] = 0,
     light: Annotated[

@@ -8,7 +8,10 @@ empty, motion blur, sensor noise and JPEG artefacts. Labels are the visible part
 segmentation mask.
 
 Layout written: ``DIR/images/NAME.jpg``, ``DIR/labels/NAME.txt`` (``class cx cy w h``, normalised; class 0
-ripe, 1 unripe), ``DIR/classes.txt`` and ``DIR/data.yaml`` for tools that read the YOLO format.
+ripe, 1 unripe), ``DIR/classes.txt`` and ``DIR/data.yaml`` for tools that read the YOLO format. Berries in
+view but too hidden or too small to label go to ``DIR/ignore/NAME.txt`` in the same format: ignore regions,
+where a detection is neither right nor wrong (training does not punish it, evaluation does not count it).
+Tools that know only the YOLO layout skip that folder.
 """
 
 from __future__ import annotations
@@ -39,6 +42,9 @@ TURNING_SHARE = 0.25
 these, and without them a detector calls every orange fruit ripe (half-ripe photos were its false positives)."""
 MIN_VISIBLE_FRACTION = 0.3
 MIN_BOX_PX = 4.0
+"""A berry is labelled when at least this share of its disc and this many pixels across are visible; one with
+any visible pixel that falls short is an ignore region."""
+IGNORE_DIR = "ignore"
 
 
 @dataclass(frozen=True)
@@ -192,10 +198,14 @@ def _place_arm(world: SimWorld, T_base_tip: FloatArray) -> None:
         world.teleport(arm_q=result.q)
 
 
+YoloBox = tuple[int, float, float, float, float]
+"""class, centre x, centre y, width, height; normalised to the image."""
+
+
 def render_view(
     world: SimWorld, rng: np.random.Generator, cfg: DatasetConfig
-) -> tuple[NDArray[np.uint8], list[tuple[int, float, float, float, float]], str]:
-    """One randomised image and its YOLO labels."""
+) -> tuple[NDArray[np.uint8], list[YoloBox], list[YoloBox], str]:
+    """One randomised image, its YOLO labels and its ignore regions."""
     lighting = random_lighting(rng, cfg.light_range)
     if rng.random() < cfg.tip_fraction:
         camera = "tip"
@@ -217,22 +227,22 @@ def render_view(
     empty = result.body < 0
     rgb[empty] = random_background(rng, K.height_px, K.width_px)[empty]
     rgb = degrade(auto_exposure(rgb, lighting), rng)
-    labels = []
+    labels: list[YoloBox] = []
+    ignore: list[YoloBox] = []
+    w, h = K.width_px, K.height_px
     for view in berry_views(world, result, T, K):
-        if view.box_px is None or view.visible_fraction < MIN_VISIBLE_FRACTION:
+        if view.box_px is None:
             continue
         x1, y1, x2, y2 = view.box_px
-        if min(x2 - x1, y2 - y1) < MIN_BOX_PX:
-            continue
-        cls = 0 if view.ripe else 1
-        w, h = K.width_px, K.height_px
-        labels.append((cls, (x1 + x2) / 2 / w, (y1 + y2) / 2 / h, (x2 - x1) / w, (y2 - y1) / h))
-    return rgb, labels, camera
+        box = (0 if view.ripe else 1, (x1 + x2) / 2 / w, (y1 + y2) / 2 / h, (x2 - x1) / w, (y2 - y1) / h)
+        labelled = view.visible_fraction >= MIN_VISIBLE_FRACTION and min(x2 - x1, y2 - y1) >= MIN_BOX_PX
+        (labels if labelled else ignore).append(box)
+    return rgb, labels, ignore, camera
 
 
 def iter_views(
     n_images: int, seed: int, cfg: DatasetConfig = DatasetConfig()
-) -> Iterator[tuple[str, NDArray[np.uint8], list]]:
+) -> Iterator[tuple[str, NDArray[np.uint8], list[YoloBox], list[YoloBox]]]:
     rng = np.random.default_rng(seed)
     made = 0
     world_index = 0
@@ -242,8 +252,8 @@ def iter_views(
         try:
             randomize_colors(world, rng)
             for _ in range(min(cfg.views_per_world, n_images - made)):
-                rgb, labels, camera = render_view(world, rng, cfg)
-                yield f"s{seed}_w{world_index:04d}_{made:06d}_{camera}", rgb, labels
+                rgb, labels, ignore, camera = render_view(world, rng, cfg)
+                yield f"s{seed}_w{world_index:04d}_{made:06d}_{camera}", rgb, labels, ignore
                 made += 1
         finally:
             world.close()
@@ -258,17 +268,25 @@ def write_dataset(
 
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
+    (out / IGNORE_DIR).mkdir(parents=True, exist_ok=True)
     (out / "classes.txt").write_text("\n".join(CLASSES) + "\n")
     (out / "data.yaml").write_text(
         f"path: {out.resolve()}\ntrain: images\nval: images\nnames:\n  0: ripe\n  1: unripe\n"
+        f"# {IGNORE_DIR}/: berries too hidden or too small to label (detect2grasp's ignore regions)\n"
     )
     rng = np.random.default_rng([seed, 99])
     boxes = 0
-    for name, rgb, labels in tqdm(iter_views(n_images, seed, cfg), total=n_images, disable=not progress, unit="img"):
+    views = iter_views(n_images, seed, cfg)
+    for name, rgb, labels, ignore in tqdm(views, total=n_images, disable=not progress, unit="img"):
         quality = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
         cv2.imwrite(str(out / "images" / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                     [cv2.IMWRITE_JPEG_QUALITY, quality])  # fmt: skip
-        lines = [f"{c} {cx:.6f} {cy:.6f} {w:.6f} {h:.6f}" for c, cx, cy, w, h in labels]
-        (out / "labels" / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+        (out / "labels" / f"{name}.txt").write_text(_yolo_lines(labels))
+        (out / IGNORE_DIR / f"{name}.txt").write_text(_yolo_lines(ignore))
         boxes += len(labels)
     return boxes
+
+
+def _yolo_lines(boxes: list[YoloBox]) -> str:
+    lines = [f"{c} {cx:.6f} {cy:.6f} {w:.6f} {h:.6f}" for c, cx, cy, w, h in boxes]
+    return "\n".join(lines) + ("\n" if lines else "")

@@ -43,6 +43,24 @@ def test_labels_are_valid(dataset: Path) -> None:
     assert n_boxes >= 6
 
 
+def test_berries_too_hidden_to_label_are_written_as_ignore_regions(dataset: Path) -> None:
+    """Every image has an ignore file (YOLO lines, valid boxes); over six dense views some berries are too
+    hidden or too small to label, and none of them repeats a label."""
+    from perception.data import read_yolo_labels
+
+    n_regions = 0
+    for image in (dataset / "images").glob("*.jpg"):
+        h, w = cv2.imread(str(image)).shape[:2]
+        regions, classes = read_yolo_labels(dataset / "ignore" / f"{image.stem}.txt", w, h)
+        labels, _ = read_yolo_labels(dataset / "labels" / f"{image.stem}.txt", w, h)
+        assert (dataset / "ignore" / f"{image.stem}.txt").is_file() and set(classes.tolist()) <= {0, 1}
+        assert np.all(regions[:, 2] > regions[:, 0]) and np.all(regions[:, 3] > regions[:, 1])
+        for r in regions:
+            assert not any(np.allclose(r, b, atol=0.5) for b in labels)
+        n_regions += len(regions)
+    assert n_regions >= 1
+
+
 def test_same_seed_same_images(dataset: Path, tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["detector", "dataset", "--out", str(tmp_path), "--images", "2", "--seed", "3"])
     assert result.exit_code == 0, result.output

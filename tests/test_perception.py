@@ -16,12 +16,12 @@ from typer.testing import CliRunner
 
 from perception.camera import Intrinsics, project
 from perception.color import ColorDetector
-from perception.data import Sample, augment, load_dataset, make_targets
+from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
 from perception.detection import Detection, input_size_for, letterbox
 from perception.learned import LearnedDetector
 from perception.localize import LocalizationFailure, localize
 from perception.metrics import average_precision, iou_matrix, precision_recall
-from perception.model import STRIDE, BerryNet, decode, fold_batchnorm
+from perception.model import STRIDE, BerryNet, decode, focal_loss, fold_batchnorm
 from perception.train import save_weights
 
 
@@ -208,7 +208,7 @@ def test_augment_keeps_boxes_on_the_berry() -> None:
     sample = Sample("x", image, np.array([[140, 100, 181, 141]], np.float32), np.array([0]))
     rng = np.random.default_rng(0)
     for _ in range(20):
-        img, boxes, _ = augment(sample, (160, 128), rng)
+        img, boxes, _, _ = augment(sample, (160, 128), rng)
         assert img.shape == (128, 160, 3)
         for b in boxes:
             patch = img[int(b[1]) + 2 : int(b[3]) - 2, int(b[0]) + 2 : int(b[2]) - 2].astype(int)
@@ -224,7 +224,7 @@ def test_zoomed_crops_enlarge_a_fruit_and_keep_it_in_view() -> None:
     rng = np.random.default_rng(1)
     sides = []
     for _ in range(20):
-        img, boxes, _ = augment(sample, (192, 160), rng, zoom_prob=1.0)
+        img, boxes, _, _ = augment(sample, (192, 160), rng, zoom_prob=1.0)
         assert len(boxes) == 1  # the zoomed fruit is never cropped away
         b = boxes[0]
         sides.append(max(b[2] - b[0], b[3] - b[1]))
@@ -237,6 +237,64 @@ def test_load_dataset_maps_classes(tmp_path: Path) -> None:
     data = _yolo_folder(tmp_path / "data")
     assert all(len(s.classes) == 1 for s in load_dataset(data))
     assert all(len(s.classes) == 0 for s in load_dataset(data, class_map={1: 0}))
+    assert all(len(s.ignore_px) == 0 for s in load_dataset(data))  # no ignore folder: no ignore regions
+
+
+def test_ignore_regions_are_read_carried_through_crops_and_spare_the_loss(tmp_path: Path) -> None:
+    """A berry too hidden to label is an ignore region: loaded from ignore/, moved with the image by the
+    augmentation, joined by labels a crop cuts, and a detection firing there costs the loss nothing."""
+    data = _yolo_folder(tmp_path / "data")
+    (data / "ignore").mkdir()
+    (data / "ignore" / "im0.txt").write_text(f"1 {250 / 320} {60 / 240} {20 / 320} {20 / 240}\n")
+    sample = next(s for s in load_dataset(data) if s.name == "im0")
+    np.testing.assert_allclose(sample.ignore_px, [[240, 50, 260, 70]], atol=1e-3)
+    rng = np.random.default_rng(0)
+    cut_to_ignore = 0
+    for _ in range(40):
+        _, boxes, classes, ignore = augment(sample, (160, 128), rng)
+        assert len(boxes) == len(classes) and ignore.shape[1] == 4
+        for b in ignore:  # at least partly inside the crop
+            assert b[0] < 160 and b[1] < 128 and b[2] > 0 and b[3] > 0
+        cut_to_ignore += len(boxes) == 0 and len(ignore) > 0
+    assert cut_to_ignore > 0  # some crops cut the labelled berry to less than half: it became an ignore region
+    # The heatmap cells an ignore region touches weigh nothing among the negatives.
+    w = ignore_weights(np.array([[40, 20, 52, 30]], np.float32), (160, 128))
+    assert w.shape == (32, 40) and w[5:8, 10:13].max() == 0.0 and w.sum() == 32 * 40 - 9
+    target = torch.zeros(1, 2, 32, 40)
+    logits = torch.full((1, 2, 32, 40), -6.0)
+    firing = logits.clone()
+    firing[0, 0, 6, 11] = 3.0  # a confident peak inside the ignore region
+    weight = torch.from_numpy(w)[None]
+    assert focal_loss(firing, target, weight).item() == pytest.approx(focal_loss(logits, target, weight).item())
+    assert focal_loss(firing, target).item() > 10 * focal_loss(logits, target).item()
+
+
+def test_eval_counts_a_detection_on_an_ignore_region_as_neither_right_nor_wrong(tmp_path: Path) -> None:
+    """Three labelled berries and a fourth drawn but listed as an ignore region: without --ignore its detection
+    is a false positive, with it the colour detector's ripe AP is perfect."""
+    from server.cli import app
+
+    data = _yolo_folder(tmp_path / "data")
+    image = cv2.imread(str(data / "images" / "im0.jpg"))
+    cv2.circle(image, (260, 60), 15, (20, 20, 200), -1)  # BGR: a red berry, unlabelled
+    cv2.imwrite(str(data / "images" / "im0.jpg"), image)
+    (data / "ignore").mkdir()
+    (data / "ignore" / "im0.txt").write_text(f"0 {260.5 / 320} {60.5 / 240} {31 / 320} {31 / 240}\n")
+    runner = CliRunner()
+    reports = []
+    for extra in ([], ["--ignore", str(data / "ignore")]):
+        out = tmp_path / f"r{len(extra)}.json"
+        args = ["detector", "eval", "--images", str(data / "images"), "--labels", str(data / "labels"),
+                "--detector", "color", "--json", str(out), *extra]  # fmt: skip
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        reports.append(json.loads(out.read_text()))
+    assert reports[0]["ignore_regions"] == 0 and reports[1]["ignore_regions"] == 1
+    assert reports[0]["ripe_precision"] < 1.0 and reports[0]["ripe_ap50"] < 1.0
+    assert reports[1]["ripe_precision"] == pytest.approx(1.0) and reports[1]["ripe_ap50"] == pytest.approx(1.0)
+    result = runner.invoke(app, ["detector", "eval", "--images", str(data / "images"), "--labels",
+                                 str(data / "labels"), "--ignore", str(tmp_path / "nowhere")])  # fmt: skip
+    assert result.exit_code != 0 and "no ignore folder" in str(result.exception or result.output)
 
 
 # ----------------------------------------------------------------------------- localisation
