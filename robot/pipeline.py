@@ -344,10 +344,11 @@ class Pipeline:
     def retreat(self, despite_stop: bool = False) -> bool:
         """After a trial (DONE or FAILED): back the tip camera out along its line of sight, as far as the approach
         came in (at most ``RetreatConfig.max_back_m``), then move in joint space to the ready pose. Leaves the
-        gripper as it is. Ends in SELECT; a stop halts the arm where it is (FAILED, "retreat stopped"), and so
-        does a joint limit on the way out or a path to the ready pose that would hit the robot itself. Returns whether
-        the arm reached the ready pose; a stop since the trial ended keeps the arm where it is (False, no motion)
-        unless ``despite_stop`` (an operator asking for the retreat after that stop)."""
+        gripper as it is. Ends in SELECT with no current plan; a stop halts the arm where it is (FAILED,
+        "retreat stopped"), and so does a joint limit on the way out or a path to the ready pose that would hit
+        the robot itself. Returns whether the arm reached the ready pose; a stop since the trial ended keeps the
+        arm where it is (False, no motion) unless ``despite_stop`` (an operator asking for the retreat after that
+        stop)."""
         with self._lock:  # a stop from another thread comes either before (stay put) or after (halt) this
             if self._state not in (State.DONE, State.FAILED):
                 raise RuntimeError(f"retreat follows a trial; the pipeline is {self._state.value}")
@@ -375,6 +376,7 @@ class Pipeline:
             self.backend.arm.stop()
             self._enter(State.FAILED, f"retreat: {failure.detail}")
             return False
+        self.current_plan = None  # executed and left behind: nothing is pending (``plans`` keeps it)
         self._enter(State.SELECT, f"backed out {back * 100:.0f} cm, at the ready pose")
         return True
 

@@ -125,6 +125,10 @@ class Console:
                 q = self.session.joint_positions()
                 q.update(zip(ARM_JOINTS, data["q_rad"], strict=True))
             self.scene.show_plan(data, q)
+        elif kind == "state" and (
+            data["state"] == "scan" or (data["state"], data["previous"]) == ("select", "retreat")
+        ):
+            self.scene.clear_plan()  # a new scan, or back from a trial: no plan is pending
 
     def _idle_tip_frame(self, frame: TipFrame) -> None:
         """The live view between trials (boxes are added by the publisher, from every third frame)."""

@@ -167,7 +167,8 @@ class ConsoleScene:
         if self._ghost is not None:
             self._ghost.remove()
             self._ghost = None
-        for name in ("/plan/plane", "/plan/plane_edge", "/plan/line"):
+        # ViserUrdf.remove() leaves its root frames behind; removing the root takes what is under it too.
+        for name in ("/plan/ghost", "/plan/plane", "/plan/plane_edge", "/plan/line"):
             self.server.scene.remove_by_name(name)
 
     def show_tip_frustum(self, T_base_tip: FloatArray, image: np.ndarray, hfov_rad: float) -> None:

@@ -132,6 +132,8 @@ def test_retreat_on_request_when_the_console_leaves_the_arm_in_place(tmp_path: P
         state = wait_not_busy(c)
         assert state["state"] == "select", state
         assert np.abs(arm_joints(state) - q_scan).max() < 0.01
+        assert state["current_plan"] is None and state["selected_berry"] is None  # nothing pending
+        assert c.get(f"/api/plans/{plan['id']}").json()["status"] == "executed"
         again = c.post("/api/retreat")
         assert again.status_code == 409 and "follows a trial" in again.json()["detail"]
 

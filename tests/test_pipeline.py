@@ -217,6 +217,7 @@ def test_retreat_backs_out_along_the_line_of_sight_then_returns_to_the_scan_pose
     out = next(k for k, b in enumerate(back) if b >= went_in - 0.002)  # then the joint motion to the ready pose
     assert out >= 10 and max(off_line[:out]) < 0.002
     assert pipe.state == State.SELECT
+    assert pipe.current_plan is None and pipe.plans[plan.id].status == "executed"  # nothing left pending
     # A retreat from the ready pose (after a stopped scan, say) does not back out again.
     unsubscribe = pipe.events.subscribe(
         lambda e: pipe.stop() if e.kind == "state" and e.data["state"] == "scan" else None

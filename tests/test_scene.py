@@ -1,4 +1,5 @@
-"""The 3D scene's own joint updates put every robot frame where viser's full forward kinematics would."""
+"""The 3D scene: its own joint updates put every robot frame where viser's full forward kinematics would; a
+plan's nodes come and go."""
 
 from __future__ import annotations
 
@@ -31,5 +32,26 @@ def test_joint_updates_match_viser_forward_kinematics() -> None:
                 assert np.allclose(a.position, b.position, atol=1e-9)
                 wa, wb = np.asarray(a.wxyz), np.asarray(b.wxyz)
                 assert np.allclose(wa, wb, atol=1e-9) or np.allclose(wa, -wb, atol=1e-9)
+    finally:
+        server.stop()
+
+
+def test_a_plan_shows_its_plane_line_and_ghost_until_cleared() -> None:
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scene = ConsoleScene(server)
+        plan = {
+            "status": "proposed",
+            "plane_polygon_m": [[0.3, -0.1, 0.2], [0.3, 0.1, 0.2], [0.3, 0.1, 0.5], [0.3, -0.1, 0.5]],
+            "approach_line_m": [[0.2, 0.0, 0.3], [0.3, 0.0, 0.35]],
+        }
+        names = server.scene._handle_from_node_name
+        scene.show_plan(plan, dict.fromkeys(scene._joint_names, 0.0))
+        assert {"/plan/plane", "/plan/plane_edge", "/plan/line"} <= set(names)
+        assert any(n.startswith("/plan/ghost/") for n in names)
+        scene.clear_plan()
+        assert not [n for n in names if n.startswith("/plan/")]
+        scene.clear_plan()  # with nothing shown: harmless
     finally:
         server.stop()
