@@ -5,8 +5,10 @@ boxes on one fruit): the detector was trained mostly on smaller berries. The ser
 fruit's true apparent size, so we fit the largest disc of the detection's colour that has its centre inside
 the box: on the distance transform of the colour mask, climb from the box's deepest point to the nearest
 local maximum, the centre of the inscribed disc of the fruit under the box. Neighbouring fruit that touch
-it in the image have their own maxima, beyond a saddle, and are left alone. Where the colour mask finds
-no convincing disc, the detection is kept as is.
+it in the image have their own maxima, beyond a saddle, and are left alone. A closer neighbour that covers
+much of the fruit can hold the box's deepest point, and the climb then ends on the neighbour; a disc that does
+not cover the box's own centre is such a neighbour and is not taken. Where the colour mask finds no
+convincing disc, the detection is kept as is.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ def refine_to_disc(
     min_radius_fraction: float = 0.6,
 ) -> Detection:
     """``det`` grown (or shrunk) to the colour disc it sits on; unchanged when no disc of at least
-    ``min_radius_fraction`` of the box's half-size is found."""
+    ``min_radius_fraction`` of the box's half-size is found, or when the disc found does not cover the box's
+    centre (it belongs to a neighbour in front of the fruit)."""
     h, w = image_rgb.shape[:2]
     bw, bh = det.size_px
     # The whole frame: a close fruit can be several times its box (~1 ms at 320x240).
@@ -51,4 +54,7 @@ def refine_to_disc(
     if r < min_radius_fraction * min(bw, bh) / 2:
         return det
     u_c, v_c = u + 0.5, v + 0.5
+    cu, cv = det.center_px
+    if np.hypot(u_c - cu, v_c - cv) > r:
+        return det
     return Detection(u_c - r, v_c - r, u_c + r, v_c + r, det.score, det.label)

@@ -31,6 +31,17 @@ def test_touching_neighbour_is_left_alone() -> None:
     assert abs(d.size_px[0] - 80) < 4
 
 
+def test_a_closer_neighbour_covering_much_of_the_fruit_does_not_take_over_its_box() -> None:
+    """The neighbour in front holds the deepest point of the fruit's box (seen in a simulated trial, where the
+    servo then followed the neighbour): the box stays on the fruit."""
+    img = image_with((150, 135, 18), (172, 112, 28))  # drawn second: in front
+    box = Detection(132, 117, 168, 153, 0.8, "ripe")
+    assert refine_to_disc(img, box) == box
+    # The neighbour's own box still grows to the neighbour.
+    d = refine_to_disc(img, Detection(160, 100, 190, 130, 0.8, "ripe"))
+    assert abs(d.center_px[0] - 172) < 2 and abs(d.center_px[1] - 112) < 2 and abs(d.size_px[0] - 56) < 4
+
+
 def test_no_colour_support_keeps_the_box() -> None:
     img = image_with()
     box = Detection(100, 100, 140, 140, 0.7, "ripe")
