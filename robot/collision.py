@@ -185,14 +185,28 @@ class CollisionModel:
         return CollisionReport(bool(best >= self.margin_m), float(best), pair)
 
     def check_path(
-        self, q_start: FloatArray, q_goal: FloatArray, q_other: dict[str, float] | None = None, step_rad: float = 0.05
+        self,
+        q_start: FloatArray,
+        q_goal: FloatArray,
+        q_other: dict[str, float] | None = None,
+        step_rad: float = 0.05,
+        leaving: bool = False,
     ) -> CollisionReport:
-        """The straight joint-space path (what the trapezoidal motions follow), sampled every ``step_rad``."""
+        """The straight joint-space path (what the trapezoidal motions follow), sampled every ``step_rad``.
+
+        ``leaving``: the start may lie inside the margin, not touching (where a servo under the canopy can leave
+        the elbow), if the clearance only grows until the path is outside the margin; from there on, the margin
+        holds as usual."""
         q0, q1 = np.asarray(q_start, float), np.asarray(q_goal, float)
         n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step_rad)) + 1)
         closest = CollisionReport(True, np.inf, None)
+        escaping, previous = leaving, 0.0
         for s in np.linspace(0.0, 1.0, n):
             r = self.check(q0 + s * (q1 - q0), q_other)
+            if not r.free and escaping and r.min_distance_m > 0.0 and r.min_distance_m >= previous:
+                previous = r.min_distance_m
+                continue
+            escaping = False
             if not r.free:
                 return CollisionReport(False, r.min_distance_m, r.pair, float(s))
             if r.min_distance_m < closest.min_distance_m:

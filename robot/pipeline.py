@@ -362,7 +362,7 @@ class Pipeline:
         try:
             back = self._back_out()
             q = self.backend.arm.joint_state().positions_rad
-            path = self.planner.collisions.check_path(q, self.q_ready_rad)
+            path = self.planner.collisions.check_path(q, self.q_ready_rad, leaving=True)
             if not path.free:
                 detail = f"the way to the ready pose: {path.pair} would collide"
                 raise TrialFailed(FailureCause.PLANNING_FAILURE, detail)

@@ -46,3 +46,19 @@ def test_path_check_finds_a_collision_between_free_ends(model: RobotModel) -> No
     report = cm.check_path(HOME, goal)
     assert not report.free and report.pair == ("finger_left", "base_camera_link")
     assert report.at_fraction is not None and 0 < report.at_fraction < 1
+
+
+def test_a_path_out_of_the_margin_is_allowed_when_leaving_only(model: RobotModel) -> None:
+    """Where a servo under the canopy left the arm in a simulated row (seed 2, row 8): the elbow 5 mm from the
+    base, inside the 1 cm margin, not touching. The way back to the ready pose gains clearance: refused as a
+    plain path, allowed as leaving; going back in, or deeper, is refused either way."""
+    cm = CollisionModel.from_urdf(model)
+    q_left = np.array([1.9358, 1.4813, 0.9279, -1.8793, 1.7559, 2.3747])
+    q_ready = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
+    start = cm.check(q_left)
+    assert not start.free and 0.0 < start.min_distance_m < cm.margin_m
+    assert not cm.check_path(q_left, q_ready).free
+    assert cm.check_path(q_left, q_ready, leaving=True).free
+    assert not cm.check_path(q_ready, q_left, leaving=True).free
+    deeper = q_left - 0.05 * (q_ready - q_left)
+    assert not cm.check_path(q_left, deeper, leaving=True).free
