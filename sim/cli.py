@@ -62,6 +62,14 @@ def harvest(
     scenario: Annotated[str, typer.Option(help="Experiment scenario (see `detect2grasp sim scenarios`).")] = "base",
     trials: Annotated[int, typer.Option(min=1, help="Number of trials, each in a freshly grown row.")] = 40,
     seed: Annotated[int, typer.Option(help="Seed of the rows, the targets and the noise.")] = 1,
+    targets_per_row: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="Trials per row: after each one the gripper opens and the arm retreats, then the next target "
+            "in the same row (1: a fresh row for every trial, as in the paper).",
+        ),
+    ] = 1,
 ) -> None:
     """Run autonomous Detect2Grasp trials on the simulated robot and write DIR/results.json (Table I style)."""
     from sim.harvest import SCENARIOS, run_experiment
@@ -70,13 +78,19 @@ def harvest(
         raise typer.BadParameter(
             f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}", param_hint="--scenario"
         )
-    result = run_experiment(scenario, trials, seed, out)
+    result = run_experiment(scenario, trials, seed, out, targets_per_row=targets_per_row)
     s = result["summary"]
     time_text = "n/a" if s["time_mean_s"] is None else f"{s['time_mean_s']:.2f} +- {s['time_std_s']:.2f} s"
     typer.echo(
         f"{scenario}: {s['success_rate'] * 100:.1f}% of {s['trials']} trials reached, time to reach {time_text}, "
         f"failures {s['failures'] or 'none'} -> {out / 'results.json'}"
     )
+    if "retreats" in s:
+        r = s["retreats"]
+        typer.echo(
+            f"retreats between targets: {r['reached_ready']} of {r['attempted']} back at the ready pose, "
+            f"{r['with_stem_contact']} touched a stem on the way out"
+        )
 
 
 @app.command("scenarios")

@@ -5,6 +5,11 @@ berry 30-45 cm from the base camera and within the arm's reach (60% of trials on
 the canopy), scans, and lets the pipeline select the scanned berry nearest that target (what an operator's
 click does), then runs it autonomously. The pipeline sees only robot/'s interfaces; the target's truth is
 used to choose it and, by the scorer, to judge the result.
+
+With ``targets_per_row`` above 1, a row serves that many trials in turn, closer to a real harvest: one scan,
+then for each target the trial, the gripper opening and the retreat to the ready pose, then the next target
+from there (the berry stays on the plant: there is no detachment model). Stems the arm touches while it
+retreats are counted for that trial, apart from its score.
 """
 
 from __future__ import annotations
@@ -26,11 +31,13 @@ from robot.kinematics import GRASP_FRAME, ArmKinematics
 from robot.outcomes import FailureCause
 from robot.pipeline import Pipeline, PipelineConfig
 from robot.planning import Planner
+from robot.scan import BerryEstimate
+from robot.states import State
 from sim.backend import make_sim_backend
 from sim.config import get_scene
 from sim.plants import Berry
 from sim.render import render
-from sim.scorer import score
+from sim.scorer import STEM_CONTACT_TOLERANCE_M, STEM_KINDS, score
 from sim.truth import berry_views
 from sim.world import SimWorld
 
@@ -110,6 +117,12 @@ class TrialRecord:
     wall_s: float = 0.0
     search_poses_tried: int = 0
     servo_frames: int = 0
+    row: int = 0
+    """Which row (world) the trial ran in; with one target per row, the trial's own index."""
+    retreat: str | None = None
+    """With several targets per row: "ready" (back at the ready pose), or why the retreat stopped."""
+    retreat_stem_contacts: int = 0
+    """Stems (main, petiole, peduncle) the arm reached more than the scorer's tolerance into while retreating."""
 
 
 def grasp_reach_m(kin: ArmKinematics) -> float:
@@ -119,9 +132,16 @@ def grasp_reach_m(kin: ArmKinematics) -> float:
 
 
 def choose_target(
-    world: SimWorld, placement: str, cfg: HarvestConfig, rng: np.random.Generator, grasp_reach: float
+    world: SimWorld,
+    placement: str,
+    cfg: HarvestConfig,
+    rng: np.random.Generator,
+    grasp_reach: float,
+    exclude: list[Berry] | None = None,
 ) -> Berry | None:
-    """A target as the protocol wants it; ``grasp_reach`` is ``grasp_reach_m`` of the arm (costly: pass it in)."""
+    """A target as the protocol wants it, none of ``exclude`` (targets chosen already in this row) and not their
+    neighbour (closer than twice ``selection_radius_m``, so that each has its own scanned berry);
+    ``grasp_reach`` is ``grasp_reach_m`` of the arm (costly: pass it in)."""
     p_cam = world.T_base_camera_true()[:3, 3]
     shoulder = world.kinematics.shoulder_base
     reach = grasp_reach - cfg.reach_margin_m
@@ -133,6 +153,7 @@ def choose_target(
         and b.placement == placement
         and lo <= float(np.linalg.norm(b.center_m - p_cam)) <= hi
         and float(np.linalg.norm(b.center_m - shoulder)) <= reach
+        and all(float(np.linalg.norm(b.center_m - e.center_m)) > 2 * cfg.selection_radius_m for e in exclude or [])
     ]
     if not candidates:
         return None
@@ -179,29 +200,85 @@ class Harvester:
         self.grasp_reach_m = grasp_reach_m(ArmKinematics.default())
 
     def run_trial(self, seed: int, index: int, placement: str) -> TrialRecord:
+        return self.run_row(seed, index, [placement])[0]
+
+    def run_row(self, seed: int, index: int, placements: list[str]) -> list[TrialRecord]:
+        """One row (world) for ``len(placements)`` targets in turn, distinct berries of those placements."""
         rng = np.random.default_rng([seed, index, 3])
         world: SimWorld | None = None
-        target: Berry | None = None
+        targets: list[Berry] = []
         world_seed = 0
         for attempt in range(self.cfg.layout_attempts):
             world_seed = int(np.random.SeedSequence([seed, index, attempt]).generate_state(1)[0] % 2**31)
             if world is not None:
                 world.close()
             backend, world = make_sim_backend(get_scene(self.scenario.scene), seed=world_seed)
-            target = choose_target(world, placement, self.cfg, rng, self.grasp_reach_m)
-            if target is not None:
+            targets = []
+            for placement in placements:
+                target = choose_target(world, placement, self.cfg, rng, self.grasp_reach_m, exclude=targets)
+                if target is None:
+                    break
+                targets.append(target)
+            if len(targets) == len(placements):
                 break
         assert world is not None
-        if target is None:
+        if len(targets) < len(placements):
             world.close()
-            raise RuntimeError(f"no {placement} target in {self.cfg.layout_attempts} rows for trial {index}")
+            wanted = ", ".join(placements)
+            raise RuntimeError(f"no row with targets ({wanted}) in {self.cfg.layout_attempts} tries for row {index}")
         try:
-            return self._run(backend, world, target, placement, world_seed, rng)
+            pipeline = self._pipeline(backend, world)
+            wall0, sim0 = time.perf_counter(), world.time_s
+            berries = pipeline.scan()
+            records: list[TrialRecord] = []
+            for k, (target, placement) in enumerate(zip(targets, placements, strict=True)):
+                if k > 0:
+                    self._retreat(pipeline, backend, world, records[-1])
+                    wall0, sim0 = time.perf_counter(), world.time_s
+                record = self._run(pipeline, berries, backend, world, target, placement, world_seed, rng)
+                record.row = index
+                record.sim_s, record.wall_s = world.time_s - sim0, time.perf_counter() - wall0
+                records.append(record)
+            return records
         finally:
             world.close()
 
+    def _pipeline(self, backend: RobotBackend, world: SimWorld) -> Pipeline:
+        planner = Planner(
+            world.kinematics, self.calibration, CollisionModel.from_urdf(world.model), self.pipeline_config.planning
+        )
+        return Pipeline(backend, self.detector, planner, self.pipeline_config, tip_detector=self.tip_detector)
+
+    @staticmethod
+    def _retreat(pipeline: Pipeline, backend: RobotBackend, world: SimWorld, record: TrialRecord) -> None:
+        """Open the gripper and back out to the ready pose, as the console does after a trial; the stems the
+        arm touches on the way out are counted for the trial it leaves. A trial that never ran (the scan missed
+        its target) left the arm where it was: nothing to retreat from."""
+        if pipeline.state not in (State.DONE, State.FAILED):
+            return
+        t0 = world.time_s
+        backend.arm.open_gripper()
+        details: list[str] = []
+        unsubscribe = pipeline.events.subscribe(
+            lambda e: details.append(e.data.get("detail", "")) if e.kind == "state" else None
+        )
+        try:
+            reached = pipeline.retreat()
+        finally:
+            unsubscribe()
+        record.retreat = "ready" if reached else (details[-1] if details else "did not start")
+        record.retreat_stem_contacts = len(
+            {
+                (c.robot_link, c.object_id)
+                for c in world.contacts
+                if c.time_s >= t0 and c.kind in STEM_KINDS and c.penetration_m > STEM_CONTACT_TOLERANCE_M
+            }
+        )
+
     def _run(
         self,
+        pipeline: Pipeline,
+        berries: list[BerryEstimate],
         backend: RobotBackend,
         world: SimWorld,
         target: Berry,
@@ -209,13 +286,6 @@ class Harvester:
         world_seed: int,
         rng: np.random.Generator,
     ) -> TrialRecord:
-        wall0 = time.perf_counter()
-        sim0 = world.time_s
-        planner = Planner(
-            world.kinematics, self.calibration, CollisionModel.from_urdf(world.model), self.pipeline_config.planning
-        )
-        pipeline = Pipeline(backend, self.detector, planner, self.pipeline_config, tip_detector=self.tip_detector)
-        berries = pipeline.scan()
         record = TrialRecord(target.id, placement, False, None, None, float("nan"), world_seed=world_seed)
         near = sorted(berries, key=lambda b: float(np.linalg.norm(b.p_base_m - target.center_m)))
         if not near or np.linalg.norm(near[0].p_base_m - target.center_m) > self.cfg.selection_radius_m:
@@ -236,8 +306,6 @@ class Harvester:
             record.success, record.failure_cause = judged.success, judged.cause
             record.final_error_m, record.detail = judged.final_error_m, judged.detail
             record.time_to_reach_s = outcome.time_to_reach_s
-        record.sim_s = world.time_s - sim0
-        record.wall_s = time.perf_counter() - wall0
         return record
 
 
@@ -277,26 +345,43 @@ def run_experiment(
     tip_detector: Detector | None = None,
     progress: bool = True,
     cfg: HarvestConfig = HarvestConfig(),
+    targets_per_row: int = 1,
 ) -> dict:
+    """``trials`` autonomous trials, ``targets_per_row`` of them in each row (the last row may have fewer)."""
     from tqdm import tqdm
 
     from perception.learned import LearnedDetector
 
+    if targets_per_row < 1:
+        raise ValueError(f"targets_per_row must be at least 1, got {targets_per_row}")
     scenario = get_scenario(scenario_name)
     tip_detector = tip_detector or (detector if detector is not None else LearnedDetector.for_tip_camera())
     detector = detector or LearnedDetector()
     harvester = Harvester(scenario, detector, tip_detector, cfg)
     records: list[TrialRecord] = []
-    bar = tqdm(placements_for(trials, seed), disable=not progress, unit="trial", desc=f"harvest {scenario.name}")
-    for i, placement in enumerate(bar):
-        records.append(harvester.run_trial(seed, i, placement))
-        bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+    placements = placements_for(trials, seed)
+    bar = tqdm(total=trials, disable=not progress, unit="trial", desc=f"harvest {scenario.name}")
+    for row, start in enumerate(range(0, trials, targets_per_row)):
+        for record in harvester.run_row(seed, row, placements[start : start + targets_per_row]):
+            records.append(record)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+    bar.close()
+    summary = summarize(records)
+    if targets_per_row > 1:
+        retreats = [r for r in records if r.retreat is not None]
+        summary["targets_per_row"] = targets_per_row
+        summary["retreats"] = {
+            "attempted": len(retreats),
+            "reached_ready": sum(r.retreat == "ready" for r in retreats),
+            "with_stem_contact": sum(r.retreat_stem_contacts > 0 for r in retreats),
+        }
     result = {
         "scenario": scenario.name,
         "description": scenario.description,
         "seed": seed,
         "trials": [asdict(r) for r in records],
-        "summary": summarize(records),
+        "summary": summary,
     }
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

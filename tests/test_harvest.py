@@ -41,3 +41,40 @@ def test_two_trials_end_to_end_write_results(tmp_path: Path) -> None:
     assert s["trials"] == 2 and 0.0 <= s["success_rate"] <= 1.0
     assert sum(s["failures"].values()) == sum(not t["success"] for t in on_disk["trials"])
     assert result["summary"] == s
+
+
+@pytest.mark.slow
+def test_several_targets_in_one_row_retreat_between_them(tmp_path: Path) -> None:
+    """Three trials, two rows: the first row serves two distinct targets with a retreat to the ready pose between
+    them; the second, what is left. With one target per row the first trial is the same as on its own."""
+    result = run_experiment("base", trials=3, seed=1, out=tmp_path, progress=False, targets_per_row=2)
+    trials = result["trials"]
+    assert [t["row"] for t in trials] == [0, 0, 1]
+    first, second, third = trials
+    assert first["world_seed"] == second["world_seed"] != third["world_seed"]
+    assert first["berry_id"] != second["berry_id"]
+    assert first["retreat"] == "ready", first["retreat"]  # a retreat from this trial's end reached the ready pose
+    assert second["retreat"] is None and third["retreat"] is None  # nothing came after them in their row
+    assert isinstance(first["retreat_stem_contacts"], int) and first["retreat_stem_contacts"] >= 0
+    assert second["sim_s"] > 0 and second["wall_s"] > 0
+    assert second["time_to_reach_s"] is None or second["time_to_reach_s"] > 0
+    s = result["summary"]
+    assert s["targets_per_row"] == 2 and s["retreats"]["attempted"] == 1 and s["retreats"]["reached_ready"] == 1
+    alone = run_experiment("base", trials=1, seed=1, out=None, progress=False)["trials"][0]
+    for key in ("berry_id", "success", "failure_cause", "time_to_reach_s", "world_seed"):
+        assert alone[key] == first[key], key
+    with pytest.raises(ValueError, match="targets_per_row"):
+        run_experiment("base", trials=1, seed=1, out=None, progress=False, targets_per_row=0)
+
+
+def test_no_retreat_after_a_trial_that_never_moved_the_arm() -> None:
+    """The scan missed the target (a detection failure): the pipeline is still selecting, the arm at rest."""
+    from types import SimpleNamespace
+
+    from robot.states import State
+    from sim.harvest import Harvester, TrialRecord
+
+    record = TrialRecord("b", "canopy", False, None, "detection_failure", 0.1)
+    idle = SimpleNamespace(state=State.SELECT, retreat=lambda: pytest.fail("retreated from SELECT"))
+    Harvester._retreat(idle, None, None, record)  # type: ignore[arg-type]
+    assert record.retreat is None and record.retreat_stem_contacts == 0
