@@ -164,10 +164,8 @@ class ConsoleScene:
             self._ghost.update_cfg(np.array([q_named.get(name, 0.0) for name in self._joint_names]))
 
     def clear_plan(self) -> None:
-        if self._ghost is not None:
-            self._ghost.remove()
-            self._ghost = None
-        # ViserUrdf.remove() leaves its root frames behind; removing the root takes what is under it too.
+        # Removing the ghost's root takes all under it (ViserUrdf.remove() would leave its root frames behind).
+        self._ghost = None
         for name in ("/plan/ghost", "/plan/plane", "/plan/plane_edge", "/plan/line"):
             self.server.scene.remove_by_name(name)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import warnings
 
 import numpy as np
 import viser
@@ -50,8 +51,13 @@ def test_a_plan_shows_its_plane_line_and_ghost_until_cleared() -> None:
         scene.show_plan(plan, dict.fromkeys(scene._joint_names, 0.0))
         assert {"/plan/plane", "/plan/plane_edge", "/plan/line"} <= set(names)
         assert any(n.startswith("/plan/ghost/") for n in names)
-        scene.clear_plan()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # viser warns when a node is removed twice
+            scene.clear_plan()
         assert not [n for n in names if n.startswith("/plan/")]
+        scene.show_plan(plan, dict.fromkeys(scene._joint_names, 0.0))  # and a new plan gets a new ghost
+        assert any(n.startswith("/plan/ghost/") for n in names)
+        scene.clear_plan()
         scene.clear_plan()  # with nothing shown: harmless
     finally:
         server.stop()
