@@ -51,8 +51,9 @@ class PlanningConfig:
     """When positive, the arm first goes to a waypoint this much further back along the approach line, then in
     along the line to the initial pose, so that it enters the plant along the line, not on the arc a joint-space
     motion sweeps from wherever it was; skipped when the waypoint is out of reach. Off by default: 0.08 m
-    reached 92 of 120 simulated berries (seeds 1-3) against 91 straight, and added 0.4 s; most collisions left
-    are the arm's elbow and wrist links passing through a rigid peduncle (2026-12-15)."""
+    reached 92 of 120 simulated berries (seeds 1-3) against 91 straight, and added 0.4 s; 0.15 m also 92 (one
+    trial changed); most collisions left are the arm's elbow and wrist links passing through a rigid peduncle
+    (2026-12-15)."""
     speed_scale: float = 1.0
     """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
     ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
