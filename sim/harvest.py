@@ -122,7 +122,8 @@ class TrialRecord:
     retreat: str | None = None
     """With several targets per row: "ready" (back at the ready pose), or why the retreat stopped."""
     retreat_stem_contacts: int = 0
-    """Stems (main, petiole, peduncle) the arm reached more than the scorer's tolerance into while retreating."""
+    """While retreating from this trial: how many (robot link, stem) pairs touched, a main stem, petiole or
+    peduncle reached more than the scorer's tolerance into."""
 
 
 def grasp_reach_m(kin: ArmKinematics) -> float:
