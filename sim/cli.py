@@ -60,7 +60,10 @@ def dataset(
 def harvest(
     out: Annotated[Path, typer.Option(help="Folder for results.json (created if missing).")],
     scenario: Annotated[str, typer.Option(help="Experiment scenario (see `detect2grasp sim scenarios`).")] = "base",
-    trials: Annotated[int, typer.Option(min=1, help="Number of trials, each in a freshly grown row.")] = 40,
+    trials: Annotated[
+        int,
+        typer.Option(min=1, help="Number of trials (one target each; a fresh row for each unless --targets-per-row)."),
+    ] = 40,
     seed: Annotated[int, typer.Option(help="Seed of the rows, the targets and the noise.")] = 1,
     targets_per_row: Annotated[
         int,
