@@ -67,6 +67,9 @@ class PipelineConfig:
     """While servoing, a joint this close to its limit means the berry is beyond the workspace."""
     min_manipulability: float = 1e-5
     """... as does a Jacobian this close to singular (sqrt det J J^T of the position rows)."""
+    servo_self_clearance_m: float = 0.005
+    """While servoing (no plan checks those motions), the arm stops when two of its parts, or a part and the
+    robot's base, come this close: half the planner's margin, about three ticks at the servo's top speed."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("supervised", "autonomous"):
@@ -555,6 +558,12 @@ class Pipeline:
             if self._at_workspace_edge(q):
                 arm.stop()
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, "the servo drove the arm to its joint limits")
+            near = self.planner.collisions.check(q)
+            if near.min_distance_m < self.config.servo_self_clearance_m:
+                arm.stop()
+                a, b = near.pair or ("?", "?")
+                detail = f"the servo brought {a} within {near.min_distance_m * 1000:.0f} mm of {b}"
+                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, detail)
             arm.set_tip_velocity(cmd.twist_tip)
             self._tick(period)
 

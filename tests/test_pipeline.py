@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -59,6 +60,19 @@ def test_autonomous_flow_reaches_the_berry(kin: ArmKinematics) -> None:
     assert 0.02 < p_tip[2] < 0.05
     assert world.gripper_closed
     assert any(e.kind == "outcome" and e.data["reached"] for e in events)
+
+
+def test_the_servo_stops_before_the_arm_comes_too_close_to_itself(kin: ArmKinematics) -> None:
+    """The servo's motions follow no checked plan: it stops once the arm's own parts (or the base) come within
+    ``servo_self_clearance_m``. The distance it reports is the collision model's, at the stop."""
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    clearance = pipe.planner.collisions.check(world.q).min_distance_m  # at the ready pose: well clear
+    pipe.config = replace(pipe.config, servo_self_clearance_m=clearance + 0.5)  # so any pose is too close
+    outcome = pipe.harvest(berry.id)
+    assert not outcome.reached and outcome.cause == "workspace_limit"
+    assert "the servo brought" in outcome.detail and outcome.servo_frames == 1
+    assert pipe.state == State.FAILED and world.motion is None
 
 
 def test_tip_view_stays_live_while_the_arm_moves_and_grasps(kin: ArmKinematics) -> None:
