@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -203,8 +204,15 @@ class Harvester:
     def run_trial(self, seed: int, index: int, placement: str) -> TrialRecord:
         return self.run_row(seed, index, [placement])[0]
 
-    def run_row(self, seed: int, index: int, placements: list[str]) -> list[TrialRecord]:
-        """One row (world) for ``len(placements)`` targets in turn, distinct berries of those placements."""
+    def run_row(
+        self,
+        seed: int,
+        index: int,
+        placements: list[str],
+        on_record: Callable[[TrialRecord], None] | None = None,
+    ) -> list[TrialRecord]:
+        """One row (world) for ``len(placements)`` targets in turn, distinct berries of those placements;
+        ``on_record`` hears of each trial as it ends (a progress bar)."""
         rng = np.random.default_rng([seed, index, 3])
         world: SimWorld | None = None
         targets: list[Berry] = []
@@ -240,6 +248,8 @@ class Harvester:
                 record.row = index
                 record.sim_s, record.wall_s = world.time_s - sim0, time.perf_counter() - wall0
                 records.append(record)
+                if on_record is not None:
+                    on_record(record)
             return records
         finally:
             world.close()
@@ -362,11 +372,14 @@ def run_experiment(
     records: list[TrialRecord] = []
     placements = placements_for(trials, seed)
     bar = tqdm(total=trials, disable=not progress, unit="trial", desc=f"harvest {scenario.name}")
+
+    def tick(record: TrialRecord) -> None:
+        records.append(record)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+
     for row, start in enumerate(range(0, trials, targets_per_row)):
-        for record in harvester.run_row(seed, row, placements[start : start + targets_per_row]):
-            records.append(record)
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+        harvester.run_row(seed, row, placements[start : start + targets_per_row], on_record=tick)
     bar.close()
     summary = summarize(records)
     if targets_per_row > 1:
