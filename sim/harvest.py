@@ -38,7 +38,7 @@ from sim.backend import make_sim_backend
 from sim.config import get_scene
 from sim.plants import Berry
 from sim.render import render
-from sim.scorer import STEM_CONTACT_TOLERANCE_M, STEM_KINDS, score
+from sim.scorer import score, stem_contacts_since
 from sim.truth import berry_views
 from sim.world import SimWorld
 
@@ -278,13 +278,7 @@ class Harvester:
         finally:
             unsubscribe()
         record.retreat = "ready" if reached else (details[-1] if details else "did not start")
-        record.retreat_stem_contacts = len(
-            {
-                (c.robot_link, c.object_id)
-                for c in world.contacts
-                if c.time_s >= t0 and c.kind in STEM_KINDS and c.penetration_m > STEM_CONTACT_TOLERANCE_M
-            }
-        )
+        record.retreat_stem_contacts = len({(c.robot_link, c.object_id) for c in stem_contacts_since(world, t0)})
 
     def _run(
         self,

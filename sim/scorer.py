@@ -19,7 +19,7 @@ from robot.description import URDF_PATH
 from robot.outcomes import FailureCause
 from robot.transforms import FloatArray, invert
 from sim.plants import distance_to_segment
-from sim.world import SimWorld, quaternion_xyzw
+from sim.world import Contact, SimWorld, quaternion_xyzw
 
 STEM_KINDS = ("main", "petiole", "peduncle")
 """Stems whose touch is a collision. Pedicels (a berry's own stalk, 1 mm) bend away and are not counted."""
@@ -122,6 +122,15 @@ def obstructions(world: SimWorld, target_id: str, space: GripSpace) -> list[str]
     return found
 
 
+def stem_contacts_since(world: SimWorld, since_s: float) -> list[Contact]:
+    """The robot's contacts with stems (``STEM_KINDS``) deeper than the tolerance, from ``since_s`` on."""
+    return [
+        c
+        for c in world.contacts
+        if c.time_s >= since_s and c.kind in STEM_KINDS and c.penetration_m > STEM_CONTACT_TOLERANCE_M
+    ]
+
+
 def score(world: SimWorld, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
     """Judge the trial now (after the stop); ``since_s`` is when the target was selected."""
     target = world.truth.layout.berry(target_id)
@@ -129,11 +138,7 @@ def score(world: SimWorld, target_id: str, since_s: float, pipeline_cause: str |
     T_base_grip = world.T_base_frame("gripper_base")
     p_grip = (invert(T_base_grip) @ np.append(target.center_m, 1.0))[:3]
     error = float(np.linalg.norm(world.T_base_frame("grasp_center")[:3, 3] - target.center_m))
-    stem_contacts = [
-        c
-        for c in world.contacts
-        if c.time_s >= since_s and c.kind in STEM_KINDS and c.penetration_m > STEM_CONTACT_TOLERANCE_M
-    ]
+    stem_contacts = stem_contacts_since(world, since_s)
     hits = sorted({c.kind for c in stem_contacts})
     between = _inside(p_grip, space, slack_y_m=0.4 * target.radius_m)
     others = obstructions(world, target_id, space)
