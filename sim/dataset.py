@@ -27,6 +27,7 @@ import pybullet as pb
 from numpy.typing import NDArray
 
 from perception.camera import Intrinsics
+from perception.data import IGNORE_DIR
 from robot.kinematics import IKOptions
 from robot.transforms import FloatArray, look_at
 from sim.config import CalibrationError, Lighting, SceneConfig, get_scene
@@ -44,7 +45,6 @@ MIN_VISIBLE_FRACTION = 0.3
 MIN_BOX_PX = 4.0
 """A berry is labelled when at least this share of its disc and this many pixels across are visible; one with
 any visible pixel that falls short is an ignore region."""
-IGNORE_DIR = "ignore"
 
 
 @dataclass(frozen=True)
