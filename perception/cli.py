@@ -50,6 +50,9 @@ def train(
     zoom: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="Share of crops enlarged around one fruit (50-150 px across).")
     ] = 0.0,
+    arch: Annotated[
+        str, typer.Option(help="Network size for training from scratch: small or medium (see the model card).")
+    ] = "small",
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
     from perception.train import TrainConfig
@@ -58,7 +61,13 @@ def train(
     for d in data:
         if not (d / "images").is_dir():
             raise typer.BadParameter(f"{d} has no images/ folder", param_hint="--data")
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, max_minutes=max_minutes, zoom_prob=zoom)
+    from perception.model import ARCHITECTURES
+
+    if arch not in ARCHITECTURES:
+        raise typer.BadParameter(f"unknown architecture {arch!r}; choose one of: {', '.join(ARCHITECTURES)}")
+    cfg = TrainConfig(
+        epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, max_minutes=max_minutes, zoom_prob=zoom, arch=arch
+    )
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")
 

@@ -34,17 +34,19 @@ class SepConv(nn.Sequential):
 
 
 class BerryNet(nn.Module):
-    def __init__(self, width: int = 48) -> None:
+    def __init__(self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128)) -> None:
+        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's."""
         super().__init__()
-        self.stem = ConvBN(3, 16, 3, 2)  # /2
-        self.s4 = nn.Sequential(SepConv(16, 24, 2), SepConv(24, 24))  # /4
-        self.s8 = nn.Sequential(SepConv(24, 48, 2), SepConv(48, 48))  # /8
-        self.s16 = nn.Sequential(SepConv(48, 80, 2), SepConv(80, 80), SepConv(80, 80))  # /16
-        self.s32 = nn.Sequential(SepConv(80, 128, 2), SepConv(128, 128))  # /32
-        self.lat32 = ConvBN(128, width, 1)
-        self.lat16 = ConvBN(80, width, 1)
-        self.lat8 = ConvBN(48, width, 1)
-        self.lat4 = ConvBN(24, width, 1)
+        c2, c4, c8, c16, c32 = channels
+        self.stem = ConvBN(3, c2, 3, 2)  # /2
+        self.s4 = nn.Sequential(SepConv(c2, c4, 2), SepConv(c4, c4))  # /4
+        self.s8 = nn.Sequential(SepConv(c4, c8, 2), SepConv(c8, c8))  # /8
+        self.s16 = nn.Sequential(SepConv(c8, c16, 2), SepConv(c16, c16), SepConv(c16, c16))  # /16
+        self.s32 = nn.Sequential(SepConv(c16, c32, 2), SepConv(c32, c32))  # /32
+        self.lat32 = ConvBN(c32, width, 1)
+        self.lat16 = ConvBN(c16, width, 1)
+        self.lat8 = ConvBN(c8, width, 1)
+        self.lat4 = ConvBN(c4, width, 1)
         self.fuse16 = SepConv(width, width)
         self.fuse8 = SepConv(width, width)
         self.fuse4 = SepConv(width, width)
@@ -67,6 +69,20 @@ class BerryNet(nn.Module):
         p = self.fuse4(F.interpolate(p, size=c4.shape[-2:], mode="nearest") + self.lat4(c4))
         f = self.head(p)
         return self.heatmap(f), self.size(f), self.offset(f)
+
+
+ARCHITECTURES: dict[str, dict] = {
+    "small": {"width": 48, "channels": (16, 24, 48, 80, 128)},
+    "medium": {"width": 48, "channels": (16, 32, 96, 192, 320)},
+}
+"""Named sizes. "medium" widens the coarse stages (strides 8-32), where the feature maps are small: four times the
+parameters for about 1.5x the inference time at 640x480 and 1.2x the training step (measured on this CPU)."""
+
+
+def build_model(arch: str = "small") -> BerryNet:
+    if arch not in ARCHITECTURES:
+        raise ValueError(f"unknown BerryNet architecture {arch!r}; choose one of: {', '.join(ARCHITECTURES)}")
+    return BerryNet(**ARCHITECTURES[arch])
 
 
 def decode(

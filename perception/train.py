@@ -6,7 +6,7 @@ import json
 import math
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
-from perception.model import BerryNet, focal_loss
+from perception.model import BerryNet, build_model, focal_loss
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,8 @@ class TrainConfig:
     offset_weight: float = 1.0
     zoom_prob: float = 0.0
     """Share of training crops enlarged around one fruit (50-150 px across): close-ups and photos."""
+    arch: str = "small"
+    """One of ``perception.model.ARCHITECTURES``; fine-tuning keeps the architecture of the ``init`` weights."""
     max_minutes: float | None = None
     """Stop (after a finished epoch, with a checkpoint) once this much wall time has passed."""
 
@@ -82,7 +84,11 @@ def train(
         samples += load_dataset(d, class_map=class_map)
     if not samples:
         raise ValueError(f"no images found under {', '.join(str(d / 'images') for d in data_dirs)}")
-    model = BerryNet()
+    init_state = None
+    if init is not None:
+        init_state, init_meta = load_weights(init)
+        cfg = replace(cfg, arch=init_meta.get("arch", "small"))
+    model = build_model(cfg.arch)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(samples) // cfg.batch_size)
     total_steps = cfg.epochs * steps_per_epoch
@@ -97,8 +103,8 @@ def train(
         history = ckpt.get("history", [])
         if progress:
             print(f"resuming from {ckpt_path} at epoch {start_epoch}")
-    elif init is not None:
-        model.load_state_dict(load_weights(init)[0])
+    elif init_state is not None:
+        model.load_state_dict(init_state)
     t_start = time.monotonic()
     for epoch in range(start_epoch, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])
@@ -124,7 +130,7 @@ def train(
                 sums[k] += v
             bar.set_postfix(loss=f"{sums['loss'] / (step + 1):.3f}", lr=f"{lr:.1e}")
         history.append({k: v / steps_per_epoch for k, v in sums.items()} | {"epoch": epoch + 1})
-        save_weights(model, out, {"config": asdict(cfg), "history": history, "images": len(samples)})
+        save_weights(model, out, {"arch": cfg.arch, "config": asdict(cfg), "history": history, "images": len(samples)})
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
                     "history": history}, ckpt_path)  # fmt: skip
         if cfg.max_minutes is not None and (time.monotonic() - t_start) / 60 > cfg.max_minutes:

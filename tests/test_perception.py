@@ -202,6 +202,27 @@ def test_train_runs_resumes_and_fine_tunes(tmp_path: Path) -> None:
     LearnedDetector(tuned).detect(np.zeros((240, 320, 3), np.uint8))
 
 
+def test_architecture_travels_with_the_weights(tmp_path: Path) -> None:
+    from perception.model import ARCHITECTURES, build_model
+    from perception.train import TrainConfig, load_weights, train
+
+    small, medium = build_model("small"), build_model("medium")
+    assert sum(p.numel() for p in medium.parameters()) > 3 * sum(p.numel() for p in small.parameters())
+    with pytest.raises(ValueError, match="small, medium"):
+        build_model("huge")
+    data = _yolo_folder(tmp_path / "data")
+    out = tmp_path / "m.pt"
+    train([data], out, TrainConfig(epochs=1, batch_size=2, input_size=(128, 96), arch="medium"), progress=False)
+    assert load_weights(out)[1]["arch"] == "medium"
+    det = LearnedDetector(out)
+    assert det.model.s32[0][1][0].out_channels == ARCHITECTURES["medium"]["channels"][4]
+    det.detect(np.zeros((240, 320, 3), np.uint8))
+    # Fine-tuning keeps the architecture of the weights it starts from, whatever the config says.
+    tuned = tmp_path / "tuned.pt"
+    train([data], tuned, TrainConfig(epochs=1, batch_size=2, input_size=(128, 96)), init=out, progress=False)
+    assert load_weights(tuned)[1]["arch"] == "medium"
+
+
 def test_augment_keeps_boxes_on_the_berry() -> None:
     image = np.full((240, 320, 3), (40, 110, 40), np.uint8)
     cv2.circle(image, (160, 120), 20, (200, 20, 20), -1)
