@@ -31,6 +31,9 @@ from robot.servo import Expectation, Servo, ServoConfig, ServoPhase
 from robot.states import ACTIVE, State, check_transition
 from robot.transforms import FloatArray
 
+RELEASE_S = 0.2
+"""Time given to the fingers to open over the bin at the end of a retreat."""
+
 
 @dataclass(frozen=True)
 class RetreatConfig:
@@ -312,6 +315,8 @@ class Pipeline:
         self._t_selected = self.backend.clock.now()
         outcome = TrialOutcome(plan.berry_id, plan.id, False, None, "", self._selected_at())
         try:
+            if self.backend.arm.gripper_closed():
+                self.backend.arm.open_gripper()  # a trial starts with open fingers (they let go of what they held)
             self._enter(State.MOVE, plan.detail)
             if plan.q_standoff_rad is not None:
                 self._move_to(plan.q_standoff_rad, "standoff pose")
@@ -351,7 +356,10 @@ class Pipeline:
         "retreat stopped"), and so does a joint limit on the way out or a path to the ready pose that would hit
         the robot itself. Returns whether the arm reached the ready pose; a stop since the trial ended keeps the
         arm where it is (False, no motion) unless ``despite_stop`` (an operator asking for the retreat after that
-        stop)."""
+        stop).
+
+        The gripper: after a grasp (DONE) the closed fingers carry the berry out and open at the ready pose, over
+        the harvest bin; after a failure they open first, letting go of whatever they closed on."""
         with self._lock:  # a stop from another thread comes either before (stay put) or after (halt) this
             if self._state not in (State.DONE, State.FAILED):
                 raise RuntimeError(f"retreat follows a trial; the pipeline is {self._state.value}")
@@ -361,8 +369,12 @@ class Pipeline:
                 return False
             self._halted = False
             self._stop.clear()
+            holding = self._state == State.DONE
             self._enter(State.RETREAT)
+        arm = self.backend.arm
         try:
+            if not holding and arm.gripper_closed():
+                arm.open_gripper()
             back = self._back_out()
             q = self.backend.arm.joint_state().positions_rad
             path = self.planner.collisions.check_path(q, self.q_ready_rad, leaving=True)
@@ -370,6 +382,9 @@ class Pipeline:
                 detail = f"the way to the ready pose: {path.pair} would collide"
                 raise TrialFailed(FailureCause.PLANNING_FAILURE, detail)
             self._move_to(self.q_ready_rad, "ready pose", self.config.retreat.speed_scale)
+            if holding:
+                arm.open_gripper()
+                self._tick(RELEASE_S)
         except StopRequested:
             self._stop.clear()
             self.backend.arm.stop()
@@ -380,7 +395,8 @@ class Pipeline:
             self._enter(State.FAILED, f"retreat: {failure.detail}")
             return False
         self.current_plan = None  # executed and left behind: nothing is pending (``plans`` keeps it)
-        self._enter(State.SELECT, f"backed out {back * 100:.0f} cm, at the ready pose")
+        released = ", fingers opened over the bin" if holding else ""
+        self._enter(State.SELECT, f"backed out {back * 100:.0f} cm, at the ready pose{released}")
         return True
 
     def _back_out(self) -> float:

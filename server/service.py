@@ -426,7 +426,8 @@ class ConsoleService:
         self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"
         with self._lock:
             self._trial_id = None
-        self.session.backend.arm.open_gripper()
+        if self.pipeline.state != State.DONE:
+            self.session.backend.arm.open_gripper()  # let go of what a failed grasp closed on; a berry stays held
         self._emit("trial", self.store.trial(trial_id))
         self._emit("berries", {"berries": self.berries()})
         if self.settings.retreat_after_trial and self.pipeline.state in (State.DONE, State.FAILED):

@@ -20,7 +20,7 @@ from robot.transforms import FloatArray
 from sim.config import SceneConfig, get_scene
 from sim.plants import PlantLayout
 from sim.render import RenderResult, render, render_scaled
-from sim.scorer import Score, score
+from sim.scorer import Score, plucked_berry, score
 from sim.sensors import add_color_noise, apply_depth_noise, auto_exposure, tip_camera_image
 from sim.world import SimWorld
 
@@ -90,6 +90,7 @@ class SimArm:
 
     def open_gripper(self) -> None:
         with self.lock:
+            self.world.drop_held()  # into the harvest bin (or onto the ground): either way out of the world
             self.world.fingers.move_to(self.world.fingers.lower)
 
     def close_gripper(self) -> None:
@@ -216,6 +217,13 @@ def make_sim_backend(
     """A simulated robot in a fresh world; the world is returned for the simulator's own tools and scorer."""
     cfg = get_scene(scene) if isinstance(scene, str) else scene
     world = SimWorld(cfg, seed=seed)
+
+    def pluck() -> None:  # the fingers have just closed: a clean grasp takes the berry off the plant
+        berry_id = plucked_berry(world)
+        if berry_id is not None:
+            world.hold(berry_id)
+
+    world.on_fingers_closed = pluck
     lock = threading.RLock()
     backend = RobotBackend(
         arm=SimArm(world, lock),

@@ -7,9 +7,10 @@ click does), then runs it autonomously. The pipeline sees only robot/'s interfac
 used to choose it and, by the scorer, to judge the result.
 
 With ``targets_per_row`` above 1, a row serves that many trials in turn, closer to a real harvest: one scan,
-then for each target the trial, the gripper opening and the retreat to the ready pose, then the next target
-from there (the berry stays on the plant: there is no detachment model). Stems the arm touches while it
-retreats are counted for that trial, apart from its score.
+then for each target the trial and the retreat to the ready pose, then the next target from there. A clean
+grasp plucks its berry (``sim.scorer.plucked_berry``), which the retreat carries out and drops in the bin at the
+ready pose, so later targets see the plant without it. Stems the arm touches while it retreats are counted for
+that trial, apart from its score.
 """
 
 from __future__ import annotations
@@ -125,6 +126,8 @@ class TrialRecord:
     retreat_stem_contacts: int = 0
     """While retreating from this trial: how many (robot link, stem) pairs touched, a main stem, petiole or
     peduncle reached more than the scorer's tolerance into."""
+    picked: bool | None = None
+    """With several targets per row: whether the target ended in the bin (plucked, carried out, dropped)."""
 
 
 def grasp_reach_m(kin: ArmKinematics) -> float:
@@ -237,16 +240,16 @@ class Harvester:
             raise RuntimeError(f"no row with targets ({wanted}) in {self.cfg.layout_attempts} tries for row {index}")
         try:
             pipeline = self._pipeline(backend, world)
-            wall0, sim0 = time.perf_counter(), world.time_s
             berries = pipeline.scan()
             records: list[TrialRecord] = []
-            for k, (target, placement) in enumerate(zip(targets, placements, strict=True)):
-                if k > 0:
-                    self._retreat(pipeline, backend, world, records[-1])
-                    wall0, sim0 = time.perf_counter(), world.time_s
+            for target, placement in zip(targets, placements, strict=True):
+                wall0, sim0 = time.perf_counter(), world.time_s
                 record = self._run(pipeline, berries, backend, world, target, placement, world_seed, rng)
                 record.row = index
                 record.sim_s, record.wall_s = world.time_s - sim0, time.perf_counter() - wall0
+                if len(placements) > 1:
+                    self._retreat(pipeline, world, record)
+                    record.picked = target.id in world.truth.picked
                 records.append(record)
                 if on_record is not None:
                     on_record(record)
@@ -261,14 +264,14 @@ class Harvester:
         return Pipeline(backend, self.detector, planner, self.pipeline_config, tip_detector=self.tip_detector)
 
     @staticmethod
-    def _retreat(pipeline: Pipeline, backend: RobotBackend, world: SimWorld, record: TrialRecord) -> None:
-        """Open the gripper and back out to the ready pose, as the console does after a trial; the stems the
-        arm touches on the way out are counted for the trial it leaves. A trial that never ran (the scan missed
-        its target) left the arm where it was: nothing to retreat from."""
+    def _retreat(pipeline: Pipeline, world: SimWorld, record: TrialRecord) -> None:
+        """Back out to the ready pose, as the console does after a trial (a grasped berry is carried out and dropped
+        in the bin there, see ``Pipeline.retreat``); the stems the arm touches on the way out are counted for the
+        trial it leaves. A trial that never ran (the scan missed its target) left the arm where it was: nothing to
+        retreat from."""
         if pipeline.state not in (State.DONE, State.FAILED):
             return
         t0 = world.time_s
-        backend.arm.open_gripper()
         details: list[str] = []
         unsubscribe = pipeline.events.subscribe(
             lambda e: details.append(e.data.get("detail", "")) if e.kind == "state" else None
@@ -383,6 +386,7 @@ def run_experiment(
             "attempted": len(retreats),
             "reached_ready": sum(r.retreat == "ready" for r in retreats),
             "with_stem_contact": sum(r.retreat_stem_contacts > 0 for r in retreats),
+            "picked": sum(bool(r.picked) for r in records),
         }
     result = {
         "scenario": scenario.name,

@@ -122,6 +122,24 @@ def obstructions(world: SimWorld, target_id: str, space: GripSpace) -> list[str]
     return found
 
 
+def plucked_berry(world: SimWorld) -> str | None:
+    """The berry that fingers which have just closed pluck, if any: the one whose centre lies between them, when no
+    other berry, leaf or stem does (the paper: ripe fruit needs little force, so a grasp without obstruction
+    plucks it). None when the grasp holds nothing or more than the one berry."""
+    space = grip_space(world)
+    T_grip_base = invert(world.T_base_frame("gripper_base"))
+    layout = world.truth.layout
+    between = [
+        berry_id
+        for berry_id in world.truth.berry_bodies.values()
+        if _inside((T_grip_base @ np.append(layout.berry(berry_id).center_m, 1.0))[:3], space,
+                   slack_y_m=0.4 * layout.berry(berry_id).radius_m)
+    ]  # fmt: skip
+    if len(between) != 1 or obstructions(world, between[0], space):
+        return None
+    return between[0]
+
+
 def stem_contacts_since(world: SimWorld, since_s: float) -> list[Contact]:
     """The robot's contacts with stems (``STEM_KINDS``) deeper than the tolerance, from ``since_s`` on."""
     return [

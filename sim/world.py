@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +60,8 @@ class WorldTruth:
     T_camera_error: FloatArray = field(default_factory=lambda: np.eye(4))
     """T_true_believed of the base camera: the extrinsic calibration error."""
     pan_tilt_offset_rad: FloatArray = field(default_factory=lambda: np.zeros(2))
+    picked: list[str] = field(default_factory=list)
+    """Berries plucked and dropped into the harvest bin, in order: gone from the world."""
 
 
 def quaternion_xyzw(R: FloatArray) -> list[float]:
@@ -142,6 +144,11 @@ class SimWorld:
         self._sample_calibration_error()
         self._build_plants()
         self.contacts: list[Contact] = []
+        self.held: tuple[int, FloatArray] | None = None
+        """The plucked berry the closed fingers carry: its body and its pose in the gripper_base frame."""
+        self.on_fingers_closed: Callable[[], None] | None = None
+        """Called once each time the fingers finish closing (the backend decides there whether they pluck)."""
+        self._fingers_were_closed = False
         self._settle()
 
     # ------------------------------------------------------------------ building
@@ -310,6 +317,7 @@ class SimWorld:
                 ctrl.qd = np.zeros_like(ctrl.q)
         self._at_rest = False
         self._apply_joint_states()
+        self._carry_held()
 
     def _robot_moving(self) -> bool:
         return self.arm.joints.moving or self.pan_tilt.moving or self.fingers.moving
@@ -339,11 +347,53 @@ class SimWorld:
                 self.time_s += self.dt
                 continue
             self._apply_joint_states()
+            self._carry_held()
             pb.stepSimulation(physicsClientId=self.client)
             self.time_s += self.dt
             self._record_contacts()
+            self._watch_fingers()
             if not moving and not self._robot_moving():
                 self._at_rest = self._leaves_still()
+
+    def _watch_fingers(self) -> None:
+        f = self.fingers
+        closed = bool(np.all(f.q > f.upper - 1e-4)) and not f.moving
+        if closed and not self._fingers_were_closed and self.on_fingers_closed is not None:
+            self.on_fingers_closed()
+        self._fingers_were_closed = closed
+
+    # ------------------------------------------------------------------ picking
+    def hold(self, berry_id: str) -> None:
+        """The closed fingers have plucked this berry: from now on it moves with the gripper."""
+        body = next(b for b, name in self.truth.berry_bodies.items() if name == berry_id)
+        p, q = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        T_base_berry = make_transform(np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3), np.asarray(p))
+        self.held = (body, invert(self.T_base_frame("gripper_base")) @ T_base_berry)
+
+    def held_berry(self) -> str | None:
+        return None if self.held is None else self.truth.berry_bodies[self.held[0]]
+
+    def drop_held(self) -> str | None:
+        """The fingers open over the harvest bin: the held berry leaves the world (``WorldTruth.picked``)."""
+        if self.held is None:
+            return None
+        body = self.held[0]
+        berry_id = self.truth.berry_bodies.pop(body)
+        del self.truth.kinds[body]
+        pb.removeBody(body, physicsClientId=self.client)
+        self.held = None
+        self.truth.picked.append(berry_id)
+        self._at_rest = False
+        return berry_id
+
+    def _carry_held(self) -> None:
+        if self.held is None:
+            return
+        body, T_grip_berry = self.held
+        T = self.T_base_frame("gripper_base") @ T_grip_berry
+        pb.resetBasePositionAndOrientation(
+            body, T[:3, 3].tolist(), quaternion_xyzw(T[:3, :3]), physicsClientId=self.client
+        )
 
     def advance(self, duration_s: float) -> None:
         self.step(max(0, round(duration_s / self.dt)))

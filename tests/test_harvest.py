@@ -54,12 +54,16 @@ def test_several_targets_in_one_row_retreat_between_them(tmp_path: Path) -> None
     assert first["world_seed"] == second["world_seed"] != third["world_seed"]
     assert first["berry_id"] != second["berry_id"]
     assert first["retreat"] == "ready", first["retreat"]  # a retreat from this trial's end reached the ready pose
-    assert second["retreat"] is None and third["retreat"] is None  # nothing came after them in their row
+    assert second["retreat"] is not None  # every trial of a row retreats, the last one too ...
+    assert third["retreat"] is None and third["picked"] is None  # ... but a row of one is a plain trial
+    for t in (first, second):  # a clean grasp is plucked and dropped in the bin at the ready pose
+        assert isinstance(t["picked"], bool) and (t["picked"] or not t["success"])
     assert isinstance(first["retreat_stem_contacts"], int) and first["retreat_stem_contacts"] >= 0
     assert second["sim_s"] > 0 and second["wall_s"] > 0
     assert second["time_to_reach_s"] is None or second["time_to_reach_s"] > 0
     s = result["summary"]
-    assert s["targets_per_row"] == 2 and s["retreats"]["attempted"] == 1 and s["retreats"]["reached_ready"] == 1
+    assert s["targets_per_row"] == 2 and s["retreats"]["attempted"] == 2 and s["retreats"]["reached_ready"] >= 1
+    assert s["retreats"]["picked"] == first["picked"] + second["picked"]
     alone = run_experiment("base", trials=1, seed=1, out=None, progress=False)["trials"][0]
     for key in ("berry_id", "success", "failure_cause", "time_to_reach_s", "world_seed"):
         assert alone[key] == first[key], key
@@ -76,5 +80,5 @@ def test_no_retreat_after_a_trial_that_never_moved_the_arm() -> None:
 
     record = TrialRecord("b", "canopy", False, None, "detection_failure", 0.1)
     idle = SimpleNamespace(state=State.SELECT, retreat=lambda: pytest.fail("retreated from SELECT"))
-    Harvester._retreat(idle, None, None, record)  # type: ignore[arg-type]
+    Harvester._retreat(idle, None, record)  # type: ignore[arg-type]
     assert record.retreat is None and record.retreat_stem_contacts == 0

@@ -245,6 +245,42 @@ def test_retreat_backs_out_along_the_line_of_sight_then_returns_to_the_scan_pose
     assert pipe.select(berry.id).ok
 
 
+def test_the_gripper_carries_a_grasp_out_and_lets_go_of_a_failed_one_first(kin: ArmKinematics) -> None:
+    pipe, world = make(kin)
+    events: list[Event] = []
+    closed_while_moving: list[bool] = []  # the gripper at each tip frame
+    closed_at_move: list[bool] = []  # the gripper as each move to an approach pose begins
+
+    def watch(e: Event) -> None:
+        events.append(e)
+        if e.kind == "tip_frame":
+            closed_while_moving.append(world.gripper_closed)
+        if e.kind == "state" and e.data["state"] == "move_to_approach":
+            closed_at_move.append(world.gripper_closed)
+
+    pipe.events.subscribe(watch)
+    (berry,) = pipe.scan()
+    assert pipe.harvest(berry.id).reached and world.gripper_closed
+    closed_while_moving.clear()
+    assert pipe.retreat() is True
+    assert closed_while_moving and all(closed_while_moving)  # closed all the way out (the berry with it) ...
+    assert not world.gripper_closed  # ... and open at the ready pose, over the bin
+    assert "fingers opened over the bin" in events[-1].data["detail"]
+    # A failed trial: the fingers open before the arm moves out.
+    world.tip_visible = False
+    pipe.approve(pipe.select(berry.id).id)
+    assert pipe.state == State.FAILED
+    world.gripper_closed = True  # say a grasp closed on a leaf
+    closed_while_moving.clear()
+    assert pipe.retreat() is True
+    assert closed_while_moving and not any(closed_while_moving)
+    # A new trial starts with open fingers.
+    world.gripper_closed, world.tip_visible = True, True
+    closed_at_move.clear()
+    assert pipe.approve(pipe.select(berry.id).id).reached
+    assert closed_at_move == [False]
+
+
 def test_a_stop_between_the_trial_and_the_retreat_keeps_the_arm_where_it_is(kin: ArmKinematics) -> None:
     pipe, world = make(kin)
     (berry,) = pipe.scan()

@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
+import pybullet as pb
 import pytest
 
 from perception.camera import Intrinsics
+from robot.interfaces import RobotBackend
 from robot.limits import LITE6_LIMITS
+from sim.backend import make_sim_backend
 from sim.config import SCENES, get_scene
+from sim.scorer import plucked_berry
+from sim.snapshot import park_tip_before_berry
 from sim.world import SimWorld
 
 
@@ -215,3 +220,40 @@ def test_hiding_leaves_outside_the_view_leaves_the_tip_image_unchanged(world: Si
     assert n_hidden > 0  # the test means something: some leaves were out of view
     assert np.array_equal(plain.rgb, culled.rgb) and np.array_equal(plain.body, culled.body)
     assert np.array_equal(plain.rgb, after.rgb)  # colours restored
+
+
+def _close_fingers(backend: RobotBackend, world: SimWorld) -> None:
+    backend.arm.close_gripper()
+    for _ in range(480):
+        world.step()
+        if backend.arm.gripper_closed():
+            return
+    pytest.fail("the fingers did not close")
+
+
+def test_a_clean_grasp_plucks_the_berry_and_the_open_fingers_drop_it_out_of_the_world() -> None:
+    backend, world = make_sim_backend("base", seed=1)
+    try:
+        _close_fingers(backend, world)  # at the rest pose: nothing between the fingers, nothing held
+        assert world.held_berry() is None
+        backend.arm.open_gripper()
+        world.advance(0.3)
+        berry_id = park_tip_before_berry(world, distance_m=0.03)  # the grasp centre is 3 cm before the tip camera
+        assert berry_id is not None and plucked_berry(world) == berry_id
+        _close_fingers(backend, world)
+        assert world.held_berry() == berry_id
+        body = next(b for b, name in world.truth.berry_bodies.items() if name == berry_id)
+        q = world.arm.joints.q.copy()
+        q[0] -= 0.3
+        backend.arm.move_to_joints(q)
+        world.advance(2.0)
+        p_berry = np.array(pb.getBasePositionAndOrientation(body, physicsClientId=world.client)[0])
+        grasp = world.T_base_frame("grasp_center")[:3, 3]
+        assert np.linalg.norm(p_berry - world.truth.layout.berry(berry_id).center_m) > 0.05  # off the plant ...
+        assert np.linalg.norm(p_berry - grasp) < 0.01  # ... and still between the fingers
+        backend.arm.open_gripper()
+        assert world.truth.picked == [berry_id] and berry_id not in world.truth.berry_bodies.values()
+        assert world.held_berry() is None
+        world.advance(0.3)  # the world steps on without it
+    finally:
+        world.close()
