@@ -411,9 +411,22 @@ class Pipeline:
             return 0.0  # not on that approach any more (say, back at the ready pose after a stopped scan)
         distance = min(cfg.max_back_m, float(np.linalg.norm(plan.T_base_tip[:3, 3] - T0[:3, 3])))
 
+        # The servo's self-clearance floor holds on the way out too; a start already below it (the servo stops
+        # there) may not get closer.
+        floor = min(
+            self.config.servo_self_clearance_m,
+            self.planner.collisions.check(arm.joint_state().positions_rad).min_distance_m,
+        )
+
         def within_limits(q: FloatArray, done: float) -> None:
             if self._at_workspace_edge(q):
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, f"a joint limit {done * 100:.0f} cm into backing out")
+            near = self.planner.collisions.check(q)
+            if near.min_distance_m < floor - 1e-4:
+                a, b = near.pair or ("?", "?")
+                mm = near.min_distance_m * 1000
+                detail = f"backing out brought {a} within {mm:.0f} mm of {b} ({done * 100:.0f} cm out)"
+                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, detail)
 
         done = self._drive_tip(T0[:3, 2], distance, -cfg.speed_m_s, within_limits)
         self._tick(0.02)

@@ -281,6 +281,30 @@ def test_the_gripper_carries_a_grasp_out_and_lets_go_of_a_failed_one_first(kin: 
     assert closed_at_move == [False]
 
 
+def test_backing_out_keeps_the_servos_self_clearance(kin: ArmKinematics, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Should backing out bring the arm closer to itself than the servo may (5 mm), it halts there and says so."""
+    from robot.collision import CollisionReport
+
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    assert pipe.harvest(berry.id).reached
+    p_stop = world.T_base_tip()[:3, 3].copy()
+
+    def shrinking(q: np.ndarray, q_other: dict[str, float] | None = None) -> CollisionReport:
+        out = float(np.linalg.norm(kin.fk(q)[:3, 3] - p_stop))  # 1 cm out: 4 mm left, and less beyond
+        return CollisionReport(True, 0.014 - out, ("link3", "link_base"))
+
+    monkeypatch.setattr(pipe.planner.collisions, "check", shrinking)
+    events: list[Event] = []
+    pipe.events.subscribe(events.append)
+    assert pipe.retreat() is False
+    assert pipe.state == State.FAILED
+    assert "backing out brought link3 within" in [e for e in events if e.kind == "state"][-1].data["detail"]
+    assert world.motion is None and world.twist is None  # halted
+    out = float(np.linalg.norm(world.T_base_tip()[:3, 3] - p_stop))
+    assert 0.008 < out < 0.015
+
+
 def test_a_stop_between_the_trial_and_the_retreat_keeps_the_arm_where_it_is(kin: ArmKinematics) -> None:
     pipe, world = make(kin)
     (berry,) = pipe.scan()
