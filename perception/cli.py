@@ -51,7 +51,7 @@ def train(
         float, typer.Option(min=0.0, max=1.0, help="Share of crops enlarged around one fruit (50-150 px across).")
     ] = 0.0,
     arch: Annotated[
-        str, typer.Option(help="Network size for training from scratch: small or medium (see the model card).")
+        str, typer.Option(help="Network size for training from scratch: small, medium or wide (see the model card).")
     ] = "small",
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""

@@ -9,7 +9,7 @@ import torch
 from numpy.typing import NDArray
 
 from perception.detection import LABELS, Detection, input_size_for, letterbox
-from perception.model import build_model, decode, fold_batchnorm
+from perception.model import decode, fold_batchnorm, model_for
 from perception.train import load_weights
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "berrynet.pt"
@@ -35,7 +35,7 @@ class LearnedDetector:
     ) -> None:
         self.max_side_px = max_side_px
         state, self.meta = load_weights(weights)
-        model = build_model(self.meta.get("arch", "small"))
+        model = model_for(self.meta)
         model.load_state_dict(state)
         # Folded batch norm and channels-last memory: about 4x faster than the plain model on this CPU.
         self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)  # type: ignore[call-overload]

@@ -37,6 +37,8 @@ class BerryNet(nn.Module):
     def __init__(self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128)) -> None:
         """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's."""
         super().__init__()
+        self.layers = {"width": width, "channels": list(channels)}
+        """The sizes, stored with the weights (``perception.train.save_weights``) so any file rebuilds its net."""
         c2, c4, c8, c16, c32 = channels
         self.stem = ConvBN(3, c2, 3, 2)  # /2
         self.s4 = nn.Sequential(SepConv(c2, c4, 2), SepConv(c4, c4))  # /4
@@ -73,16 +75,26 @@ class BerryNet(nn.Module):
 
 ARCHITECTURES: dict[str, dict] = {
     "small": {"width": 48, "channels": (16, 24, 48, 80, 128)},
-    "medium": {"width": 48, "channels": (16, 32, 96, 192, 320)},
+    "medium": {"width": 48, "channels": (16, 24, 64, 192, 320)},
+    "wide": {"width": 48, "channels": (16, 32, 96, 192, 320)},
 }
-"""Named sizes. "medium" widens the coarse stages (strides 8-32), where the feature maps are small: four times the
-parameters for about 1.5x the inference time at 640x480 and 1.2x the training step (measured on this CPU)."""
+"""Named sizes for training from scratch. "medium" widens the coarse stages (strides 16 and 32), where the feature
+maps are small: four times the parameters of "small" at a fraction of the cost. "wide" also widens strides 4 and 8,
+which costs more at 640x480 (see the model card)."""
 
 
 def build_model(arch: str = "small") -> BerryNet:
     if arch not in ARCHITECTURES:
         raise ValueError(f"unknown BerryNet architecture {arch!r}; choose one of: {', '.join(ARCHITECTURES)}")
     return BerryNet(**ARCHITECTURES[arch])
+
+
+def model_for(meta: dict) -> BerryNet:
+    """The network a weights file was trained as: its stored sizes, else its architecture's name, else "small"
+    (files from before sizes were stored)."""
+    if "layers" in meta:
+        return BerryNet(int(meta["layers"]["width"]), tuple(int(c) for c in meta["layers"]["channels"]))  # type: ignore[arg-type]
+    return build_model(meta.get("arch", "small"))
 
 
 def decode(

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
-from perception.model import BerryNet, build_model, focal_loss
+from perception.model import BerryNet, build_model, focal_loss, model_for
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,9 @@ def train(
     if init is not None:
         init_state, init_meta = load_weights(init)
         cfg = replace(cfg, arch=init_meta.get("arch", "small"))
-    model = build_model(cfg.arch)
+        model = model_for(init_meta)
+    else:
+        model = build_model(cfg.arch)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(samples) // cfg.batch_size)
     total_steps = cfg.epochs * steps_per_epoch
@@ -130,7 +132,17 @@ def train(
                 sums[k] += v
             bar.set_postfix(loss=f"{sums['loss'] / (step + 1):.3f}", lr=f"{lr:.1e}")
         history.append({k: v / steps_per_epoch for k, v in sums.items()} | {"epoch": epoch + 1})
-        save_weights(model, out, {"arch": cfg.arch, "config": asdict(cfg), "history": history, "images": len(samples)})
+        save_weights(
+            model,
+            out,
+            {
+                "arch": cfg.arch,
+                "layers": model.layers,
+                "config": asdict(cfg),
+                "history": history,
+                "images": len(samples),
+            },
+        )
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
                     "history": history}, ckpt_path)  # fmt: skip
         if cfg.max_minutes is not None and (time.monotonic() - t_start) / 60 > cfg.max_minutes:
