@@ -69,10 +69,13 @@ def harvest(
         int,
         typer.Option(
             min=1,
-            help="Trials per row: after each one the gripper opens and the arm retreats, then the next target "
-            "in the same row (1: a fresh row for every trial, as in the paper).",
+            help="Trials per row: after each one the arm retreats (a grasped berry carried out to the bin), then "
+            "the next target in the same row (1: a fresh row for every trial, as in the paper).",
         ),
     ] = 1,
+    weights: Annotated[
+        Path | None, typer.Option(help="BerryNet weights for both cameras (default: the shipped ones).")
+    ] = None,
 ) -> None:
     """Run autonomous Detect2Grasp trials on the simulated robot and write DIR/results.json (Table I style)."""
     from sim.harvest import SCENARIOS, run_experiment
@@ -81,7 +84,14 @@ def harvest(
         raise typer.BadParameter(
             f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}", param_hint="--scenario"
         )
-    result = run_experiment(scenario, trials, seed, out, targets_per_row=targets_per_row)
+    detector = tip_detector = None
+    if weights is not None:
+        from perception.learned import LearnedDetector
+
+        if not weights.is_file():
+            raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
+        detector, tip_detector = LearnedDetector(weights), LearnedDetector.for_tip_camera(weights)
+    result = run_experiment(scenario, trials, seed, out, detector, tip_detector, targets_per_row=targets_per_row)
     s = result["summary"]
     time_text = "n/a" if s["time_mean_s"] is None else f"{s['time_mean_s']:.2f} +- {s['time_std_s']:.2f} s"
     typer.echo(
@@ -92,7 +102,7 @@ def harvest(
         r = s["retreats"]
         typer.echo(
             f"retreats between targets: {r['reached_ready']} of {r['attempted']} back at the ready pose, "
-            f"{r['with_stem_contact']} touched a stem on the way out"
+            f"{r['with_stem_contact']} touched a stem on the way out, {r['picked']} berries in the bin"
         )
 
 

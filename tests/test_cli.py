@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 from typer.testing import CliRunner
 
@@ -47,3 +48,12 @@ def test_max_side_applies_to_either_detector() -> None:
 
     assert make_detector("color", None, 416).max_side_px == 416  # type: ignore[attr-defined]
     assert make_detector("berrynet", None, 416).max_side_px == 416  # type: ignore[attr-defined]
+
+
+def test_harvest_names_a_missing_weights_file(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app, ["harvest", "--out", str(tmp_path), "--trials", "1", "--weights", str(tmp_path / "none.pt")]
+    )
+    assert result.exit_code != 0
+    assert "no weights file" in result.output
+    assert not (tmp_path / "results.json").exists()
