@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -48,11 +49,16 @@ def dataset(
     light: Annotated[
         float | None, typer.Option(help="Fix the light intensity (e.g. 1, 13, 20) instead of randomising 0.3-25x.")
     ] = None,
+    calyces: Annotated[
+        bool, typer.Option(help="Draw calyces (sepals) on the berries; --no-calyces: the same images without them.")
+    ] = True,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
-    cfg = DatasetConfig() if light is None else DatasetConfig(light_range=(light, light))
+    cfg = DatasetConfig(calyces=calyces)
+    if light is not None:
+        cfg = replace(cfg, light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)
     typer.echo(f"wrote {images} images with {boxes} boxes to {out}")
 

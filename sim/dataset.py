@@ -54,20 +54,25 @@ class DatasetConfig:
     """Share of images taken with the tip camera (the rest with the base camera)."""
     light_range: tuple[float, float] = (0.3, 25.0)
     jpeg_quality: tuple[int, int] = (55, 95)
+    calyces: bool = True
+    """Draw calyces on half to all berries of each world; False renders the same worlds and views without them."""
 
 
 def _hsv(h: float, s: float, v: float) -> list[float]:
     return [*hsv_color(h, s, v), 1.0]
 
 
-def randomized_scene(rng: np.random.Generator) -> SceneConfig:
+def randomized_scene(rng: np.random.Generator, calyces: bool = True) -> SceneConfig:
     base = get_scene("dense" if rng.random() < 0.3 else "base")
     lo = rng.uniform(0.016, 0.03)
+    hi = lo * rng.uniform(1.1, 1.6)
+    ripe = rng.uniform(0.3, 0.9)
+    calyx_share = rng.uniform(0.5, 1.0)  # drawn either way, so that the rest of the world stays the same
     row = replace(
         base.row,
-        berry_diameter_m=(lo, lo * rng.uniform(1.1, 1.6)),
-        ripe_probability=rng.uniform(0.3, 0.9),
-        calyx_probability=rng.uniform(0.5, 1.0),
+        berry_diameter_m=(lo, hi),
+        ripe_probability=ripe,
+        calyx_probability=calyx_share if calyces else 0.0,
         plant_x_offset_m=rng.uniform(-0.25, 0.05),
         stem_offset_from_camera_m=rng.uniform(0.38, 0.5),
     )
@@ -247,7 +252,7 @@ def iter_views(
     made = 0
     world_index = 0
     while made < n_images:
-        scene = randomized_scene(rng)
+        scene = randomized_scene(rng, cfg.calyces)
         world = SimWorld(scene, seed=int(rng.integers(2**31)))
         try:
             randomize_colors(world, rng)

@@ -71,6 +71,22 @@ def test_same_seed_same_images(dataset: Path, tmp_path: Path) -> None:
     assert np.array_equal(a, b)
 
 
+def test_no_calyces_renders_the_same_views_without_them(dataset: Path, tmp_path: Path) -> None:
+    """`--no-calyces` (the calyx ablation): the same worlds, cameras and light, so the same image names; only the
+    sepals are missing, which shows in the pixels."""
+    result = CliRunner().invoke(
+        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "2", "--seed", "3", "--no-calyces"]
+    )
+    assert result.exit_code == 0, result.output
+    plain = sorted((tmp_path / "images").glob("*.jpg"))
+    assert [p.name for p in plain] == [p.name for p in sorted((dataset / "images").glob("*.jpg"))[:2]]
+    differ = [
+        float(np.abs(cv2.imread(str(p)).astype(int) - cv2.imread(str(dataset / "images" / p.name)).astype(int)).mean())
+        for p in plain
+    ]
+    assert max(differ) > 0.0 and min(differ) < 20.0, differ  # a few sepals, not another scene
+
+
 def test_recolouring_keeps_ripe_red_and_gives_some_unripe_berries_turning_colours() -> None:
     """Ripe berries stay pinkish to orange-red; unripe ones are green or turning (yellow-orange, hue 24-50 deg),
     so that a detector learns that an orange fruit is not ripe yet."""
