@@ -28,10 +28,12 @@ def test_weights_are_small_and_have_a_model_card() -> None:
 
 
 def test_candidate_weights_load_are_small_and_documented() -> None:
-    candidate = DEFAULT_WEIGHTS.with_name("berrynet_zoom_candidate.pt")
+    candidate = DEFAULT_WEIGHTS.with_name("berrynet_wide_candidate.pt")
     assert candidate.stat().st_size < 5 * 2**20
     assert candidate.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
-    assert LearnedDetector(candidate).detect(np.zeros((240, 320, 3), np.uint8)) == []
+    detector = LearnedDetector(candidate)
+    assert detector.meta["arch"] == "wide" and detector.meta["layers"]["channels"] == [16, 32, 96, 192, 320]
+    assert detector.detect(np.zeros((240, 320, 3), np.uint8)) == []
 
 
 def test_finds_the_ripe_berries_of_a_simulated_scene(detector: LearnedDetector, tmp_path: Path) -> None:
