@@ -18,7 +18,7 @@ import pybullet as pb
 from robot.description import URDF_PATH
 from robot.outcomes import FailureCause
 from robot.transforms import FloatArray, invert
-from sim.plants import distance_to_segment
+from sim.plants import Berry, distance_to_segment
 from sim.world import Contact, SimWorld, quaternion_xyzw
 
 STEM_KINDS = ("main", "petiole", "peduncle")
@@ -82,6 +82,12 @@ def _inside(p_grip: FloatArray, space: GripSpace, slack_y_m: float) -> bool:
     return bool(np.all(np.abs(local) <= half))
 
 
+def _between_fingers(berry: Berry, T_grip_base: FloatArray, space: GripSpace) -> bool:
+    """The berry's centre lies in the grip space (fingers a little wider than their faces: 0.4 of its radius)."""
+    p_grip = (T_grip_base @ np.append(berry.center_m, 1.0))[:3]
+    return _inside(p_grip, space, slack_y_m=0.4 * berry.radius_m)
+
+
 def obstructions(world: SimWorld, target_id: str, space: GripSpace) -> list[str]:
     """What, besides the target, reaches into the grip space: 'leaf', a stem kind, or 'berry:<id>'."""
     c = world.client
@@ -132,9 +138,8 @@ def plucked_berry(world: SimWorld) -> str | None:
     between = [
         berry_id
         for berry_id in world.truth.berry_bodies.values()
-        if _inside((T_grip_base @ np.append(layout.berry(berry_id).center_m, 1.0))[:3], space,
-                   slack_y_m=0.4 * layout.berry(berry_id).radius_m)
-    ]  # fmt: skip
+        if _between_fingers(layout.berry(berry_id), T_grip_base, space)
+    ]
     if len(between) != 1 or obstructions(world, between[0], space):
         return None
     return between[0]
@@ -153,12 +158,12 @@ def score(world: SimWorld, target_id: str, since_s: float, pipeline_cause: str |
     """Judge the trial now (after the stop); ``since_s`` is when the target was selected."""
     target = world.truth.layout.berry(target_id)
     space = grip_space(world)
-    T_base_grip = world.T_base_frame("gripper_base")
-    p_grip = (invert(T_base_grip) @ np.append(target.center_m, 1.0))[:3]
+    T_grip_base = invert(world.T_base_frame("gripper_base"))
+    p_grip = (T_grip_base @ np.append(target.center_m, 1.0))[:3]
     error = float(np.linalg.norm(world.T_base_frame("grasp_center")[:3, 3] - target.center_m))
     stem_contacts = stem_contacts_since(world, since_s)
     hits = sorted({c.kind for c in stem_contacts})
-    between = _inside(p_grip, space, slack_y_m=0.4 * target.radius_m)
+    between = _between_fingers(target, T_grip_base, space)
     others = obstructions(world, target_id, space)
     p_list = [round(float(v), 4) for v in p_grip]
 
