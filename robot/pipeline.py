@@ -404,7 +404,8 @@ class Pipeline:
         cfg = self.config.retreat
         arm, kin = self.backend.arm, self.planner.kinematics
         plan = self.current_plan
-        T0 = kin.fk(arm.joint_state().positions_rad)
+        q0 = arm.joint_state().positions_rad
+        T0 = kin.fk(q0)
         if plan is None or plan.status != "executed" or plan.T_base_tip is None:
             return 0.0  # the arm never went in
         if float(np.linalg.norm(T0[:3, 3] - plan.p_base_berry_m)) > plan.offset_m + 0.02:
@@ -413,20 +414,14 @@ class Pipeline:
 
         # The servo's self-clearance floor holds on the way out too; a start already below it (the servo stops
         # there) may not get closer.
-        floor = min(
-            self.config.servo_self_clearance_m,
-            self.planner.collisions.check(arm.joint_state().positions_rad).min_distance_m,
-        )
+        floor = min(self.config.servo_self_clearance_m, self.planner.collisions.check(q0).min_distance_m)
 
         def within_limits(q: FloatArray, done: float) -> None:
             if self._at_workspace_edge(q):
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, f"a joint limit {done * 100:.0f} cm into backing out")
-            near = self.planner.collisions.check(q)
-            if near.min_distance_m < floor - 1e-4:
-                a, b = near.pair or ("?", "?")
-                mm = near.min_distance_m * 1000
-                detail = f"backing out brought {a} within {mm:.0f} mm of {b} ({done * 100:.0f} cm out)"
-                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, detail)
+            too_close = self._self_clearance_failure(q, floor - 1e-4, "backing out", f" ({done * 100:.0f} cm out)")
+            if too_close is not None:
+                raise too_close
 
         done = self._drive_tip(T0[:3, 2], distance, -cfg.speed_m_s, within_limits)
         self._tick(0.02)
@@ -587,12 +582,10 @@ class Pipeline:
             if self._at_workspace_edge(q):
                 arm.stop()
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, "the servo drove the arm to its joint limits")
-            near = self.planner.collisions.check(q)
-            if near.min_distance_m < self.config.servo_self_clearance_m:
+            too_close = self._self_clearance_failure(q, self.config.servo_self_clearance_m, "the servo")
+            if too_close is not None:
                 arm.stop()
-                a, b = near.pair or ("?", "?")
-                detail = f"the servo brought {a} within {near.min_distance_m * 1000:.0f} mm of {b}"
-                raise TrialFailed(FailureCause.WORKSPACE_LIMIT, detail)
+                raise too_close
             arm.set_tip_velocity(cmd.twist_tip)
             self._tick(period)
 
@@ -617,6 +610,15 @@ class Pipeline:
     def _at_workspace_edge(self, q: FloatArray) -> bool:
         """A joint within ``joint_margin_rad`` of its limit, or the arm near a singularity."""
         return not self.planner.kinematics.within_limits(q, -self.config.joint_margin_rad) or self._near_singular(q)
+
+    def _self_clearance_failure(self, q: FloatArray, floor_m: float, doing: str, where: str = "") -> TrialFailed | None:
+        """The failure to raise when the arm's own parts (or the base) are closer than ``floor_m`` at ``q``."""
+        near = self.planner.collisions.check(q)
+        if near.min_distance_m >= floor_m:
+            return None
+        a, b = near.pair or ("?", "?")
+        detail = f"{doing} brought {a} within {near.min_distance_m * 1000:.0f} mm of {b}{where}"
+        return TrialFailed(FailureCause.WORKSPACE_LIMIT, detail)
 
     def _near_singular(self, q: FloatArray) -> bool:
         J = self.planner.kinematics.jacobian(q)[:3]
