@@ -53,6 +53,9 @@ def train(
     arch: Annotated[
         str, typer.Option(help="Network size for training from scratch: small, medium or wide (see the model card).")
     ] = "small",
+    box_iou: Annotated[
+        float, typer.Option(min=0.0, help="Weight of a GIoU loss on each fruit's box, beside the L1 size and offset.")
+    ] = 0.0,
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
     from perception.train import TrainConfig
@@ -66,7 +69,14 @@ def train(
     if arch not in ARCHITECTURES:
         raise typer.BadParameter(f"unknown architecture {arch!r}; choose one of: {', '.join(ARCHITECTURES)}")
     cfg = TrainConfig(
-        epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, max_minutes=max_minutes, zoom_prob=zoom, arch=arch
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        seed=seed,
+        max_minutes=max_minutes,
+        zoom_prob=zoom,
+        arch=arch,
+        box_iou_weight=box_iou,
     )
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")

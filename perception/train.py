@@ -30,6 +30,9 @@ class TrainConfig:
     threads: int = 2
     size_weight: float = 0.1
     offset_weight: float = 1.0
+    box_iou_weight: float = 0.0
+    """Weight of a GIoU loss on the decoded box at each centre cell, beside the L1 terms on size and offset: it
+    pays for the overlap AP50 counts, so a small box a pixel off costs as much as a large box a few pixels off."""
     zoom_prob: float = 0.0
     """Share of training crops enlarged around one fruit (50-150 px across): close-ups and photos."""
     arch: str = "small"
@@ -64,7 +67,31 @@ def loss_terms(
     l_wh = (F.l1_loss(p_wh, wh, reduction="none") * m).sum() / n
     l_off = (F.l1_loss(p_off, off, reduction="none") * m).sum() / n
     total = l_heat + cfg.size_weight * l_wh * 10 + cfg.offset_weight * l_off
-    return total, {"heat": l_heat.item(), "size": l_wh.item(), "offset": l_off.item()}
+    terms = {"heat": l_heat.item(), "size": l_wh.item(), "offset": l_off.item()}
+    if cfg.box_iou_weight > 0:
+        l_box = (giou_loss(p_wh, p_off, wh, off) * mask).sum() / n
+        total = total + cfg.box_iou_weight * l_box
+        terms["box"] = l_box.item()
+    return total, terms
+
+
+def giou_loss(p_wh: torch.Tensor, p_off: torch.Tensor, wh: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
+    """1 - GIoU per cell (B, H, W) between the boxes that log-size and offset maps (B, 2, H, W) describe about
+    each cell; only the centre cells' values mean anything."""
+
+    def corners(s: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        half = torch.exp(s.clamp(max=6.0)) / 2
+        return o[:, 0] - half[:, 0], o[:, 1] - half[:, 1], o[:, 0] + half[:, 0], o[:, 1] + half[:, 1]
+
+    ax1, ay1, ax2, ay2 = corners(p_wh, p_off)
+    bx1, by1, bx2, by2 = corners(wh, off)
+    inter = (torch.min(ax2, bx2) - torch.max(ax1, bx1)).clamp(min=0) * (
+        torch.min(ay2, by2) - torch.max(ay1, by1)
+    ).clamp(min=0)
+    union = (ax2 - ax1) * (ay2 - ay1) + (bx2 - bx1) * (by2 - by1) - inter
+    hull = (torch.max(ax2, bx2) - torch.min(ax1, bx1)) * (torch.max(ay2, by2) - torch.min(ay1, by1))
+    iou = inter / union.clamp(min=1e-9)
+    return 1.0 - (iou - (hull - union) / hull.clamp(min=1e-9))
 
 
 def train(
@@ -112,7 +139,7 @@ def train(
         rng = np.random.default_rng([cfg.seed, epoch])
         order = rng.permutation(len(samples))
         model.train()
-        sums = {"loss": 0.0, "heat": 0.0, "size": 0.0, "offset": 0.0}
+        sums = {"loss": 0.0, "heat": 0.0, "size": 0.0, "offset": 0.0} | ({"box": 0.0} if cfg.box_iou_weight > 0 else {})
         bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress, unit="batch")
         for step in bar:
             global_step = epoch * steps_per_epoch + step

@@ -202,6 +202,30 @@ def test_train_runs_resumes_and_fine_tunes(tmp_path: Path) -> None:
     LearnedDetector(tuned).detect(np.zeros((240, 320, 3), np.uint8))
 
 
+def test_giou_loss_on_hand_made_boxes() -> None:
+    from perception.train import giou_loss
+
+    def maps(w: float, h: float, ox: float, oy: float) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.tensor([math.log(w), math.log(h)]).view(1, 2, 1, 1), torch.tensor([ox, oy]).view(1, 2, 1, 1)
+
+    same = giou_loss(*maps(3, 2, 0.5, 0.5), *maps(3, 2, 0.5, 0.5))
+    assert same.shape == (1, 1, 1) and same.item() == pytest.approx(0.0, abs=1e-6)
+    # Half the width, same centre: IoU 0.5, the hull is the larger box, so GIoU = IoU.
+    assert giou_loss(*maps(1, 2, 0, 0), *maps(2, 2, 0, 0)).item() == pytest.approx(0.5)
+    # Two unit boxes a gap of 1 apart: IoU 0, hull 3 x 1 with 1 of it empty, GIoU = -1/3.
+    assert giou_loss(*maps(1, 1, 0, 0), *maps(1, 1, 2, 0)).item() == pytest.approx(1 + 1 / 3)
+
+
+def test_train_with_the_box_loss_reports_it(tmp_path: Path) -> None:
+    from perception.train import TrainConfig, load_weights, train
+
+    out = tmp_path / "g.pt"
+    cfg = TrainConfig(epochs=1, batch_size=2, input_size=(128, 96), box_iou_weight=1.0)
+    train([_yolo_folder(tmp_path / "data")], out, cfg, progress=False)
+    last = load_weights(out)[1]["history"][-1]
+    assert 0.0 <= last["box"] <= 2.0 and last["loss"] > last["heat"]
+
+
 def test_architecture_travels_with_the_weights(tmp_path: Path) -> None:
     from perception.model import ARCHITECTURES, build_model
     from perception.train import TrainConfig, load_weights, train
