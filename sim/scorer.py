@@ -18,7 +18,7 @@ import pybullet as pb
 from robot.description import URDF_PATH
 from robot.outcomes import FailureCause
 from robot.transforms import FloatArray, invert
-from sim.plants import Berry, distance_to_segment
+from sim.plants import Berry
 from sim.world import Contact, SimWorld, quaternion_xyzw
 
 STEM_KINDS = ("main", "petiole", "peduncle")
@@ -115,7 +115,7 @@ def obstructions(world: SimWorld, target_id: str, space: GripSpace) -> list[str]
             elif kind == "stem":
                 for hit in hits:
                     p = np.asarray(hit[6])
-                    stem = min(world.stems_of(body), key=lambda s: distance_to_segment(p, s.p0_m, s.p1_m))
+                    stem = world.nearest_stem(body, p)
                     near_target = np.linalg.norm(stem.p1_m - target.center_m) < 1.5 * target.radius_m
                     own_stalk = stem.kind == "pedicel" and near_target
                     if not own_stalk:

@@ -24,7 +24,7 @@ from robot.transforms import FloatArray, invert, make_transform, matrix_to_rpy, 
 from sim.config import SceneConfig
 from sim.meshes import Mesh, calyx, ellipse, prism, tiled_rectangle
 from sim.motion import ArmController, JointGroupController, Mode
-from sim.plants import STEM_GREEN, Leaf, PlantLayout, Stem, distance_to_segment, grow_row
+from sim.plants import STEM_GREEN, Leaf, PlantLayout, Stem, grow_row
 
 HOME_Q = np.array([math.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
 """Arm rest pose: folded above the base, tip camera level and looking at the row from ~35 cm before the fruit."""
@@ -136,6 +136,8 @@ class SimWorld:
         p_cam = self.T_base_camera_true()[:3, 3]
         self.truth = WorldTruth(layout=grow_row(scene.row, p_cam, self.rng))
         self._stems_of: dict[int, list[Stem]] = {}
+        self._stem_segments: dict[int, tuple[FloatArray, FloatArray]] = {}
+        """Per stem body: its stems' start points and axes (n, 3 each), for ``nearest_stem``."""
         self._leaf_bodies: list[int] = []
         self._leaf_reach_m: list[float] = []
         """How far each leaf's mesh reaches from its body's origin (a bounding sphere for view culling)."""
@@ -201,6 +203,8 @@ class SimWorld:
             self._plant_collisions(body)
             truth.kinds[body] = "stem"
             self._stems_of[body] = stems
+            p0 = np.array([st.p0_m for st in stems], float)
+            self._stem_segments[body] = (p0, np.array([st.p1_m for st in stems], float) - p0)
         for berry in truth.layout.berries:
             col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=berry.radius_m, physicsClientId=c)
             vis = self._visual(pb.GEOM_SPHERE, berry.color, radius=berry.radius_m, specularColor=[0.6, 0.6, 0.6])
@@ -406,7 +410,7 @@ class SimWorld:
             kind = self.truth.kinds.get(other, "ground" if other == self.ground else "other")
             if kind == "stem":  # which of the plant's stems: the one nearest the contact
                 p = np.asarray(cp[6])
-                kind = min(self._stems_of[other], key=lambda s: distance_to_segment(p, s.p0_m, s.p1_m)).kind
+                kind = self.nearest_stem(other, p).kind
             obj = self.truth.berry_bodies.get(other, f"{kind}:{other}")
             self.contacts.append(
                 Contact(self.time_s, self.link_name.get(cp[3], "?"), kind, obj, float(cp[9]), max(-float(cp[8]), 0.0))
@@ -448,6 +452,15 @@ class SimWorld:
     def stems_of(self, body: int) -> list[Stem]:
         """The stems a plant's stem body is made of (empty for any other body)."""
         return self._stems_of.get(body, [])
+
+    def nearest_stem(self, body: int, p_m: FloatArray) -> Stem:
+        """Which of a stem body's stems a point (a contact) is nearest to: the first of the closest axes. One
+        vectorised pass over the plant's stems: contacts are looked up every physics step while the arm grazes
+        a stem, and a loop over them in Python had cost half a collision trial's wall time."""
+        p0, ab = self._stem_segments[body]
+        t = np.clip(np.einsum("ij,ij->i", np.asarray(p_m, float) - p0, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+        gap = np.linalg.norm(p0 + t[:, None] * ab - p_m, axis=1)
+        return self._stems_of[body][int(np.argmin(gap))]
 
     # ------------------------------------------------------------------ poses
     def joint_positions(self) -> dict[str, float]:

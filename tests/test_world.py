@@ -177,6 +177,19 @@ def test_contact_with_a_stem_is_reported(world: SimWorld) -> None:
     assert kinds & {"main", "peduncle", "petiole", "pedicel", "leaf", "berry"}, kinds
 
 
+def test_nearest_stem_is_the_closest_axis_of_the_plant(world: SimWorld) -> None:
+    from sim.plants import distance_to_segment
+
+    rng = np.random.default_rng(3)
+    body = next(b for b, kind in world.truth.kinds.items() if kind == "stem")
+    stems = world.stems_of(body)
+    for stem in stems[:: max(1, len(stems) // 25)]:
+        p = stem.p0_m + rng.uniform() * (stem.p1_m - stem.p0_m) + rng.normal(0.0, 0.003, 3)
+        assert world.nearest_stem(body, p) is min(stems, key=lambda s: distance_to_segment(p, s.p0_m, s.p1_m))
+    # On an axis, that stem itself.
+    assert world.nearest_stem(body, (stems[0].p0_m + stems[0].p1_m) / 2) is stems[0]
+
+
 def test_a_sleeping_leaf_wakes_when_the_gripper_pushes_it(world: SimWorld) -> None:
     # Resting leaves fall asleep (the physics skips them); the robot's touch must still be seen and move them.
     import pybullet as pb
