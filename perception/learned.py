@@ -19,6 +19,12 @@ TIP_MAX_SIDE_PX = 160
 """The tip camera's frames are letterboxed to this for the servo: close up a berry spans 20 px or more even at
 half size, and the detector costs a quarter (measured over 20 simulated harvest trials: no trial lost, 3 more
 reached; bench/detector.py times both sizes)."""
+LOOP_THREADS = 1
+"""Torch's intra-op threads once a servo detector exists (``for_tip_camera``). One: when another process holds a
+core, a multi-threaded forward pass waits at every layer's barrier for a thread the scheduler has parked.
+Measured on this 2-core machine while a training run held both cores: the wide candidate took 450 ms per tip
+frame with two threads and 9 ms with one; over 8 harvest trials wall/sim was 4.3 against 1.5 (shipped weights
+3.3 against 1.1), with the same outcomes."""
 DEFAULT_THRESHOLD = 0.3
 """Operating threshold on the heatmap score (the model card reports precision and recall there)."""
 
@@ -45,8 +51,9 @@ class LearnedDetector:
 
     @classmethod
     def for_tip_camera(cls, weights: Path = DEFAULT_WEIGHTS) -> LearnedDetector:
-        """The same weights at the servo's input size (``TIP_MAX_SIDE_PX``)."""
-        return cls(weights, max_side_px=TIP_MAX_SIDE_PX)
+        """The same weights at the servo's input size (``TIP_MAX_SIDE_PX``); sets torch's process-wide thread
+        count to ``LOOP_THREADS``, for the control loop's sake."""
+        return cls(weights, max_side_px=TIP_MAX_SIDE_PX, threads=LOOP_THREADS)
 
     def detect(self, image_rgb: NDArray[np.uint8], threshold: float | None = None) -> list[Detection]:
         """Boxes in the image's own pixels; any size of image (letterboxed to at most ``max_side_px``)."""

@@ -140,6 +140,19 @@ def test_predictor_boxes_lie_in_the_image(random_weights: Path, shape: tuple[int
         det.detect(np.zeros((10, 10), np.uint8))
 
 
+def test_the_servo_detector_keeps_torch_to_the_loop_threads(random_weights: Path) -> None:
+    from perception.learned import LOOP_THREADS
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        det = LearnedDetector.for_tip_camera(random_weights)
+        assert torch.get_num_threads() == LOOP_THREADS == 1
+        assert det.max_side_px < 320
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_color_detector_finds_a_red_berry() -> None:
     image = np.full((240, 320, 3), (40, 110, 40), np.uint8)
     cv2.circle(image, (100, 120), 18, (200, 20, 20), -1)
