@@ -7,6 +7,7 @@ backend in sim/backend.py, which implements robot/'s interfaces.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import math
 from collections.abc import Callable, Iterator
@@ -48,6 +49,13 @@ class Contact:
     normal_force_n: float
     penetration_m: float = 0.0
     """How far the robot reaches into the object (the arm is driven kinematically, so it can pass through)."""
+
+
+CONTACT_HORIZON_S = 600.0
+"""Contacts are kept for this long in simulated time, far longer than any trial (the scorer reads back to the
+selection): a grazing arm records thousands a trial, and a day in the console would keep them all."""
+CONTACT_PRUNE_AT = 50_000
+"""Older contacts are only looked for once this many are kept."""
 
 
 @dataclass
@@ -146,6 +154,7 @@ class SimWorld:
         self._sample_calibration_error()
         self._build_plants()
         self.contacts: list[Contact] = []
+        """In time order; those older than ``CONTACT_HORIZON_S`` are dropped once there are many (a long session)."""
         self.held: tuple[int, FloatArray] | None = None
         """The plucked berry the closed fingers carry: its body and its pose in the gripper_base frame."""
         self.on_fingers_closed: Callable[[], None] | None = None
@@ -415,6 +424,9 @@ class SimWorld:
             self.contacts.append(
                 Contact(self.time_s, self.link_name.get(cp[3], "?"), kind, obj, float(cp[9]), max(-float(cp[8]), 0.0))
             )
+        if len(self.contacts) > CONTACT_PRUNE_AT:
+            old = bisect.bisect_left(self.contacts, self.time_s - CONTACT_HORIZON_S, key=lambda c: c.time_s)
+            del self.contacts[:old]
 
     @contextlib.contextmanager
     def leaves_outside_hidden(

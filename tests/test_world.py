@@ -190,6 +190,20 @@ def test_nearest_stem_is_the_closest_axis_of_the_plant(world: SimWorld) -> None:
     assert world.nearest_stem(body, (stems[0].p0_m + stems[0].p1_m) / 2) is stems[0]
 
 
+def test_old_contacts_are_dropped_in_a_long_session(world: SimWorld, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sim.world as sim_world
+    from sim.world import CONTACT_HORIZON_S, Contact
+
+    monkeypatch.setattr(sim_world, "CONTACT_PRUNE_AT", 10)
+    start = world.time_s
+    old = [Contact(start - CONTACT_HORIZON_S - 1.0 + 0.01 * i, "link6", "leaf", "leaf:1", 0.1) for i in range(8)]
+    recent = [Contact(start - 1.0 + 0.01 * i, "link6", "leaf", "leaf:1", 0.1) for i in range(5)]
+    world.contacts[:] = old + recent
+    world._record_contacts()
+    assert world.contacts[: len(recent)] == recent  # the old ones are gone, the recent ones kept in order
+    assert all(c.time_s >= start - CONTACT_HORIZON_S for c in world.contacts)
+
+
 def test_a_sleeping_leaf_wakes_when_the_gripper_pushes_it(world: SimWorld) -> None:
     # Resting leaves fall asleep (the physics skips them); the robot's touch must still be seen and move them.
     import pybullet as pb
