@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python bench/detector.py [--repeats 5] [--frames 40]``. The learned detector and the
 colour baseline run side by side on the same simulator frames; medians over repeats of each statistic. The tip
-frame is also timed at the servo's input size (``TIP_MAX_SIDE_PX``).
+frame is also timed as the servo runs it: at its input size (``TIP_MAX_SIDE_PX``) on ``LOOP_THREADS`` threads.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from perception.color import ColorDetector  # noqa: E402
-from perception.learned import DEFAULT_WEIGHTS, TIP_MAX_SIDE_PX, LearnedDetector  # noqa: E402
+from perception.learned import DEFAULT_WEIGHTS, LOOP_THREADS, TIP_MAX_SIDE_PX, LearnedDetector  # noqa: E402
 from perception.metrics import latency_ms  # noqa: E402
 
 
@@ -48,21 +48,20 @@ def main() -> None:
     learned, color = LearnedDetector(args.weights), ColorDetector()
     servo = LearnedDetector(args.weights, max_side_px=TIP_MAX_SIDE_PX)
     images = frames()
-    rows = [
-        ("320x240 (tip)", [learned, color]),
-        (f"320x240 at {TIP_MAX_SIDE_PX}", [servo]),  # what the servo runs (perception.learned.TIP_MAX_SIDE_PX)
-        ("640x480 (base)", [learned, color]),
-    ]
+    servo_row = f"320x240 at {TIP_MAX_SIDE_PX}"  # what the servo runs (perception.learned)
+    rows = [("320x240 (tip)", [learned, color]), (servo_row, [servo]), ("640x480 (base)", [learned, color])]
     print(f"{'resolution':16s} {'detector':10s} {'median ms':>10s} {'p95 ms':>8s} {'boxes':>6s}")
     print("-" * 54)
     for res, detectors in rows:
         image = images["320x240 (tip)" if res.startswith("320") else "640x480 (base)"]
+        torch.set_num_threads(LOOP_THREADS if res == servo_row else args.threads)
         for det in detectors:
             runs = [latency_ms(lambda d=det, im=image: d.detect(im), repeats=args.frames) for _ in range(args.repeats)]
             med = statistics.median(r[0] for r in runs)
             p95 = statistics.median(r[1] for r in runs)
             print(f"{res:16s} {det.name:10s} {med:10.2f} {p95:8.2f} {len(det.detect(image)):6d}")
-    print(f"({args.repeats} repeats of {args.frames} frames, torch threads {args.threads})")
+    threads = f"torch threads {args.threads}, {LOOP_THREADS} for the servo's row"
+    print(f"({args.repeats} repeats of {args.frames} frames, {threads})")
 
 
 if __name__ == "__main__":
