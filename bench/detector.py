@@ -46,7 +46,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     learned, color = LearnedDetector(args.weights), ColorDetector()
-    servo = LearnedDetector(args.weights, max_side_px=TIP_MAX_SIDE_PX)
+    servo = LearnedDetector.for_tip_camera(args.weights)  # its threads are set per row below
     images = frames()
     servo_row = f"320x240 at {TIP_MAX_SIDE_PX}"  # what the servo runs (perception.learned)
     rows = [("320x240 (tip)", [learned, color]), (servo_row, [servo]), ("640x480 (base)", [learned, color])]

@@ -13,6 +13,8 @@ from torch import nn
 
 STRIDE = 4
 NUM_CLASSES = 2
+MAX_LOG_SIZE = 6.0
+"""Predicted log sizes (in stride cells) are clamped to this before ``exp``: no box beyond ~400 cells."""
 
 
 class ConvBN(nn.Sequential):
@@ -116,8 +118,8 @@ def decode(
         cell = idx % (H * W)
         ys, xs = (cell // W).float(), (cell % W).float()
         ox, oy = offset[b, 0].reshape(-1)[cell], offset[b, 1].reshape(-1)[cell]
-        w = torch.exp(size[b, 0].reshape(-1)[cell].clamp(max=6.0)) * STRIDE
-        h = torch.exp(size[b, 1].reshape(-1)[cell].clamp(max=6.0)) * STRIDE
+        w = torch.exp(size[b, 0].reshape(-1)[cell].clamp(max=MAX_LOG_SIZE)) * STRIDE
+        h = torch.exp(size[b, 1].reshape(-1)[cell].clamp(max=MAX_LOG_SIZE)) * STRIDE
         cx, cy = (xs + ox) * STRIDE, (ys + oy) * STRIDE
         out.append(torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2, top, cls.float()], dim=1))
     return out

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
-from perception.model import BerryNet, build_model, focal_loss, model_for
+from perception.model import MAX_LOG_SIZE, BerryNet, build_model, focal_loss, model_for
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ def giou_loss(p_wh: torch.Tensor, p_off: torch.Tensor, wh: torch.Tensor, off: to
     each cell; only the centre cells' values mean anything."""
 
     def corners(s: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        half = torch.exp(s.clamp(max=6.0)) / 2
+        half = torch.exp(s.clamp(max=MAX_LOG_SIZE)) / 2
         return o[:, 0] - half[:, 0], o[:, 1] - half[:, 1], o[:, 0] + half[:, 0], o[:, 1] + half[:, 1]
 
     ax1, ay1, ax2, ay2 = corners(p_wh, p_off)
@@ -139,7 +139,7 @@ def train(
         rng = np.random.default_rng([cfg.seed, epoch])
         order = rng.permutation(len(samples))
         model.train()
-        sums = {"loss": 0.0, "heat": 0.0, "size": 0.0, "offset": 0.0} | ({"box": 0.0} if cfg.box_iou_weight > 0 else {})
+        sums: dict[str, float] = {"loss": 0.0}  # and each term ``loss_terms`` reports
         bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress, unit="batch")
         for step in bar:
             global_step = epoch * steps_per_epoch + step
@@ -156,7 +156,7 @@ def train(
             opt.step()
             sums["loss"] += loss.item()
             for k, v in terms.items():
-                sums[k] += v
+                sums[k] = sums.get(k, 0.0) + v
             bar.set_postfix(loss=f"{sums['loss'] / (step + 1):.3f}", lr=f"{lr:.1e}")
         history.append({k: v / steps_per_epoch for k, v in sums.items()} | {"epoch": epoch + 1})
         save_weights(

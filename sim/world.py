@@ -470,8 +470,9 @@ class SimWorld:
         vectorised pass over the plant's stems: contacts are looked up every physics step while the arm grazes
         a stem, and a loop over them in Python had cost half a collision trial's wall time."""
         p0, ab = self._stem_segments[body]
-        t = np.clip(np.einsum("ij,ij->i", np.asarray(p_m, float) - p0, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
-        gap = np.linalg.norm(p0 + t[:, None] * ab - p_m, axis=1)
+        to_p = np.asarray(p_m, float) - p0
+        t = np.clip(np.einsum("ij,ij->i", to_p, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+        gap = np.linalg.norm(to_p - t[:, None] * ab, axis=1)
         return self._stems_of[body][int(np.argmin(gap))]
 
     # ------------------------------------------------------------------ poses
