@@ -1,8 +1,9 @@
 """Measure RGB-D localisation error in simulation: detected berries' centres against the truth.
 
-Run: ``.venv/bin/python bench/localization.py [--worlds 8] [--boxes detector|truth] [--weights W]``. Default depth
-noise, calibration error off (the issue's condition), base camera at several pan/tilt angles. With
-``--boxes detector`` the learned detector's boxes are matched to true boxes (IoU >= 0.5) first.
+Run: ``.venv/bin/python bench/localization.py [--worlds 8] [--boxes detector|truth] [--weights W] [--worst N]``.
+Default depth noise, calibration error off (the issue's condition), base camera at several pan/tilt angles. With
+``--boxes detector`` the learned detector's boxes are matched to true boxes (IoU >= 0.5) first. ``--worst N``
+lists the N largest errors, split into the part along the camera ray (depth, radius) and across it (box centre).
 """
 
 from __future__ import annotations
@@ -17,11 +18,11 @@ sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolv
 import numpy as np  # noqa: E402
 
 from perception.detection import Detection  # noqa: E402
-from perception.localize import localize  # noqa: E402
+from perception.localize import Localization, localize  # noqa: E402
 from perception.metrics import iou_matrix  # noqa: E402
 from sim.backend import SimBaseCamera, make_sim_backend  # noqa: E402
 from sim.config import CalibrationError, get_scene  # noqa: E402
-from sim.truth import berry_views  # noqa: E402
+from sim.truth import BerryView, berry_views  # noqa: E402
 
 VIEWS = [(0.0, 0.0), (0.3, 0.15), (-0.3, 0.15), (0.0, 0.35)]
 
@@ -32,6 +33,7 @@ def main() -> None:
     parser.add_argument("--boxes", choices=["detector", "truth"], default="detector")
     parser.add_argument("--min-visible", type=float, default=0.5)
     parser.add_argument("--weights", type=Path, default=None, help="BerryNet weights (default: the shipped ones)")
+    parser.add_argument("--worst", type=int, default=0, help="list this many of the largest errors")
     args = parser.parse_args()
     detector = None
     if args.boxes == "detector":
@@ -41,6 +43,7 @@ def main() -> None:
     base = get_scene("base")
     scene = replace(base, base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)))
     errors, failures, missed = [], {}, 0
+    cases: list[tuple[float, str]] = []
     for seed in range(100, 100 + args.worlds):
         backend, world = make_sim_backend(scene, seed)
         cam = backend.base_camera
@@ -71,7 +74,10 @@ def main() -> None:
                 if not loc.ok:
                     failures[loc.failure.value] = failures.get(loc.failure.value, 0) + 1
                     continue
-                errors.append(float(np.linalg.norm(loc.p_base_m - by_id[v.berry_id].center_m)))
+                berry = by_id[v.berry_id]
+                errors.append(float(np.linalg.norm(loc.p_base_m - berry.center_m)))
+                if args.worst:
+                    cases.append((errors[-1], _case(seed, pan, tilt, v, det, loc, berry.radius_m)))
         world.close()
     e = np.array(errors) * 100
     print(f"boxes: {args.boxes}; berries >= {args.min_visible:.0%} visible; {args.worlds} worlds x {len(VIEWS)} views")
@@ -79,6 +85,26 @@ def main() -> None:
     if len(e):
         med, mean, p90 = np.median(e), e.mean(), np.percentile(e, 90)
         print(f"centre error: median {med:.2f} cm, mean {mean:.2f} cm, 90th percentile {p90:.2f} cm")
+    if cases:
+        print(f"the {min(args.worst, len(cases))} largest errors:")
+        print("error cm  along/across ray cm  world  pan/tilt  berry  visible  box px  radius est/true mm")
+        for _, line in sorted(cases, reverse=True)[: args.worst]:
+            print(line)
+
+
+def _case(seed: int, pan: float, tilt: float, v: BerryView, det: Detection, loc: Localization, radius_m: float) -> str:
+    """One line: the error split along and across the camera's ray to the true centre, and what may explain it."""
+    assert loc.p_camera_m is not None
+    err = loc.p_camera_m - v.p_camera_m
+    ray = v.p_camera_m / np.linalg.norm(v.p_camera_m)
+    along = float(err @ ray)
+    across = float(np.linalg.norm(err - along * ray))
+    w, h = det.size_px
+    return (
+        f"{np.linalg.norm(err) * 100:8.2f}  {along * 100:+6.2f} / {across * 100:5.2f}       {seed:5d}  "
+        f"{pan:+.2f}/{tilt:.2f}  {v.berry_id:>6s}  {v.visible_fraction:6.0%}  {w:3.0f}x{h:<3.0f}  "
+        f"{loc.radius_m * 1000:4.1f} / {radius_m * 1000:4.1f}"
+    )
 
 
 if __name__ == "__main__":
