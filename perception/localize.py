@@ -3,7 +3,9 @@
 The depth inside a box mixes the berry's front surface with leaves in front and background behind,
 plus flying and missing pixels. We keep the central disc of the box, take the densest cluster of
 depths (the berry's front surface), reject outliers by their median absolute deviation, then move
-from the surface to the centre by the berry's radius along the viewing ray.
+from the surface to the centre by the berry's radius along the viewing ray. A box cut by one side of the
+image is the visible part of a round berry: its uncut extent gives the diameter, and the centre lies half a
+diameter in from the box's inner side, not at the middle of the visible part.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from perception.detection import Detection
 DEFAULT_RADIUS_M = 0.0125
 """Cherry tomatoes are 2-3 cm across."""
 RADIUS_BOUNDS_M = (0.008, 0.02)
+EDGE_PX = 1.0
+"""A box side within this many pixels of the image's border is taken to be cut by it."""
 
 
 class LocalizationFailure(str, enum.Enum):
@@ -116,12 +120,29 @@ def localize(
             len(kept),
         )
     radius = estimate_radius_m(det.size_px[0], det.size_px[1], z_surface, K)
-    p_surface = deproject(K, np.array([[cx, cy]]), np.array([z_surface]))[0]
+    ux, uy = uncut_center_px((x1, y1, x2, y2), w, h, K)
+    p_surface = deproject(K, np.array([[ux, uy]]), np.array([z_surface]))[0]
     ray = p_surface / np.linalg.norm(p_surface)
     p_center = p_surface + ray * radius * _surface_to_center(cfg.core_fraction)
     p_base = (T_base_camera @ np.append(p_center, 1.0))[:3]
     sigma = float(np.hypot(spread / np.sqrt(len(kept)) + 0.002, radius * 0.3))
     return Localization(p_center, p_base, sigma, radius, len(kept))
+
+
+def uncut_center_px(box: tuple[float, float, float, float], w: int, h: int, K: Intrinsics) -> tuple[float, float]:
+    """The image position of a round berry's centre from its box (clipped to the image): the box's middle, except
+    where one side of the image cuts the box and the uncut extent is the larger. Then the uncut extent is the
+    diameter and the centre lies half of it in from the box's inner side. A box cut on two sides stays as it is."""
+    x1, y1, x2, y2 = box
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    left, right, top, bottom = x1 <= EDGE_PX, x2 >= w - EDGE_PX, y1 <= EDGE_PX, y2 >= h - EDGE_PX
+    across_u = (y2 - y1) * K.fx_px / K.fy_px  # the diameter in horizontal pixels, from the vertical extent
+    across_v = (x2 - x1) * K.fy_px / K.fx_px
+    if left != right and not (top or bottom) and across_u > x2 - x1:
+        cx = x2 - across_u / 2 if left else x1 + across_u / 2
+    if top != bottom and not (left or right) and across_v > y2 - y1:
+        cy = y2 - across_v / 2 if top else y1 + across_v / 2
+    return cx, cy
 
 
 def _surface_to_center(core_fraction: float) -> float:

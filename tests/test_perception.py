@@ -19,7 +19,7 @@ from perception.color import ColorDetector
 from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
 from perception.detection import Detection, input_size_for, letterbox
 from perception.learned import LearnedDetector
-from perception.localize import LocalizationFailure, localize
+from perception.localize import LocalizationFailure, localize, uncut_center_px
 from perception.metrics import average_precision, iou_matrix, precision_recall
 from perception.model import STRIDE, BerryNet, decode, focal_loss, fold_batchnorm
 from perception.train import save_weights
@@ -387,6 +387,29 @@ def test_localize_sphere_on_clean_depth(center: np.ndarray) -> None:
     assert np.linalg.norm(loc.p_camera_m - center) < 0.002
     assert loc.radius_m == pytest.approx(0.012, abs=0.002)
     np.testing.assert_allclose(loc.p_base_m, loc.p_camera_m)
+
+
+@pytest.mark.parametrize("side", ["left", "right", "top", "bottom"])
+def test_localize_a_berry_cut_by_the_image_border(side: str) -> None:
+    """The box is the visible part; its middle is not the berry's centre, the uncut extent gives the diameter."""
+    r, z = 0.013, 0.36
+    u_edge = {"left": 3.0, "right": 637.0, "top": 320.0, "bottom": 320.0}[side]
+    v_edge = {"left": 240.0, "right": 240.0, "top": 3.0, "bottom": 477.0}[side]
+    center = np.array([(u_edge - K.cx_px) / K.fx_px * z, (v_edge - K.cy_px) / K.fy_px * z, z])
+    full = _box_of(center, r)
+    cut = Detection(max(full.x1_px, 0), max(full.y1_px, 0), min(full.x2_px, 640), min(full.y2_px, 480), 0.9, "ripe")
+    assert min(cut.size_px) < 0.7 * max(cut.size_px)  # about half the berry is outside the image
+    loc = localize(cut, _sphere_depth(center, r), K, np.eye(4))
+    assert loc.ok, loc.detail
+    assert np.linalg.norm(loc.p_camera_m - center) < 0.003
+    middle = np.array([(cut.center_px[0] - K.cx_px) / K.fx_px, (cut.center_px[1] - K.cy_px) / K.fy_px, 1.0])
+    lateral_of_middle = np.linalg.norm(np.cross(middle / np.linalg.norm(middle), center))
+    assert lateral_of_middle > 0.004  # the box's middle would have been this far off to the side
+
+
+def test_a_box_cut_on_two_sides_keeps_its_middle() -> None:
+    assert uncut_center_px((0.0, 0.0, 10.0, 30.0), 640, 480, K) == (5.0, 15.0)
+    assert uncut_center_px((0.0, 100.0, 640.0, 130.0), 640, 480, K) == (320.0, 115.0)
 
 
 def test_localize_survives_missing_and_flying_pixels() -> None:
