@@ -22,9 +22,9 @@ reached; bench/detector.py times both sizes)."""
 LOOP_THREADS = 1
 """Torch's intra-op threads once a servo detector exists (``for_tip_camera``). One: when another process holds a
 core, a multi-threaded forward pass waits at every layer's barrier for a thread the scheduler has parked.
-Measured on this 2-core machine while a training run held both cores: the wide candidate took 450 ms per tip
-frame with two threads and 9 ms with one; over 8 harvest trials wall/sim was 4.3 against 1.5 (shipped weights
-3.3 against 1.1), with the same outcomes."""
+Measured on this 2-core machine while a training run held both cores: the wide net (now the default) took 450 ms
+per tip frame with two threads and 9 ms with one; over 8 harvest trials wall/sim was 4.3 against 1.5 (the small
+net, ``berrynet_small.pt``: 3.3 against 1.1), with the same outcomes."""
 DEFAULT_THRESHOLD = 0.3
 """Operating threshold on the heatmap score (the model card reports precision and recall there)."""
 

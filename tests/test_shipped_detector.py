@@ -27,12 +27,18 @@ def test_weights_are_small_and_have_a_model_card() -> None:
     assert "detect2grasp detector train" in card and "real-tomatoes-large" in card
 
 
-def test_candidate_weights_load_are_small_and_documented() -> None:
-    candidate = DEFAULT_WEIGHTS.with_name("berrynet_wide_candidate.pt")
-    assert candidate.stat().st_size < 5 * 2**20
-    assert candidate.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
-    detector = LearnedDetector(candidate)
+def test_default_weights_are_the_wide_net() -> None:
+    detector = LearnedDetector()
     assert detector.meta["arch"] == "wide" and detector.meta["layers"]["channels"] == [16, 32, 96, 192, 320]
+    assert detector.detect(np.zeros((240, 320, 3), np.uint8)) == []
+
+
+def test_earlier_small_weights_load_are_small_and_documented() -> None:
+    small = DEFAULT_WEIGHTS.with_name("berrynet_small.pt")
+    assert small.stat().st_size < 5 * 2**20
+    assert small.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
+    detector = LearnedDetector(small)
+    assert "arch" not in detector.meta  # trained before --arch existed: the "small" layout
     assert detector.detect(np.zeros((240, 320, 3), np.uint8)) == []
 
 
@@ -52,11 +58,6 @@ def test_finds_the_ripe_berries_of_a_simulated_scene(detector: LearnedDetector, 
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="the real validation photos are not beside this checkout")
-@pytest.mark.xfail(
-    strict=True,
-    reason="known gap (issue 3): the synthetic-only weights do not yet beat the colour baseline on real photos; "
-    "see perception/weights/MODEL_CARD.md. Remove this marker when they do.",
-)
 def test_beats_the_colour_baseline_on_real_photos(detector: LearnedDetector) -> None:
     from perception.evaluate import evaluate
 
