@@ -132,7 +132,9 @@ def localize(
 def uncut_center_px(box: tuple[float, float, float, float], w: int, h: int, K: Intrinsics) -> tuple[float, float]:
     """The image position of a round berry's centre from its box (clipped to the image): the box's middle, except
     where one side of the image cuts the box and the uncut extent is the larger. Then the uncut extent is the
-    diameter and the centre lies half of it in from the box's inner side. A box cut on two sides stays as it is."""
+    diameter and the centre lies half of it in from the box's inner side. A box cut on two sides stays as it is.
+    When the centre itself lies outside the image, the uncut extent is a chord, shorter than the diameter: the
+    estimate then falls short of the true centre, but less than the box's middle does."""
     x1, y1, x2, y2 = box
     cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
     left, right, top, bottom = x1 <= EDGE_PX, x2 >= w - EDGE_PX, y1 <= EDGE_PX, y2 >= h - EDGE_PX
