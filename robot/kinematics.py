@@ -53,6 +53,10 @@ class IKOptions:
     """On failure, find out why (two more solves); off when only success matters."""
 
 
+_MAX_REACH_BY_CHAIN: dict[bytes, float] = {}
+"""``ArmKinematics.max_reach_m`` of each kinematic chain met so far in this process."""
+
+
 @dataclass
 class ArmKinematics:
     """Kinematics from ``base_frame`` to ``tool_frame`` through joint1..joint6."""
@@ -134,7 +138,17 @@ class ArmKinematics:
 
     @cached_property
     def max_reach_m(self) -> float:
-        """Largest shoulder-to-tool distance over the joint limits (sampled, then refined)."""
+        """Largest shoulder-to-tool distance over the joint limits (sampled, then refined). The search takes about
+        0.4 s here, and every simulated world builds its own kinematics, so results are kept per chain (its joint
+        origins, axes and limits), not per instance."""
+        key = b"".join(
+            np.asarray(a, float).tobytes() for a in (*self._origins, self._tail, *self._axes, self.lower, self.upper)
+        )
+        if key not in _MAX_REACH_BY_CHAIN:
+            _MAX_REACH_BY_CHAIN[key] = self._search_max_reach()
+        return _MAX_REACH_BY_CHAIN[key]
+
+    def _search_max_reach(self) -> float:
         rng = np.random.default_rng(0)
         qs = rng.uniform(self.lower, self.upper, size=(4000, 6))
         dists = np.array([np.linalg.norm(self.fk(q)[:3, 3] - self.shoulder_base) for q in qs])

@@ -122,6 +122,17 @@ def test_max_reach_is_plausible(kin: ArmKinematics) -> None:
     assert 0.44 < kin.max_reach_m < 0.44 + 0.2
 
 
+def test_max_reach_is_kept_per_chain_not_per_instance(kin: ArmKinematics, model: RobotModel) -> None:
+    import robot.kinematics as K
+
+    again = ArmKinematics(RobotModel.from_urdf())  # another world's kinematics of the same arm
+    assert again.max_reach_m == kin.max_reach_m
+    assert again._search_max_reach() == kin.max_reach_m
+    grasp = ArmKinematics(model, tool_frame=GRASP_FRAME)  # a longer chain: its own, larger reach
+    assert grasp.max_reach_m > kin.max_reach_m
+    assert len(K._MAX_REACH_BY_CHAIN) >= 2
+
+
 def test_grasp_frame_chain(model: RobotModel) -> None:
     kin = ArmKinematics(model, tool_frame=GRASP_FRAME)
     tip = ArmKinematics(model)
