@@ -27,7 +27,7 @@ from robot.outcomes import FailureCause
 from robot.planning import ApproachPlan, Planner, PlanningConfig
 from robot.scan import BerryEstimate, BerryMap, ScanConfig, ScanView, scan
 from robot.search import SearchConfig, search_poses
-from robot.servo import Expectation, Servo, ServoConfig, ServoPhase
+from robot.servo import Expectation, Servo, ServoConfig, ServoPhase, is_known_neighbour
 from robot.states import ACTIVE, State, check_transition
 from robot.transforms import FloatArray
 
@@ -504,6 +504,8 @@ class Pipeline:
         if p_tip[2] <= 0:
             return None
         expected = project(K, p_tip)[0]
+        estimate = self.berries.get(plan.berry_id) if plan.berry_id in self.berries else None
+        radius_m = estimate.radius_m if estimate is not None else self.config.servo.typical_berry_diameter_m / 2
         period = 1.0 / self.backend.tip_camera.rate_hz
         for _ in range(max(1, round(self.config.search.dwell_s / period))):
             self._tick(period)
@@ -517,9 +519,26 @@ class Pipeline:
                 if d.score >= c.min_score and d.label in c.track_labels
             ]
             near = [(dist, d) for dist, d in near if dist <= c.acquire_radius * w]
+            if c.skip_known_neighbours and near:
+                at = Expectation((float(expected[0]), float(expected[1])), K.fx_px * radius_m / float(p_tip[2]))
+                others = self._projected_neighbours(plan, K)
+                near = [(dist, d) for dist, d in near if not is_known_neighbour(d, at, others)]
             if near:
                 return min(near, key=lambda x: x[0])[1]
         return None
+
+    def _projected_neighbours(self, plan: ApproachPlan, K: Intrinsics) -> list[Expectation]:
+        """Where the scanned berries other than the target project in the tip image now, with their radii."""
+        T_tip_base = np.linalg.inv(self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad))
+        out = []
+        for other in self.berries.all():
+            if other.id == plan.berry_id:
+                continue
+            p = T_tip_base[:3, :3] @ other.p_base_m + T_tip_base[:3, 3]
+            if p[2] > other.radius_m:
+                u, v = project(K, p[None])[0]
+                out.append(Expectation((float(u), float(v)), K.fx_px * other.radius_m / float(p[2])))
+        return out
 
     def _search(self, plan: ApproachPlan, outcome: TrialOutcome) -> Detection:
         assert plan.plane is not None and plan.q_rad is not None

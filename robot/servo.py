@@ -71,6 +71,10 @@ class ServoConfig:
     """Once locked on, a detection counts as the tracked berry only if its centre is within this many box sizes
     of the last tracked centre (a neighbour appearing while the target is occluded is not followed)."""
     acquire_radius: float = 0.3
+    skip_known_neighbours: bool = True
+    """Before servoing, a detection that is another scanned berry (``is_known_neighbour``: it sits on that berry's
+    projection, apart from the target's) is not taken for the target. 40-trial runs (2026-12-15): `base` 33 / 29 /
+    30 of 40 on seeds 1-3 against 32 / 29 / 30, `corrupted_depth` 8 against 6."""
     """Before servoing, the selected berry is the ripe detection nearest to where its estimate projects in the
     tip image, if within this share of the image width (the estimate is off by the base camera's error)."""
     reacquire_margin_m: float = 0.008
@@ -112,6 +116,25 @@ def reacquire(detections: list[Detection], expected: Expectation) -> Detection |
     near = [(float(np.hypot(d.center_px[0] - eu, d.center_px[1] - ev)), d) for d in detections]
     near = [(dist, d) for dist, d in near if dist <= expected.radius_px]
     return min(near, key=lambda x: x[0])[1] if near else None
+
+
+def is_known_neighbour(det: Detection, target: Expectation, neighbours: list[Expectation]) -> bool:
+    """Whether a tip detection is one of the other berries the scan found rather than the target. ``target`` and
+    ``neighbours``: where each estimate projects now, with its projected radius. The detection is that neighbour
+    when its centre lies within the neighbour's radius of the neighbour's projection and nearer to it than to the
+    target's; a neighbour whose projection overlaps the target's (behind or in front of it along the line of
+    sight) cannot be told apart in the image and is left out."""
+    center = np.asarray(det.center_px, float)
+    expected = np.asarray(target.center_px, float)
+    to_target = float(np.hypot(*(center - expected)))
+    for other in neighbours:
+        uv = np.asarray(other.center_px, float)
+        if float(np.hypot(*(uv - expected))) < other.radius_px + target.radius_px:
+            continue
+        d = float(np.hypot(*(center - uv)))
+        if d <= other.radius_px and d < to_target:
+            return True
+    return False
 
 
 @dataclass

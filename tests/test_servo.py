@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from perception.detection import Detection
-from robot.servo import Expectation, Servo, ServoConfig, ServoPhase, reacquire
+from robot.servo import Expectation, Servo, ServoConfig, ServoPhase, is_known_neighbour, reacquire
 
 W, H, F = 320, 240, 134.0
 
@@ -130,3 +130,31 @@ def test_a_berry_whose_image_jumped_while_hidden_is_found_again_near_its_expecte
     assert lost_then(Expectation((196.0, 122.0), 12.0), moved) != ServoPhase.CREEP
     assert lost_then(Expectation((120.0, 122.0), 12.0), moved) == ServoPhase.CREEP  # far from where it should be
     assert reacquire([first, moved], Expectation((196.0, 122.0), 50.0)) is moved  # the nearest of several
+
+
+def _box_at(u: float, v: float, half: float = 12.0) -> Detection:
+    return Detection(u - half, v - half, u + half, v + half, 0.9, "ripe")
+
+
+def test_a_detection_on_a_scanned_neighbour_is_not_the_target() -> None:
+    target = Expectation((160.0, 120.0), 20.0)
+    neighbour = Expectation((230.0, 120.0), 18.0)
+    assert is_known_neighbour(_box_at(228.0, 118.0), target, [neighbour])  # sits on the neighbour
+    assert not is_known_neighbour(_box_at(165.0, 121.0), target, [neighbour])  # sits on the target
+    assert not is_known_neighbour(_box_at(200.0, 60.0), target, [neighbour])  # on neither: may be the target
+    assert not is_known_neighbour(_box_at(228.0, 118.0), target, [])  # no neighbour known
+
+
+def test_a_neighbour_along_the_line_of_sight_is_left_out() -> None:
+    """A berry behind the target projects onto it: the image cannot tell which detection is which."""
+    target = Expectation((160.0, 120.0), 20.0)
+    behind = Expectation((172.0, 124.0), 14.0)
+    assert not is_known_neighbour(_box_at(172.0, 124.0), target, [behind])
+
+
+def test_the_nearer_projection_wins_when_a_detection_lies_between() -> None:
+    """With the target's estimate far off (corrupted depth), a detection is the neighbour only if nearer to it."""
+    target = Expectation((60.0, 60.0), 15.0)
+    neighbour = Expectation((200.0, 150.0), 30.0)
+    assert is_known_neighbour(_box_at(190.0, 140.0), target, [neighbour])
+    assert not is_known_neighbour(_box_at(175.0, 125.0), target, [neighbour])  # outside the neighbour's radius
