@@ -138,8 +138,8 @@ class ArmKinematics:
 
     @cached_property
     def max_reach_m(self) -> float:
-        """Largest shoulder-to-tool distance over the joint limits (sampled, then refined). The search takes about
-        0.4 s here, and every simulated world builds its own kinematics, so results are kept per chain (its joint
+        """Largest shoulder-to-tool distance over the joint limits (sampled, then refined). The search takes
+        0.2-0.4 s here, and every simulated world builds its own kinematics, so results are kept per chain (its joint
         origins, axes and limits), not per instance."""
         key = b"".join(
             np.asarray(a, float).tobytes() for a in (*self._origins, self._tail, *self._axes, self.lower, self.upper)

@@ -71,12 +71,12 @@ class ServoConfig:
     """Once locked on, a detection counts as the tracked berry only if its centre is within this many box sizes
     of the last tracked centre (a neighbour appearing while the target is occluded is not followed)."""
     acquire_radius: float = 0.3
+    """Before servoing, the selected berry is the ripe detection nearest to where its estimate projects in the
+    tip image, if within this share of the image width (the estimate is off by the base camera's error)."""
     skip_known_neighbours: bool = True
     """Before servoing, a detection that is another scanned berry (``is_known_neighbour``: it sits on that berry's
     projection, apart from the target's) is not taken for the target. 40-trial runs (2026-12-15): `base` 33 / 29 /
     30 of 40 on seeds 1-3 against 32 / 29 / 30, `corrupted_depth` 8 against 6."""
-    """Before servoing, the selected berry is the ripe detection nearest to where its estimate projects in the
-    tip image, if within this share of the image width (the estimate is off by the base camera's error)."""
     reacquire_margin_m: float = 0.008
     """While the berry is lost (a leaf in front, the view shifted as it was pushed aside), a ripe detection counts
     as the berry again if its centre lies within the berry's radius plus this margin of where the base camera's
