@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from perception.camera import Intrinsics, project
 from perception.detection import Detection, Detector
+from perception.localize import DEFAULT_RADIUS_M
 from perception.refine import refine_to_disc
 from robot.clearance import ObstacleCloud
 from robot.events import Event, EventBus
@@ -503,9 +504,9 @@ class Pipeline:
         p_tip = self._in_tip_frame(plan.p_base_berry_m)
         if p_tip[2] <= 0:
             return None
-        expected = project(K, p_tip)[0]
         estimate = self.berries.get(plan.berry_id) if plan.berry_id in self.berries else None
-        radius_m = estimate.radius_m if estimate is not None else self.config.servo.typical_berry_diameter_m / 2
+        at = _disc_in_tip(K, p_tip, _radius_of(estimate))
+        expected = np.asarray(at.center_px)
         period = 1.0 / self.backend.tip_camera.rate_hz
         for _ in range(max(1, round(self.config.search.dwell_s / period))):
             self._tick(period)
@@ -520,7 +521,6 @@ class Pipeline:
             ]
             near = [(dist, d) for dist, d in near if dist <= c.acquire_radius * w]
             if c.skip_known_neighbours and near:
-                at = Expectation((float(expected[0]), float(expected[1])), K.fx_px * radius_m / float(p_tip[2]))
                 others = self._projected_neighbours(plan, K)
                 near = [(dist, d) for dist, d in near if not is_known_neighbour(d, at, others)]
             if near:
@@ -529,15 +529,14 @@ class Pipeline:
 
     def _projected_neighbours(self, plan: ApproachPlan, K: Intrinsics) -> list[Expectation]:
         """Where the scanned berries other than the target project in the tip image now, with their radii."""
-        T_tip_base = np.linalg.inv(self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad))
+        T_tip_base = self._T_tip_base()
         out = []
         for other in self.berries.all():
             if other.id == plan.berry_id:
                 continue
             p = T_tip_base[:3, :3] @ other.p_base_m + T_tip_base[:3, 3]
             if p[2] > other.radius_m:
-                u, v = project(K, p[None])[0]
-                out.append(Expectation((float(u), float(v)), K.fx_px * other.radius_m / float(p[2])))
+                out.append(_disc_in_tip(K, p, other.radius_m))
         return out
 
     def _search(self, plan: ApproachPlan, outcome: TrialOutcome) -> Detection:
@@ -608,10 +607,14 @@ class Pipeline:
             arm.set_tip_velocity(cmd.twist_tip)
             self._tick(period)
 
+    def _T_tip_base(self) -> FloatArray:
+        """The base frame in the tip camera's frame at the arm's pose now."""
+        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
+        return np.asarray(np.linalg.inv(T_base_tip), float)
+
     def _in_tip_frame(self, p_base_m: FloatArray) -> FloatArray:
         """A base-frame point in the tip camera's frame at the arm's pose now."""
-        T_base_tip = self.planner.kinematics.fk(self.backend.arm.joint_state().positions_rad)
-        return (np.linalg.inv(T_base_tip) @ np.append(p_base_m, 1.0))[:3]
+        return (self._T_tip_base() @ np.append(p_base_m, 1.0))[:3]
 
     def _expected_in_tip(
         self, K: Intrinsics, plan: ApproachPlan | None, berry: BerryEstimate | None
@@ -622,9 +625,7 @@ class Pipeline:
         p_tip = self._in_tip_frame(plan.p_base_berry_m)
         if p_tip[2] <= 0.01:
             return None
-        radius_m = (berry.radius_m if berry is not None else 0.0125) + self.config.servo.reacquire_margin_m
-        (u, v) = project(K, p_tip)[0]
-        return Expectation((float(u), float(v)), K.fx_px * radius_m / float(p_tip[2]))
+        return _disc_in_tip(K, p_tip, _radius_of(berry) + self.config.servo.reacquire_margin_m)
 
     def _at_workspace_edge(self, q: FloatArray) -> bool:
         """A joint within ``joint_margin_rad`` of its limit, or the arm near a singularity."""
@@ -665,3 +666,14 @@ class Pipeline:
             if self.backend.clock.now() - t0 > self.config.grasp_timeout_s:
                 raise TrialFailed(FailureCause.TIMEOUT, "the gripper did not close")
             self._tick(0.02)
+
+
+def _radius_of(berry: BerryEstimate | None) -> float:
+    """The berry's radius as the scan measured it, else a typical cherry tomato's."""
+    return berry.radius_m if berry is not None else DEFAULT_RADIUS_M
+
+
+def _disc_in_tip(K: Intrinsics, p_tip_m: FloatArray, radius_m: float) -> Expectation:
+    """Where a sphere at ``p_tip_m`` (tip camera frame, in front of it) appears in the tip image, and how large."""
+    u, v = project(K, np.asarray(p_tip_m, float)[None])[0]
+    return Expectation((float(u), float(v)), K.fx_px * radius_m / float(p_tip_m[2]))
