@@ -50,6 +50,16 @@ def train(
     zoom: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="Share of crops enlarged around one fruit (50-150 px across).")
     ] = 0.0,
+    threads: Annotated[
+        int, typer.Option(min=1, help="Torch threads; 1 when other work shares the CPU (more wait at every layer).")
+    ] = 2,
+    reg_radius: Annotated[
+        int, typer.Option(min=0, max=3, help="Cells around each centre that also learn its box (0: the centre only).")
+    ] = 0,
+    native: Annotated[
+        float,
+        typer.Option(min=0.0, max=1.0, help="Share of the other crops kept at the image's own scale (0.8-1.25x)."),
+    ] = 0.0,
     arch: Annotated[
         str, typer.Option(help="Network size for training from scratch: small, medium or wide (see the model card).")
     ] = "small",
@@ -75,6 +85,9 @@ def train(
         seed=seed,
         max_minutes=max_minutes,
         zoom_prob=zoom,
+        native_prob=native,
+        reg_radius=reg_radius,
+        threads=threads,
         arch=arch,
         box_iou_weight=box_iou,
     )

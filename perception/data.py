@@ -90,12 +90,17 @@ def load_dataset(root: Path, max_side_px: int = 640, class_map: dict[int, int] |
 
 
 def augment(
-    sample: Sample, size: tuple[int, int], rng: np.random.Generator, zoom_prob: float = 0.0
+    sample: Sample,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+    zoom_prob: float = 0.0,
+    native_prob: float = 0.0,
 ) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.int64], NDArray[np.float32]]:
     """Random scale, crop, flip and photometric jitter into a ``size`` (w, h) training image: the image, its
     boxes, their classes and the ignore regions (the sample's, and labels the crop cut to less than
     ``KEEP_CROPPED_SHARE``). With probability ``zoom_prob`` the image is enlarged around one fruit until it is
-    50-150 px across (close-ups, photos)."""
+    50-150 px across (close-ups, photos); of the other crops, a share ``native_prob`` keeps the image at its own
+    scale (0.8-1.25x), as the detector sees the cameras' frames, blur, noise and JPEG blocks included."""
     W, H = size
     n_labels = len(sample.boxes_px)
     img, boxes = sample.image, np.concatenate([sample.boxes_px, sample.ignore_px]).astype(np.float32)
@@ -105,6 +110,8 @@ def augment(
         zoom_on = int(rng.integers(n_labels))
         side = float(max(boxes[zoom_on, 2] - boxes[zoom_on, 0], boxes[zoom_on, 3] - boxes[zoom_on, 1], 1.0))
         scale = float(np.clip(rng.uniform(50.0, 150.0) / side, 0.3, 8.0))
+    elif native_prob > 0 and rng.random() < native_prob:
+        scale = float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))
     elif rng.random() < 0.5:
         # Scale relative to the image's own pixels: the detector runs at native resolution (up to 640 px).
         scale = min(float(np.exp(rng.uniform(np.log(0.3), np.log(1.25)))), 640.0 / max(w, h) * 1.25)
@@ -176,14 +183,18 @@ def ignore_weights(ignore_px: NDArray[np.float32], size: tuple[int, int]) -> NDA
 
 
 def make_targets(
-    boxes_px: NDArray[np.float32], classes: NDArray[np.int64], size: tuple[int, int]
+    boxes_px: NDArray[np.float32], classes: NDArray[np.int64], size: tuple[int, int], reg_radius: int = 0
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
-    """Heatmap (C, H/4, W/4), size and offset targets (2, H/4, W/4), and the mask of centre cells."""
+    """Heatmap (C, H/4, W/4), size and offset targets (2, H/4, W/4), and the weights of the cells that learn the
+    box: 1 at each centre cell and, within ``reg_radius`` cells of it, the heatmap's Gaussian (offsets there are
+    measured from that cell, so a peak one cell off still decodes the right box). A centre cell is never taken
+    by another fruit's neighbourhood."""
     W, H = size[0] // STRIDE, size[1] // STRIDE
     heat = np.zeros((NUM_CLASSES, H, W), np.float32)
     wh = np.zeros((2, H, W), np.float32)
     off = np.zeros((2, H, W), np.float32)
     mask = np.zeros((H, W), np.float32)
+    centre = np.zeros((H, W), bool)
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     order = np.argsort(-(boxes_px[:, 2] - boxes_px[:, 0]) * (boxes_px[:, 3] - boxes_px[:, 1]))  # small ones win
     for i in order:
@@ -196,7 +207,13 @@ def make_targets(
         c = int(classes[i])
         heat[c] = np.maximum(heat[c], g)
         heat[c, iy, ix] = 1.0
-        wh[:, iy, ix] = (math.log(bw), math.log(bh))
-        off[:, iy, ix] = (cx - ix, cy - iy)
-        mask[iy, ix] = 1.0
+        for jy in range(max(0, iy - reg_radius), min(H, iy + reg_radius + 1)):
+            for jx in range(max(0, ix - reg_radius), min(W, ix + reg_radius + 1)):
+                is_centre = (jx, jy) == (ix, iy)
+                if centre[jy, jx] and not is_centre:
+                    continue
+                wh[:, jy, jx] = (math.log(bw), math.log(bh))
+                off[:, jy, jx] = (cx - jx, cy - jy)
+                mask[jy, jx] = 1.0 if is_centre else float(g[jy, jx])
+                centre[jy, jx] |= is_centre
     return heat, wh, off, mask

@@ -35,6 +35,10 @@ class TrainConfig:
     pays for the overlap AP50 counts, so a small box a pixel off costs as much as a large box a few pixels off."""
     zoom_prob: float = 0.0
     """Share of training crops enlarged around one fruit (50-150 px across): close-ups and photos."""
+    reg_radius: int = 0
+    """Cells around each centre that also learn its box, weighted by the heatmap's Gaussian (0: the centre only)."""
+    native_prob: float = 0.0
+    """Share of the other crops kept at the image's own scale (0.8-1.25x) instead of mostly shrunk (0.3-1.25x)."""
     arch: str = "small"
     """One of ``perception.model.ARCHITECTURES``; fine-tuning keeps the architecture of the ``init`` weights."""
     max_minutes: float | None = None
@@ -44,8 +48,8 @@ class TrainConfig:
 def _batch(samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
     imgs, heats, whs, offs, masks, neg_weights = [], [], [], [], [], []
     for s in samples:
-        img, boxes, classes, ignore = augment(s, cfg.input_size, rng, cfg.zoom_prob)
-        heat, wh, off, mask = make_targets(boxes, classes, cfg.input_size)
+        img, boxes, classes, ignore = augment(s, cfg.input_size, rng, cfg.zoom_prob, cfg.native_prob)
+        heat, wh, off, mask = make_targets(boxes, classes, cfg.input_size, cfg.reg_radius)
         imgs.append(img.transpose(2, 0, 1))
         heats.append(heat)
         whs.append(wh)

@@ -106,6 +106,27 @@ def test_targets_and_decode_agree() -> None:
         np.testing.assert_allclose(row[:4], box, atol=1e-3)
 
 
+def test_box_targets_around_the_centre_decode_the_same_box() -> None:
+    """With ``reg_radius`` 1 the 3x3 cells about each centre learn its box, offsets measured from each cell; a
+    centre cell keeps its own fruit's box even inside a neighbour's ring."""
+    size = (320, 256)
+    boxes = np.array([[100, 80, 124, 106], [122, 80, 134, 92]], np.float32)  # a large berry touching a small one
+    classes = np.array([0, 0])
+    heat, wh, off, mask = make_targets(boxes, classes, size, reg_radius=1)
+    plain = make_targets(boxes, classes, size)
+    np.testing.assert_array_equal(heat, plain[0])
+    centres = mask == 1.0
+    assert centres.sum() == 2 and (mask > 0).sum() > 2 and mask.max() == 1.0
+    np.testing.assert_array_equal(wh[:, centres], plain[1][:, centres])
+    np.testing.assert_array_equal(off[:, centres], plain[2][:, centres])
+    ys, xs = np.nonzero(mask)
+    for y, x in zip(ys, xs, strict=True):
+        cx, cy = (x + off[0, y, x]) * STRIDE, (y + off[1, y, x]) * STRIDE
+        w, h = np.exp(wh[:, y, x]) * STRIDE
+        decoded = np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+        assert min(np.abs(decoded - b).max() for b in boxes) < 1e-3  # every supervised cell decodes a real box
+
+
 def test_network_shapes_and_folding() -> None:
     model = BerryNet().eval()
     x = torch.rand(1, 3, 256, 320)
@@ -289,6 +310,19 @@ def test_zoomed_crops_enlarge_a_fruit_and_keep_it_in_view() -> None:
         patch = img[int(b[1]) + 4 : int(b[3]) - 4, int(b[0]) + 4 : int(b[2]) - 4].astype(int)
         assert (patch[..., 0] > patch[..., 1]).mean() > 0.5
     assert min(sides) >= 45 and max(sides) <= 155 and max(sides) - min(sides) > 30
+
+
+def test_native_scale_crops_keep_the_cameras_pixels() -> None:
+    """``native_prob`` 1: every crop shows the image at 0.8-1.25 of its own scale (a 12 px berry stays 10-15 px)."""
+    image = np.full((240, 320, 3), (40, 110, 40), np.uint8)
+    cv2.circle(image, (160, 120), 6, (200, 20, 20), -1)
+    sample = Sample("x", image, np.array([[154, 114, 166, 126]], np.float32), np.array([0]))
+    rng = np.random.default_rng(2)
+    sides = []
+    for _ in range(30):
+        _, boxes, _, _ = augment(sample, (192, 160), rng, native_prob=1.0)
+        sides += [max(b[2] - b[0], b[3] - b[1]) for b in boxes]
+    assert sides and min(sides) >= 12 * 0.8 - 0.5 and max(sides) <= 12 * 1.25 + 0.5
 
 
 def test_load_dataset_maps_classes(tmp_path: Path) -> None:
