@@ -295,11 +295,17 @@ def test_augment_keeps_boxes_on_the_berry() -> None:
                 assert (patch[..., 0] > patch[..., 1]).mean() > 0.5
 
 
+def _red_berry_on_green(size: tuple[int, int], centre: tuple[int, int], radius: int) -> Sample:
+    """One red disc on a green field, labelled ripe, its box the disc's extent."""
+    image = np.full((size[1], size[0], 3), (40, 110, 40), np.uint8)
+    cv2.circle(image, centre, radius, (200, 20, 20), -1)
+    (x, y), r = centre, radius
+    return Sample("x", image, np.array([[x - r, y - r, x + r, y + r]], np.float32), np.array([0]))
+
+
 def test_zoomed_crops_enlarge_a_fruit_and_keep_it_in_view() -> None:
     """A small berry (12 px) in a wide image: a zoomed crop shows it 50-150 px across, its box still on it."""
-    image = np.full((480, 640, 3), (40, 110, 40), np.uint8)
-    cv2.circle(image, (500, 90), 6, (200, 20, 20), -1)
-    sample = Sample("x", image, np.array([[494, 84, 506, 96]], np.float32), np.array([0]))
+    sample = _red_berry_on_green((640, 480), (500, 90), 6)
     rng = np.random.default_rng(1)
     sides = []
     for _ in range(20):
@@ -314,9 +320,7 @@ def test_zoomed_crops_enlarge_a_fruit_and_keep_it_in_view() -> None:
 
 def test_native_scale_crops_keep_the_cameras_pixels() -> None:
     """``native_prob`` 1: every crop shows the image at 0.8-1.25 of its own scale (a 12 px berry stays 10-15 px)."""
-    image = np.full((240, 320, 3), (40, 110, 40), np.uint8)
-    cv2.circle(image, (160, 120), 6, (200, 20, 20), -1)
-    sample = Sample("x", image, np.array([[154, 114, 166, 126]], np.float32), np.array([0]))
+    sample = _red_berry_on_green((320, 240), (160, 120), 6)
     rng = np.random.default_rng(2)
     sides = []
     for _ in range(30):
