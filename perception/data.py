@@ -110,7 +110,7 @@ def augment(
         zoom_on = int(rng.integers(n_labels))
         side = float(max(boxes[zoom_on, 2] - boxes[zoom_on, 0], boxes[zoom_on, 3] - boxes[zoom_on, 1], 1.0))
         scale = float(np.clip(rng.uniform(50.0, 150.0) / side, 0.3, 8.0))
-    elif native_prob > 0 and rng.random() < native_prob:
+    elif native_prob > 0 and rng.random() < native_prob:  # no draw when off: older recipes see the same crops
         scale = float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))
     elif rng.random() < 0.5:
         # Scale relative to the image's own pixels: the detector runs at native resolution (up to 640 px).

@@ -33,14 +33,14 @@ def test_default_weights_are_the_wide_net() -> None:
     assert detector.detect(np.zeros((240, 320, 3), np.uint8)) == []
 
 
-def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net() -> None:
+def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detector: LearnedDetector) -> None:
     """The model card's recipe: the tenth session's wide net (kept beside it) fine-tuned with box targets around
     each centre and native-scale crops."""
-    config = LearnedDetector().meta["config"]
+    config = detector.meta["config"]
     assert (config["reg_radius"], config["native_prob"], config["epochs"], config["seed"]) == (1, 0.5, 8, 6)
     base = DEFAULT_WEIGHTS.with_name("berrynet_wide_v1.pt")
     assert base.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
-    assert LearnedDetector(base).meta["layers"] == LearnedDetector().meta["layers"]
+    assert LearnedDetector(base).meta["layers"] == detector.meta["layers"]
 
 
 def test_earlier_small_weights_load_are_small_and_documented() -> None:
