@@ -7,6 +7,7 @@ Pure functions of joint vectors; the chain is derived from the URDF (robot/descr
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -254,6 +255,18 @@ class ArmKinematics:
             else:
                 reason, detail = Unreachable.NO_SOLUTION, f"closest solution misses by {pe * 1000:.1f} mm"
         return IKResult(q, pe, re, reason, detail)
+
+    def translation_joint_gain(self, q: FloatArray) -> float:
+        """Joint speed per tool speed (rad/s per m/s) that the hardest tool-frame translation at fixed orientation
+        needs at ``q``: the 2-norm of the translational columns of the inverse tool Jacobian. It grows without
+        bound near a singularity of the full Jacobian, where a velocity command that holds the orientation asks
+        for joint speeds the arm cannot give (the position rows alone can stay well conditioned there)."""
+        J = self.jacobian_tool(q)
+        try:
+            inv = np.linalg.inv(J)
+        except np.linalg.LinAlgError:
+            return math.inf
+        return float(np.linalg.norm(inv[:, :3], 2))
 
     def tool_twist_to_joint_velocity(self, q: FloatArray, twist_tool: FloatArray, damping: float = 1e-3) -> FloatArray:
         """Joint velocities that realise a tool-frame twist (vx, vy, vz, wx, wy, wz), damped near singularities."""

@@ -71,6 +71,14 @@ class PipelineConfig:
     """While servoing, a joint this close to its limit means the berry is beyond the workspace."""
     min_manipulability: float = 1e-5
     """... as does a Jacobian this close to singular (sqrt det J J^T of the position rows)."""
+    servo_max_joint_gain: float = 60.0
+    """While servoing, the arm stops once the fixed-orientation motions it is told to make need more than this many
+    rad/s of joint speed per m/s of tip speed (``ArmKinematics.translation_joint_gain``; at 60 the servo's 5 cm/s
+    forward speed needs the Lite 6's 3 rad/s): closer to a singularity the joints are scaled into their limits and
+    the tip no longer goes where it is told. A berry that already fills ``ServoConfig.near_box_fraction`` of the
+    image is grasped there; otherwise the trial ends as a workspace limit, as the paper's did when the arm met the
+    edge of its workspace while centring at fixed orientation. The planner keeps its lines clear of such places
+    where a candidate allows (``PlanningConfig.servo_line_max_gain``)."""
     servo_self_clearance_m: float = 0.005
     """While servoing (no plan checks those motions), the arm stops when two of its parts, or a part and the
     robot's base, come this close: half the planner's margin, about three ticks at the servo's top speed."""
@@ -600,6 +608,16 @@ class Pipeline:
             if self._at_workspace_edge(q):
                 arm.stop()
                 raise TrialFailed(FailureCause.WORKSPACE_LIMIT, "the servo drove the arm to its joint limits")
+            gain = self.planner.kinematics.translation_joint_gain(q)
+            if gain > self.config.servo_max_joint_gain:
+                arm.stop()
+                outcome.t_stop_s = self.backend.clock.now()
+                if servo.last_fraction >= cfg.near_box_fraction * servo.size_scale:
+                    return  # the berry is just ahead, as when it is lost that close: grasp here
+                raise TrialFailed(
+                    FailureCause.WORKSPACE_LIMIT,
+                    f"the servo brought the arm near a singularity (joint gain {gain:.0f} rad/m)",
+                )
             too_close = self._self_clearance_failure(q, self.config.servo_self_clearance_m, "the servo")
             if too_close is not None:
                 arm.stop()

@@ -2,8 +2,9 @@
 
 The approach plane and angle come from robot/approach.py and the calibration; the initial tip pose is
 offset back along the approach line. A plan is good when inverse kinematics reaches both the initial pose
-and the grasp pose further down the same line (so the servo can finish within the workspace), and the
-joint-space motion from where the arm is stands clear of the arm itself and the robot's base. When the
+and the grasp pose further down the same line (so the servo can finish within the workspace), the arm can
+follow that line at fixed orientation without nearing a singularity (where velocity commands cannot be obeyed),
+and the joint-space motion from where the arm is stands clear of the arm itself and the robot's base. When the
 calibrated angle fails, nearby angles and the other gripper roll are tried, nearest first.
 """
 
@@ -54,6 +55,19 @@ class PlanningConfig:
     reached 92 of 120 simulated berries (seeds 1-3) against 91 straight, and added 0.4 s; 0.15 m also 92 (one
     trial changed); most collisions left are the arm's elbow and wrist links passing through a rigid peduncle
     (2026-12-15)."""
+    servo_line_max_gain: float = 30.0
+    """The servo moves the tip at fixed orientation along the approach line (and a little sideways while it
+    centres), up to about 8 cm/s. Near a singularity of the full Jacobian such a velocity command needs joint
+    speeds the arm does not have; the joints are scaled into their limits and the tip no longer goes where it is
+    told (a simulated trial centred for 13 s there). Among the candidates that pass every other check, the first
+    whose line, from the initial pose to ``servo_line_beyond_m`` past the grasp pose, needs at most this many rad/s
+    of joint speed per m/s of tip speed (``ArmKinematics.translation_joint_gain``; 30 keeps 8 cm/s within three
+    quarters of the Lite 6's 3.14 rad/s) is taken; when none of the first ``servo_line_alternatives`` + 1 does,
+    the first of them, as without the check (the servo stops slowly, and berries at the edge of the workspace are
+    often reached anyway). inf turns the check off."""
+    servo_line_step_m: float = 0.01
+    servo_line_beyond_m: float = 0.01
+    servo_line_alternatives: int = 4
     speed_scale: float = 1.0
     """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
     ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
@@ -81,6 +95,9 @@ class ApproachPlan:
     """Scan points the hand would sweep through along the approach line (None: no cloud was given)."""
     q_standoff_rad: FloatArray | None = None
     """The waypoint ``PlanningConfig.standoff_m`` behind the initial pose (None: the arm goes there directly)."""
+    servo_line_gain: float | None = None
+    """The largest joint speed per tip speed (rad/m) on the servo's line (``Planner._servo_line_gain``; inf where
+    the arm cannot follow the line at fixed orientation; 0 with the check off)."""
 
     @property
     def ok(self) -> bool:
@@ -114,6 +131,9 @@ class ApproachPlan:
             "q_rad": arr(self.q_rad),
             "min_clearance_m": None if self.min_clearance_m is None else round(self.min_clearance_m, 4),
             "clutter_points": self.clutter_points,
+            "servo_line_gain": None
+            if self.servo_line_gain is None or math.isinf(self.servo_line_gain)
+            else round(self.servo_line_gain, 1),
         }
 
 
@@ -203,6 +223,8 @@ class Planner:
 
         if cloud is not None and cfg.rank_by_clearance:  # a stable sort: the calibrated angle first among equals
             tries.sort(key=lambda t: clutter_of(t) // max(cfg.clearance_bucket_points, 1))
+        fallback: ApproachPlan | None = None
+        near_singular = 0
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
         for k, (yaw, da, flipped) in enumerate(tries):
             plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
@@ -227,20 +249,57 @@ class Planner:
                 causes.append((FailureCause.PLANNING_FAILURE, f"servo towards the berry: {end.pair} would collide"))
                 continue
             hits = None if cloud is None else clutter_of((yaw, da, flipped))
-            return ApproachPlan(
+            gain = self._servo_line_gain(T_tip, T_grasp, start.q)
+            plan = ApproachPlan(
                 self.new_id(), berry_id, p, "proposed", None,
                 f"angle {math.degrees(angle):.0f} deg"
                 + (f", turned {math.degrees(yaw):+.0f} deg from the camera's plane" if yaw else "")
                 + ("" if inside else " (outside the calibration)")
-                + ("" if hits is None else f", {hits} scan points in the hand's way"),
+                + ("" if hits is None else f", {hits} scan points in the hand's way")
+                + ("" if gain <= cfg.servo_line_max_gain else ", its servo line nears a singularity"),
                 plane, angle, flipped, offset, inside, T_tip, start.q, grasp.q,
-                min(path.min_distance_m, end.min_distance_m), hits, q_standoff,
+                min(path.min_distance_m, end.min_distance_m), hits, q_standoff, gain,
             )  # fmt: skip
+            if gain <= cfg.servo_line_max_gain:
+                return plan
+            fallback = fallback or plan
+            near_singular += 1
+            if near_singular > cfg.servo_line_alternatives:
+                break
+        if fallback is not None:  # every good candidate's line nears a singularity: the first of them, as before
+            return fallback
         # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
         # the calibrated pose was out of reach.
         collided = [(c, d) for c, d in causes if "would collide" in d]
         cause, detail = (collided or causes or [(FailureCause.WORKSPACE_LIMIT, "no candidate pose reachable")])[0]
         return self._unreachable(berry_id, p, base_plane, angle0, flip0, offset, inside, cause, detail)
+
+    def _servo_line_gain(self, T_start: FloatArray, T_grasp: FloatArray, q_start: FloatArray) -> float:
+        """The largest ``translation_joint_gain`` on the servo's line, following it from ``q_start`` by inverse
+        kinematics seeded from the step before (so on the branch the servo's velocity commands stay on); inf where
+        the line leaves the workspace. Free when the check is off."""
+        cfg = self.config
+        if math.isinf(cfg.servo_line_max_gain):
+            return 0.0
+        kin = self.kinematics
+        p0 = T_start[:3, 3]
+        d = T_grasp[:3, 3] - p0
+        length = float(np.linalg.norm(d))
+        if length < 1e-9:
+            return kin.translation_joint_gain(q_start)
+        axis = d / length
+        steps = max(math.ceil((length + cfg.servo_line_beyond_m) / cfg.servo_line_step_m), 1)
+        follow = replace(cfg.ik, diagnose=False, restarts=0)
+        q, worst = q_start, kin.translation_joint_gain(q_start)
+        T = T_start.copy()
+        for s in np.linspace(0.0, length + cfg.servo_line_beyond_m, steps + 1)[1:]:
+            T[:3, 3] = p0 + axis * s
+            ik = kin.ik(T, q, follow)
+            if not ik.ok:
+                return math.inf
+            q = ik.q
+            worst = max(worst, kin.translation_joint_gain(q))
+        return worst
 
     def _standoff(
         self,

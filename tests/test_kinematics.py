@@ -86,6 +86,21 @@ def test_tool_jacobian_is_base_jacobian_rotated(kin: ArmKinematics) -> None:
     np.testing.assert_allclose(R @ Jt[3:], Jb[3:], atol=1e-12)
 
 
+def test_translation_gain_bounds_every_fixed_orientation_motion_and_grows_at_a_singularity(kin: ArmKinematics) -> None:
+    q = np.array([0.3, 0.2, 1.0, -0.4, 0.7, 0.1])
+    gain = kin.translation_joint_gain(q)
+    J_inv = np.linalg.inv(kin.jacobian_tool(q))
+    rng = np.random.default_rng(0)
+    for v in rng.normal(size=(50, 3)):
+        v /= np.linalg.norm(v)
+        assert np.linalg.norm(J_inv @ np.r_[v, 0.0, 0.0, 0.0]) <= gain + 1e-9
+    assert gain < 20.0
+    # Joint 5 at zero lines joints 4 and 6 up: holding the orientation, some translations need unbounded speed.
+    wrist = q.copy()
+    wrist[4] = 1e-3
+    assert kin.translation_joint_gain(wrist) > 1e3
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_ik_round_trip_within_limits(kin: ArmKinematics, seed: int) -> None:
     rng = np.random.default_rng(seed)

@@ -75,6 +75,25 @@ def test_the_servo_stops_before_the_arm_comes_too_close_to_itself(kin: ArmKinema
     assert pipe.state == State.FAILED and world.motion is None
 
 
+def test_the_servo_stops_near_a_singularity_and_grasps_only_a_berry_already_close(kin: ArmKinematics) -> None:
+    """Near a singularity the arm cannot follow the servo's fixed-orientation commands: with the gain limit below
+    any pose's, the first tick stops the arm; the berry, still far, is not grasped: a named workspace limit."""
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    pipe.config = replace(pipe.config, servo_max_joint_gain=1.0)
+    outcome = pipe.harvest(berry.id)
+    assert not outcome.reached and outcome.cause == "workspace_limit"
+    assert "near a singularity" in outcome.detail and outcome.servo_frames == 1
+    assert world.motion is None and not world.gripper_closed
+    # A berry that already fills the near share of the image is taken to be between the fingers: closed on.
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    servo = replace(pipe.config.servo, near_box_fraction=0.0)
+    pipe.config = replace(pipe.config, servo_max_joint_gain=1.0, servo=servo)
+    outcome = pipe.harvest(berry.id)
+    assert outcome.reached and outcome.servo_frames == 1 and world.gripper_closed
+
+
 def test_tip_view_stays_live_while_the_arm_moves_and_grasps(kin: ArmKinematics) -> None:
     """Someone watching gets every tip frame of a trial: with the servo's boxes while servoing, without boxes
     (None, never stale ones) while moving to the approach pose."""
