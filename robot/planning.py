@@ -66,8 +66,12 @@ class PlanningConfig:
     the first of them, as without the check (the servo stops slowly, and berries at the edge of the workspace are
     often reached anyway). inf turns the check off."""
     servo_line_step_m: float = 0.01
+    """Spacing of the IK solutions that follow the servo's line (on one simulated line the gain rose from 29 to 77
+    rad/m in 1 cm)."""
     servo_line_beyond_m: float = 0.01
+    """How far past the grasp pose the line is followed (the berry may sit deeper than its estimate)."""
     servo_line_alternatives: int = 4
+    """How many more candidates whose lines near a singularity are tried before the first of them is taken."""
     speed_scale: float = 1.0
     """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
     ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
