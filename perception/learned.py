@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,14 @@ core, a multi-threaded forward pass waits at every layer's barrier for a thread 
 Measured on this 2-core machine while a training run held both cores: the wide net (now the default) took 450 ms
 per tip frame with two threads and 9 ms with one; over 8 harvest trials wall/sim was 4.3 against 1.5 (the small
 net, ``berrynet_small.pt``: 3.3 against 1.1), with the same outcomes."""
+FROZEN_SHAPES = 8
+"""Input sizes per detector run by a traced, frozen graph (``torch.jit.freeze``), made the second time a size is
+seen (a camera stream; a one-off photo stays eager). Freezing pre-packs the convolutions' weights for oneDNN and
+fuses each ReLU and sum into its convolution; the eager model re-packs weights on every call. Measured on this
+machine's 2-core AMD EPYC (no AVX-512): 640x480 in 17 ms against 21, 320x240 in 5.8 against 10, the servo's
+160x120 on one thread in 2.4 against 4.0 (forward passes only); the outputs are identical. Tracing and freezing
+take 0.3-1.4 s per size, once per process. TorchScript is deprecated in favour of ``torch.compile``, which here
+took 21 s to compile and gained nothing."""
 DEFAULT_THRESHOLD = 0.3
 """Operating threshold on the heatmap score (the model card reports precision and recall there)."""
 
@@ -46,6 +56,8 @@ class LearnedDetector:
         # Folded batch norm and channels-last memory: about 4x faster than the plain model on this CPU.
         self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.threshold = threshold
+        self._frozen: dict[tuple[int, int], Callable[[torch.Tensor], tuple[torch.Tensor, ...]]] = {}
+        self._seen: set[tuple[int, int]] = set()
         if threads is not None:
             torch.set_num_threads(threads)
 
@@ -54,6 +66,21 @@ class LearnedDetector:
         """The same weights at the servo's input size (``TIP_MAX_SIDE_PX``); sets torch's process-wide thread
         count to ``LOOP_THREADS``, for the control loop's sake."""
         return cls(weights, max_side_px=TIP_MAX_SIDE_PX, threads=LOOP_THREADS)
+
+    def _forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The model on one letterboxed batch: frozen for a size seen before (``FROZEN_SHAPES``), else eager."""
+        key = (int(x.shape[-2]), int(x.shape[-1]))
+        frozen = self._frozen.get(key)
+        if frozen is not None:
+            return frozen(x)
+        if key not in self._seen or len(self._frozen) >= FROZEN_SHAPES:
+            self._seen.add(key)
+            return self.model(x)
+        with warnings.catch_warnings():  # trace and freeze announce their deprecation (see FROZEN_SHAPES)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            graph = torch.jit.freeze(torch.jit.trace(self.model, x))
+        self._frozen[key] = graph
+        return graph(x)
 
     def detect(self, image_rgb: NDArray[np.uint8], threshold: float | None = None) -> list[Detection]:
         """Boxes in the image's own pixels; any size of image (letterboxed to at most ``max_side_px``)."""
@@ -64,7 +91,7 @@ class LearnedDetector:
         x = torch.from_numpy(inp).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
         x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            heat, size, offset = self.model(x)
+            heat, size, offset = self._forward(x)
             out = decode(heat, size, offset, self.threshold if threshold is None else threshold)[0].numpy()
         if len(out) == 0:
             return []

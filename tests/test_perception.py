@@ -161,6 +161,20 @@ def test_predictor_boxes_lie_in_the_image(random_weights: Path, shape: tuple[int
         det.detect(np.zeros((10, 10), np.uint8))
 
 
+def test_a_size_seen_twice_runs_frozen_with_the_eager_answers(random_weights: Path) -> None:
+    det = LearnedDetector(random_weights, threshold=0.05)
+    image = np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    eager = det.detect(image)
+    assert not det._frozen and len(eager) > 0  # a size seen once stays eager
+    frozen, again = det.detect(image), det.detect(image)
+    assert list(det._frozen) == [(256, 320)]
+    for runs in (frozen, again):
+        assert [d.label for d in runs] == [d.label for d in eager]
+        got = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px, d.score] for d in runs])
+        want = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px, d.score] for d in eager])
+        np.testing.assert_allclose(got, want, atol=1e-3)
+
+
 def test_the_servo_detector_keeps_torch_to_the_loop_threads(random_weights: Path) -> None:
     from perception.learned import LOOP_THREADS
 
