@@ -245,16 +245,134 @@ class ArmKinematics:
             return IKResult(q, pe, re, Unreachable.NO_SOLUTION, "not diagnosed")
         # Diagnose: can the position alone be reached?
         _, pe_pos, _ = self._solve_from(T_target, q, opts, position_only=True)
-        if pe_pos < 1e-3:
-            reason, detail = Unreachable.ORIENTATION, f"position reachable, orientation off by {np.degrees(re):.1f} deg"
-        else:
-            unbounded = (np.full(6, -2 * np.pi), np.full(6, 2 * np.pi))
-            _, pe_free, _ = self._solve_from(T_target, q, opts, position_only=True, bounds=unbounded)
-            if pe_free < 1e-3:
-                reason, detail = Unreachable.JOINT_LIMITS, "reachable only with joints beyond their limits"
-            else:
-                reason, detail = Unreachable.NO_SOLUTION, f"closest solution misses by {pe * 1000:.1f} mm"
-        return IKResult(q, pe, re, reason, detail)
+        pe_free = np.inf
+        if pe_pos >= 1e-3:
+            _, pe_free, _ = self._solve_from(T_target, q, opts, position_only=True, bounds=_UNBOUNDED)
+        return _diagnosed(q, pe, re, pe_pos, pe_free)
+
+    def ik_many(self, T_targets: FloatArray, q_seeds: FloatArray, opts: IKOptions | None = None) -> list[IKResult]:
+        """``ik`` for several tip poses at once, each from its own seed (``q_seeds``: (N, 6), or one (6,) for all):
+        the same answers, up to rounding, in the time of a few single solves (the iterations run as arrays)."""
+        opts = opts or IKOptions()
+        T_all = np.asarray(T_targets, float).reshape(-1, 4, 4)
+        n = len(T_all)
+        q_seed = np.broadcast_to(np.asarray(q_seeds, float), (n, 6)).copy()
+        results: list[IKResult | None] = [None] * n
+        distance = np.linalg.norm(T_all[:, :3, 3] - self.shoulder_base, axis=1)
+        for i in np.flatnonzero(distance > self.max_reach_m):
+            results[i] = IKResult(
+                q_seed[i], float(distance[i] - self.max_reach_m), np.inf, Unreachable.OUT_OF_REACH,
+                f"target is {distance[i]:.3f} m from the shoulder; the arm reaches {self.max_reach_m:.3f} m",
+            )  # fmt: skip
+        todo = np.flatnonzero(distance <= self.max_reach_m)
+        rng = np.random.default_rng(opts.seed)
+        restarts = [rng.uniform(self.lower, self.upper) for _ in range(opts.restarts)]
+        best_dist = np.full(n, np.inf)
+        closest = np.full(n, np.inf)
+        q_out, pe_out, re_out = q_seed.copy(), np.full(n, np.inf), np.full(n, np.inf)
+        pending = todo
+        for attempt, q0 in enumerate([None, *restarts]):
+            if len(pending) == 0:
+                break
+            start = q_seed[pending] if q0 is None else np.broadcast_to(q0, (len(pending), 6))
+            q, pe, re = self._solve_many(T_all[pending], start, opts)
+            score, ok = pe + 0.1 * re, (pe < opts.position_tolerance_m) & (re < opts.rotation_tolerance_rad)
+            dist = np.where(ok, np.linalg.norm(q - q_seed[pending], axis=1), np.inf)
+            # A success beats any failure; among successes the nearest to the seed, among failures the closest.
+            take = np.where(ok, dist < best_dist[pending], np.isinf(best_dist[pending]) & (score < closest[pending]))
+            rows = pending[take]
+            q_out[rows], pe_out[rows], re_out[rows] = q[take], pe[take], re[take]
+            best_dist[pending] = np.minimum(best_dist[pending], dist)
+            closest[pending] = np.minimum(closest[pending], score)
+            if attempt == 0:  # a success from the seed ends that target's search, as in ``ik``
+                pending = pending[~ok]
+        failed = np.array([i for i in todo if np.isinf(best_dist[i])], dtype=int)
+        for i in todo:
+            if not np.isinf(best_dist[i]):
+                results[i] = IKResult(q_out[i], float(pe_out[i]), float(re_out[i]))
+        if len(failed) and not opts.diagnose:
+            for i in failed:
+                results[i] = IKResult(
+                    q_out[i], float(pe_out[i]), float(re_out[i]), Unreachable.NO_SOLUTION, "not diagnosed"
+                )
+        elif len(failed):
+            _, pe_pos, _ = self._solve_many(T_all[failed], q_out[failed], opts, position_only=True)
+            pe_free = np.full(len(failed), np.inf)
+            far = pe_pos >= 1e-3
+            if far.any():
+                _, pe_free[far], _ = self._solve_many(
+                    T_all[failed[far]], q_out[failed[far]], opts, position_only=True, bounds=_UNBOUNDED
+                )
+            for k, i in enumerate(failed):
+                results[i] = _diagnosed(
+                    q_out[i], float(pe_out[i]), float(re_out[i]), float(pe_pos[k]), float(pe_free[k])
+                )
+        assert all(r is not None for r in results)
+        return results  # type: ignore[return-value]
+
+    def _frames_many(self, Q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``frames`` for each row of ``Q`` (N, 6): joint frames (N, 6, 4, 4) and T_base_tool (N, 4, 4)."""
+        T = np.broadcast_to(np.eye(4), (len(Q), 4, 4))
+        joint_frames = []
+        for origin, axis, qi in zip(self._origins, self._axes, Q.T, strict=True):
+            T = T @ origin
+            joint_frames.append(T)
+            T = T @ _joint_motions(axis, qi)
+        return np.stack(joint_frames, axis=1), T @ self._tail
+
+    def _jacobian_many(self, joint_frames: FloatArray, T: FloatArray) -> FloatArray:
+        """``_jacobian`` for each of N configurations: (N, 6, 6)."""
+        Z = np.einsum("njab,jb->nja", joint_frames[:, :, :3, :3], np.asarray(self._axes, float))
+        r = T[:, None, :3, 3] - joint_frames[:, :, :3, 3]
+        J = np.empty((len(T), 6, 6))
+        J[:, 0] = Z[..., 1] * r[..., 2] - Z[..., 2] * r[..., 1]
+        J[:, 1] = Z[..., 2] * r[..., 0] - Z[..., 0] * r[..., 2]
+        J[:, 2] = Z[..., 0] * r[..., 1] - Z[..., 1] * r[..., 0]
+        J[:, 3:] = Z.transpose(0, 2, 1)
+        return J
+
+    def _solve_many(
+        self,
+        T_targets: FloatArray,
+        Q0: FloatArray,
+        opts: IKOptions,
+        position_only: bool = False,
+        bounds: tuple[FloatArray, FloatArray] | None = None,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``_solve_from`` for N targets and seeds at once; each row stops when it converges."""
+        lower, upper = bounds if bounds is not None else (self.lower, self.upper)
+        q = np.clip(np.asarray(Q0, float), lower, upper)
+        n = len(q)
+        lam2 = opts.damping**2
+        pos_err, rot_err = np.full(n, np.inf), np.full(n, np.inf)
+        live = np.arange(n)
+        for _ in range(opts.max_iterations):
+            joint_frames, T = self._frames_many(q[live])
+            Tt = T_targets[live]
+            e_p = Tt[:, :3, 3] - T[:, :3, 3]
+            R = T[:, :3, :3]
+            e_r = np.einsum("nab,nb->na", R, _rotation_logs(R.transpose(0, 2, 1) @ Tt[:, :3, :3]))
+            pe, re = np.linalg.norm(e_p, axis=1), np.linalg.norm(e_r, axis=1)
+            pos_err[live], rot_err[live] = pe, re
+            done = pe < opts.position_tolerance_m
+            if not position_only:
+                done &= re < opts.rotation_tolerance_rad
+            if done.all():
+                break
+            go = ~done
+            J = self._jacobian_many(joint_frames[go], T[go])
+            if position_only:
+                J, e = J[:, :3], e_p[go]
+            else:  # weighted as in ``_solve_from``
+                J = np.concatenate([J[:, :3], 0.1 * J[:, 3:]], axis=1)
+                e = np.concatenate([e_p[go], 0.1 * e_r[go]], axis=1)
+            JJt = J @ J.transpose(0, 2, 1) + lam2 * np.eye(J.shape[1])
+            dq = np.einsum("nab,na->nb", J, np.linalg.solve(JJt, e[..., None])[..., 0])
+            norm = np.linalg.norm(dq, axis=1)
+            dq *= np.where(norm > 0.5, 0.5 / np.maximum(norm, 1e-12), 1.0)[:, None]
+            live = live[go]
+            q[live] = np.clip(q[live] + dq, lower, upper)
+        return q, pos_err, rot_err
 
     def translation_joint_gain(self, q: FloatArray) -> float:
         """Joint speed per tool speed (rad/s per m/s) that the hardest tool-frame translation at fixed orientation
@@ -272,6 +390,47 @@ class ArmKinematics:
         """Joint velocities that realise a tool-frame twist (vx, vy, vz, wx, wy, wz), damped near singularities."""
         J = self.jacobian_tool(q)
         return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), np.asarray(twist_tool, float))
+
+
+_UNBOUNDED = (np.full(6, -2 * np.pi), np.full(6, 2 * np.pi))
+"""Joint bounds for the diagnosis "reachable only beyond the limits"."""
+
+
+def _diagnosed(q: FloatArray, pe: float, re: float, pe_pos: float, pe_free: float) -> IKResult:
+    """A failed solve named from its diagnosis: the position-only error within the limits and without them."""
+    if pe_pos < 1e-3:
+        reason, detail = Unreachable.ORIENTATION, f"position reachable, orientation off by {np.degrees(re):.1f} deg"
+    elif pe_free < 1e-3:
+        reason, detail = Unreachable.JOINT_LIMITS, "reachable only with joints beyond their limits"
+    else:
+        reason, detail = Unreachable.NO_SOLUTION, f"closest solution misses by {pe * 1000:.1f} mm"
+    return IKResult(q, pe, re, reason, detail)
+
+
+def _joint_motions(axis: FloatArray, angles: FloatArray) -> FloatArray:
+    """``_joint_motion`` for each of N angles: (N, 4, 4)."""
+    M = np.broadcast_to(np.eye(4), (len(angles), 4, 4)).copy()
+    c, s = np.cos(angles), np.sin(angles)
+    if axis[2] == 1.0:
+        M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = c, -s, s, c
+    else:
+        k = np.asarray(axis, float) / np.linalg.norm(axis)
+        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        M[:, :3, :3] = np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * (K @ K)
+    return M
+
+
+def _rotation_logs(R: FloatArray) -> FloatArray:
+    """``rotation_log`` of each of N rotations (N, 3, 3): (N, 3)."""
+    cos_theta = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos_theta)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    small, near_pi = theta < 1e-7, np.pi - theta < 1e-4
+    scale = np.where(small | near_pi, 0.5, theta / (2.0 * np.sin(np.where(small | near_pi, 1.0, theta))))
+    out = w * scale[:, None]
+    for i in np.flatnonzero(near_pi):  # rare: the scalar version's symmetric-part branch
+        out[i] = rotation_log(R[i])
+    return out
 
 
 def _joint_motion(axis: FloatArray, angle: float) -> FloatArray:

@@ -230,15 +230,32 @@ class Planner:
         fallback: ApproachPlan | None = None
         near_singular = 0
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
+        starts: dict[int, IKResult] = {}
+        grasps: dict[int, IKResult] = {}
+
+        def solve_alternatives() -> None:
+            """Initial and grasp poses of every try after the first, solved together (``ik_many``): the same
+            answers as one by one, in a fraction of the time when many have none."""
+            rest = list(range(1, len(tries)))
+            T_starts = np.array([candidate(tries[i])[2] for i in rest]).reshape(-1, 4, 4)
+            starts.update(zip(rest, self.kinematics.ik_many(T_starts, q_now, quick), strict=True))
+            ok = [i for i in rest if starts[i].ok]
+            if ok:
+                T_grasps = np.array([candidate(tries[i])[3] for i in ok])
+                seeds = np.array([starts[i].q for i in ok])
+                grasps.update(zip(ok, self.kinematics.ik_many(T_grasps, seeds, cfg.ik), strict=True))
+
         for k, (yaw, da, flipped) in enumerate(tries):
             plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
-            start = self.kinematics.ik(T_tip, q_now, cfg.ik if k == 0 else quick)
+            if k > 0 and not starts:
+                solve_alternatives()
+            start = self.kinematics.ik(T_tip, q_now, cfg.ik) if k == 0 else starts[k]
             if not start.ok:
                 assert start.reason is not None
                 if k == 0:  # undiagnosed alternatives would only say "no solution"
                     causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
                 continue
-            grasp = self.solve_pose(T_grasp, start.q)
+            grasp = self.solve_pose(T_grasp, start.q) if k == 0 else grasps[k]
             if not grasp.ok:
                 assert grasp.reason is not None
                 causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))

@@ -155,3 +155,27 @@ def test_grasp_frame_chain(model: RobotModel) -> None:
     # The grasp centre is ahead of the tip camera along its optical axis.
     d = np.linalg.inv(tip.fk(q)) @ kin.fk(q)
     assert d[2, 3] > 0 and abs(d[0, 3]) < 1e-9 and abs(d[1, 3]) < 1e-9
+
+
+@pytest.mark.parametrize("diagnose", [True, False])
+def test_ik_many_gives_what_ik_gives_one_by_one(kin: ArmKinematics, diagnose: bool) -> None:
+    from robot.kinematics import IKOptions
+
+    rng = np.random.default_rng(5)
+    targets = []
+    for i in range(24):  # reachable poses, poses beyond the joint limits, poses off in position, one out of reach
+        q = rng.uniform(kin.lower, kin.upper) * (0.7 if i % 2 else 1.6)
+        T = kin.fk(q)
+        T[:3, 3] += rng.normal(0, 0.08, 3) if i % 3 == 0 else 0.0
+        targets.append(T)
+    targets.append(make_transform(p=kin.shoulder_base + np.array([0.0, 1.0, 0.0])))
+    seeds = rng.uniform(kin.lower, kin.upper, (len(targets), 6)) * 0.5
+    opts = IKOptions(restarts=2, max_iterations=120, diagnose=diagnose)
+    many = kin.ik_many(np.array(targets), seeds, opts)
+    single = [kin.ik(T, q, opts) for T, q in zip(targets, seeds, strict=True)]
+    assert 4 < sum(r.ok for r in single) < len(targets) - 4  # both answers are exercised
+    assert {r.reason for r in single} >= {None, Unreachable.OUT_OF_REACH}
+    for a, b in zip(single, many, strict=True):
+        assert (a.reason, a.detail) == (b.reason, b.detail)
+        np.testing.assert_allclose(b.q, a.q, atol=1e-6)
+        assert b.position_error_m == pytest.approx(a.position_error_m, abs=1e-9)
