@@ -1,7 +1,8 @@
 """Benchmark the detectors: per-frame latency at the tip camera's 320x240 and the base camera's 640x480.
 
-Run: ``.venv/bin/python bench/detector.py [--repeats 5] [--frames 40]``. The learned detector and the
-colour baseline run side by side on the same simulator frames; medians over repeats of each statistic. The tip
+Run: ``.venv/bin/python bench/detector.py [--repeats 5] [--frames 40]``. The learned detector (as shipped:
+camera sizes run as frozen graphs), the same weights run eagerly (its baseline) and the colour baseline run side by
+side on the same simulator frames; medians over repeats of each statistic. The tip
 frame is also timed as the servo runs it: at its input size (``TIP_MAX_SIDE_PX``) on ``LOOP_THREADS`` threads.
 """
 
@@ -46,20 +47,27 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     learned, color = LearnedDetector(args.weights), ColorDetector()
+    eager = LearnedDetector(args.weights, freeze=False)  # the baseline of the frozen graphs (FROZEN_SHAPES)
     servo = LearnedDetector.for_tip_camera(args.weights)  # its threads are set per row below
+    servo_eager = LearnedDetector(args.weights, max_side_px=TIP_MAX_SIDE_PX, freeze=False)
     images = frames()
     servo_row = f"320x240 at {TIP_MAX_SIDE_PX}"  # what the servo runs (perception.learned)
-    rows = [("320x240 (tip)", [learned, color]), (servo_row, [servo]), ("640x480 (base)", [learned, color])]
+    named = [("berrynet", learned), ("eager", eager), ("color", color)]
+    rows = [
+        ("320x240 (tip)", named),
+        (servo_row, [("berrynet", servo), ("eager", servo_eager)]),
+        ("640x480 (base)", named),
+    ]
     print(f"{'resolution':16s} {'detector':10s} {'median ms':>10s} {'p95 ms':>8s} {'boxes':>6s}")
     print("-" * 54)
     for res, detectors in rows:
         image = images["320x240 (tip)" if res.startswith("320") else "640x480 (base)"]
         torch.set_num_threads(LOOP_THREADS if res == servo_row else args.threads)
-        for det in detectors:
+        for label, det in detectors:
             runs = [latency_ms(lambda d=det, im=image: d.detect(im), repeats=args.frames) for _ in range(args.repeats)]
             med = statistics.median(r[0] for r in runs)
             p95 = statistics.median(r[1] for r in runs)
-            print(f"{res:16s} {det.name:10s} {med:10.2f} {p95:8.2f} {len(det.detect(image)):6d}")
+            print(f"{res:16s} {label:10s} {med:10.2f} {p95:8.2f} {len(det.detect(image)):6d}")
     threads = f"torch threads {args.threads}, {LOOP_THREADS} for the servo's row"
     print(f"({args.repeats} repeats of {args.frames} frames, {threads})")
 

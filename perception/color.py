@@ -62,6 +62,9 @@ class ColorDetector:
     def _masks(self, image_rgb: NDArray[np.uint8]) -> dict[Label, NDArray[np.uint8]]:
         return color_masks(image_rgb, self.t)
 
+    def prepare(self, width_px: int, height_px: int) -> None:
+        """Nothing to prepare (``Detector.prepare``)."""
+
     def detect(self, image_rgb: NDArray[np.uint8], threshold: float | None = None) -> list[Detection]:
         """Boxes in the image's pixels; the score is the blob's fill of its box. Large photos are analysed at
         most ``max_side_px`` wide."""

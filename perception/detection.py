@@ -47,6 +47,11 @@ class Detector(Protocol):
         """Detections scoring at least ``threshold`` (None: the detector's own operating threshold)."""
         ...
 
+    def prepare(self, width_px: int, height_px: int) -> None:
+        """Get ready for a stream of frames of this size before the first one comes (the learned detector traces
+        its graph for it); nothing to do for most detectors."""
+        ...
+
 
 @dataclass(frozen=True)
 class Letterbox:

@@ -48,8 +48,12 @@ class LearnedDetector:
         threshold: float = DEFAULT_THRESHOLD,
         threads: int | None = None,
         max_side_px: int = DEFAULT_MAX_SIDE_PX,
+        freeze: bool = True,
     ) -> None:
+        """``freeze``: run camera streams' sizes as frozen graphs (``FROZEN_SHAPES``); off, always the eager model
+        (the benchmark's baseline)."""
         self.max_side_px = max_side_px
+        self.freeze = freeze
         state, self.meta = load_weights(weights)
         model = model_for(self.meta)
         model.load_state_dict(state)
@@ -67,13 +71,22 @@ class LearnedDetector:
         count to ``LOOP_THREADS``, for the control loop's sake."""
         return cls(weights, max_side_px=TIP_MAX_SIDE_PX, threads=LOOP_THREADS)
 
+    def prepare(self, width_px: int, height_px: int) -> None:
+        """Trace and freeze the graph for images of this size now, not at the stream's second frame."""
+        w, h = input_size_for(width_px, height_px, self.max_side_px)
+        x = torch.zeros((1, 3, h, w)).contiguous(memory_format=torch.channels_last)
+        self._seen.add((h, w))
+        with torch.inference_mode():
+            self._forward(x)
+            self._forward(x)  # the frozen graph's first runs also optimise it
+
     def _forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The model on one letterboxed batch: frozen for a size seen before (``FROZEN_SHAPES``), else eager."""
         key = (int(x.shape[-2]), int(x.shape[-1]))
         frozen = self._frozen.get(key)
         if frozen is not None:
             return frozen(x)
-        if key not in self._seen or len(self._frozen) >= FROZEN_SHAPES:
+        if not self.freeze or key not in self._seen or len(self._frozen) >= FROZEN_SHAPES:
             self._seen.add(key)
             return self.model(x)
         with warnings.catch_warnings():  # trace and freeze announce their deprecation (see FROZEN_SHAPES)

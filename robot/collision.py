@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from robot.description import URDF_PATH
-from robot.model import ARM_JOINTS, RobotModel, origin_transform
-from robot.transforms import FloatArray
+from robot.model import ARM_JOINTS, Joint, RobotModel, origin_transform
+from robot.transforms import FloatArray, skew
 
 CHAIN_INDEX: dict[str, int] = {
     "link1": 1, "link2": 2, "link3": 3, "link4": 4, "link5": 5, "link6": 5,
@@ -199,16 +199,102 @@ class CollisionModel:
         holds as usual."""
         q0, q1 = np.asarray(q_start, float), np.asarray(q_goal, float)
         n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step_rad)) + 1)
+        fractions = np.linspace(0.0, 1.0, n)
+        distances, pairs = self.distances_many(q0 + fractions[:, None] * (q1 - q0), q_other)
         closest = CollisionReport(True, np.inf, None)
         escaping, previous = leaving, 0.0
-        for s in np.linspace(0.0, 1.0, n):
-            r = self.check(q0 + s * (q1 - q0), q_other)
-            if not r.free and escaping and r.min_distance_m > 0.0 and r.min_distance_m >= previous:
-                previous = r.min_distance_m
+        for s, d, pair in zip(fractions, distances, pairs, strict=True):
+            free = bool(d >= self.margin_m)
+            if not free and escaping and d > 0.0 and d >= previous:
+                previous = float(d)
                 continue
             escaping = False
-            if not r.free:
-                return CollisionReport(False, r.min_distance_m, r.pair, float(s))
-            if r.min_distance_m < closest.min_distance_m:
-                closest = CollisionReport(True, r.min_distance_m, r.pair, float(s))
+            if not free:
+                return CollisionReport(False, float(d), pair, float(s))
+            if d < closest.min_distance_m:
+                closest = CollisionReport(True, float(d), pair, float(s))
         return closest
+
+    def distances_many(
+        self, Q_arm: FloatArray, q_other: dict[str, float] | None = None
+    ) -> tuple[FloatArray, list[tuple[str, str] | None]]:
+        """``check``'s closest approach and pair at each row of ``Q_arm`` (N, 6), computed as arrays."""
+        Q = np.asarray(Q_arm, float).reshape(-1, 6)
+        n = len(Q)
+        fixed = dict(q_other or {})
+        column = {name: i for i, name in enumerate(ARM_JOINTS)}
+        poses: dict[str, FloatArray] = {self.model.root: np.broadcast_to(np.eye(4), (n, 4, 4))}
+        for j in self._order:
+            if j.name in column and j.movable:
+                poses[j.child] = poses[j.parent] @ _joint_transforms(j, Q[:, column[j.name]])
+            else:
+                poses[j.child] = poses[j.parent] @ j.T_parent_child(fixed.get(j.name, 0.0))
+        world = []
+        for c in self.capsules:
+            R, t = poses[c.link][:, :3, :3], poses[c.link][:, :3, 3]
+            world.append((c, R @ c.a_m + t, R @ c.b_m + t))
+        columns: list[FloatArray] = []
+        names: list[tuple[str, str]] = []
+        moving = [w for w in world if w[0].link in CHAIN_INDEX]
+        for i, (ci, ai, bi) in enumerate(moving):  # the pairs in ``check``'s order, so ties name the same pair
+            for cj, aj, bj in moving[i + 1 :]:
+                if abs(CHAIN_INDEX[ci.link] - CHAIN_INDEX[cj.link]) < MIN_CHAIN_GAP:
+                    continue
+                columns.append(_segment_distances(ai, bi, aj, bj) - ci.radius_m - cj.radius_m)
+                names.append((ci.link, cj.link))
+            for cj, aj, bj in world:
+                if cj.link in CHAIN_INDEX or ci.link in NEIGHBOURS_OF_BASE.get(cj.link, ()):
+                    continue
+                columns.append(_segment_distances(ai, bi, aj, bj) - ci.radius_m - cj.radius_m)
+                names.append((ci.link, cj.link))
+            for box in self.boxes:
+                if ci.link in NEIGHBOURS_OF_BASE.get(box.link, ()):
+                    continue
+                T_box = poses[box.link][0] @ box.T_link_box  # the base does not move with the arm
+                columns.append(_segment_box_distances(ai, bi, T_box, box.half_extents_m) - ci.radius_m)
+                names.append((ci.link, box.link))
+        if not columns:
+            return np.full(n, np.inf), [None] * n
+        D = np.stack(columns, axis=1)
+        k = np.argmin(D, axis=1)
+        return D[np.arange(n), k], [names[i] for i in k]
+
+
+def _joint_transforms(joint: Joint, q: FloatArray) -> FloatArray:
+    """``joint.T_parent_child`` at each of N positions: (N, 4, 4)."""
+    M = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+    if joint.type == "prismatic":
+        M[:, :3, 3] = q[:, None] * joint.axis
+    else:
+        axis = np.asarray(joint.axis, float)
+        k = skew(axis / np.linalg.norm(axis))
+        M[:, :3, :3] = np.eye(3) + np.sin(q)[:, None, None] * k + (1.0 - np.cos(q))[:, None, None] * (k @ k)
+    return joint.T_parent_joint @ M
+
+
+def _segment_distances(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray) -> FloatArray:
+    """``_segment_distance`` for N pairs of segments (each end point (N, 3))."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e = np.einsum("ni,ni->n", d1, d1), np.einsum("ni,ni->n", d2, d2)
+    f, c, b = np.einsum("ni,ni->n", d2, r), np.einsum("ni,ni->n", d1, r), np.einsum("ni,ni->n", d1, d2)
+    short1, short2 = a <= 1e-12, e <= 1e-12
+    a_, e_ = np.where(short1, 1.0, a), np.where(short2, 1.0, e)
+    denom = a * e - b * b
+    s = np.where(denom > 1e-12, np.clip((b * f - c * e) / np.where(denom > 1e-12, denom, 1.0), 0.0, 1.0), 0.0)
+    t = (b * s + f) / e_
+    low, high = t < 0.0, t > 1.0
+    s = np.where(low, np.clip(-c / a_, 0.0, 1.0), np.where(high, np.clip((b - c) / a_, 0.0, 1.0), s))
+    t = np.clip(t, 0.0, 1.0)
+    # The degenerate cases: a point against a segment, or two points.
+    s = np.where(short1, 0.0, np.where(short2, np.clip(-c / a_, 0.0, 1.0), s))
+    t = np.where(short1, np.where(short2, 0.0, np.clip(f / e_, 0.0, 1.0)), np.where(short2, 0.0, t))
+    return np.linalg.norm(p1 + d1 * s[:, None] - (p2 + d2 * t[:, None]), axis=1)
+
+
+def _segment_box_distances(a: FloatArray, b: FloatArray, T_box: FloatArray, half: FloatArray) -> FloatArray:
+    """``_segment_box_distance`` for N segments of one length (end points (N, 3)) against one box."""
+    n = max(2, int(np.ceil(np.linalg.norm(b[0] - a[0]) / 0.005)) + 1)
+    pts = a[:, None, :] + (b - a)[:, None, :] * np.linspace(0.0, 1.0, n)[None, :, None]
+    local = (pts - T_box[:3, 3]) @ T_box[:3, :3]
+    outside = np.maximum(np.abs(local) - half, 0.0)
+    return np.min(np.linalg.norm(outside, axis=2), axis=1)

@@ -162,6 +162,8 @@ class Pipeline:
         ready = config.retreat.ready_q_rad
         self.q_ready_rad: FloatArray | None = None if ready is None else np.asarray(ready, float)
         """Where ``retreat`` takes the arm (set by the first scan unless configured)."""
+        for det, camera in ((self.detector, backend.base_camera), (self.tip_detector, backend.tip_camera)):
+            det.prepare(camera.intrinsics.width_px, camera.intrinsics.height_px)  # not at the first frames
 
     # ----------------------------------------------------------------- state
     @property

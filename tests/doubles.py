@@ -187,6 +187,9 @@ class SphereDetector:
         det = box_of_sphere(self.camera.intrinsics, self.camera.model_T, self.world.p_berry_m, self.world.radius_m)
         return [] if det is None else [det]
 
+    def prepare(self, width_px: int, height_px: int) -> None:
+        pass
+
 
 @dataclass
 class TipSphereDetector:
@@ -198,6 +201,9 @@ class TipSphereDetector:
             return []
         det = box_of_sphere(self.camera.intrinsics, self.world.T_base_tip(), self.world.p_berry_m, self.world.radius_m)
         return [] if det is None else [det]
+
+    def prepare(self, width_px: int, height_px: int) -> None:
+        pass
 
 
 def fake_robot(

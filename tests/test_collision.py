@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robot.collision import CollisionModel, _segment_distance
-from robot.model import RobotModel
+from robot.model import ARM_JOINTS, RobotModel
 from sim.world import HOME_Q
 
 HOME = HOME_Q
@@ -62,3 +62,17 @@ def test_a_path_out_of_the_margin_is_allowed_when_leaving_only(model: RobotModel
     assert not cm.check_path(q_ready, q_left, leaving=True).free
     deeper = q_left - 0.05 * (q_ready - q_left)
     assert not cm.check_path(q_left, deeper, leaving=True).free
+
+
+def test_distances_along_a_path_match_the_check_at_each_configuration(model: RobotModel) -> None:
+    cm = CollisionModel.from_urdf(model)
+    rng = np.random.default_rng(0)
+    lower, upper = model.limits(ARM_JOINTS)
+    Q = rng.uniform(lower, upper, (120, 6))
+    other = {"camera_pan": 0.4, "camera_tilt": -0.5, "finger_left_joint": 0.01}
+    distances, pairs = cm.distances_many(Q, other)
+    single = [cm.check(q, other) for q in Q]
+    assert 10 < sum(r.free for r in single) < len(Q) - 10  # free and colliding configurations both
+    # Boxes are sampled every 5 mm along a capsule; rounding may move one sample: micrometres.
+    np.testing.assert_allclose(distances, [r.min_distance_m for r in single], atol=1e-5)
+    assert pairs == [r.pair for r in single]

@@ -173,6 +173,13 @@ def test_a_size_seen_twice_runs_frozen_with_the_eager_answers(random_weights: Pa
         got = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px, d.score] for d in runs])
         want = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px, d.score] for d in eager])
         np.testing.assert_allclose(got, want, atol=1e-3)
+    eager_only = LearnedDetector(random_weights, threshold=0.05, freeze=False)
+    eager_only.prepare(320, 240)
+    for _ in range(3):
+        eager_only.detect(image)
+    assert not eager_only._frozen
+    det.prepare(640, 480)  # ahead of a stream: frozen before its first frame
+    assert (480, 640) in det._frozen
 
 
 def test_the_servo_detector_keeps_torch_to_the_loop_threads(random_weights: Path) -> None:
