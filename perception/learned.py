@@ -89,9 +89,14 @@ class LearnedDetector:
         if not self.freeze or key not in self._seen or len(self._frozen) >= FROZEN_SHAPES:
             self._seen.add(key)
             return self.model(x)
-        with warnings.catch_warnings():  # trace and freeze announce their deprecation (see FROZEN_SHAPES)
-            warnings.simplefilter("ignore", DeprecationWarning)
-            graph = torch.jit.freeze(torch.jit.trace(self.model, x))
+        try:
+            with warnings.catch_warnings():  # trace and freeze announce their deprecation (see FROZEN_SHAPES)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                graph = torch.jit.freeze(torch.jit.trace(self.model, x))
+        except (AttributeError, RuntimeError) as exc:  # a torch without TorchScript: eager from now on
+            warnings.warn(f"BerryNet runs eagerly: this torch could not freeze its graph ({exc})", stacklevel=2)
+            self.freeze = False
+            return self.model(x)
         self._frozen[key] = graph
         return graph(x)
 

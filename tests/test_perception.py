@@ -503,3 +503,17 @@ def test_ignored_boxes_are_neither_missed_nor_false() -> None:
     preds = {"a": [(0.9, _boxes((50, 50, 53, 53))[0]), (0.8, _boxes((0, 0, 10, 10))[0])]}
     assert average_precision(preds, truth).ap == pytest.approx(0.5)
     assert average_precision(preds, truth, ignore=ignore).ap == pytest.approx(1.0)
+
+
+def test_a_torch_that_cannot_freeze_runs_the_net_eagerly(random_weights: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_trace(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("no TorchScript here")
+
+    monkeypatch.setattr(torch.jit, "trace", no_trace)
+    det = LearnedDetector(random_weights, threshold=0.05)
+    image = np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    first = det.detect(image)
+    with pytest.warns(UserWarning, match="eagerly"):
+        second = det.detect(image)
+    assert not det.freeze and not det._frozen
+    assert [d.score for d in second] == pytest.approx([d.score for d in first])
