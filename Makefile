@@ -37,6 +37,7 @@ bench: setup
 	$(PY) bench/sim.py
 	$(PY) bench/detector.py
 	$(PY) bench/localization.py
+	$(PY) bench/planning.py
 	$(PY) bench/console.py
 
 clean:
