@@ -64,7 +64,7 @@ class PlanningConfig:
     of joint speed per m/s of tip speed (``ArmKinematics.translation_joint_gain``; 30 keeps 8 cm/s within three
     quarters of the Lite 6's 3.14 rad/s) is taken; when none of the first ``servo_line_alternatives`` + 1 does,
     the first of them, as without the check (the servo stops slowly, and berries at the edge of the workspace are
-    often reached anyway). inf turns the check off."""
+    often reached anyway). inf turns the check off. 60 gave the same 80.0 / 70.0% on simulated seeds 1 / 2."""
     servo_line_step_m: float = 0.01
     """Spacing of the IK solutions that follow the servo's line (on one simulated line the gain rose from 29 to 77
     rad/m in 1 cm)."""
