@@ -30,11 +30,11 @@ net, ``berrynet_small.pt``: 3.3 against 1.1), with the same outcomes."""
 FROZEN_SHAPES = 8
 """Input sizes per detector run by a traced, frozen graph (``torch.jit.freeze``), made the second time a size is
 seen (a camera stream; a one-off photo stays eager). Freezing pre-packs the convolutions' weights for oneDNN and
-fuses each ReLU and sum into its convolution; the eager model re-packs weights on every call. Measured on this
-machine's 2-core AMD EPYC (no AVX-512): 640x480 in 17 ms against 21, 320x240 in 5.8 against 10, the servo's
-160x120 on one thread in 2.4 against 4.0 (forward passes only); the outputs are identical. Tracing and freezing
-take 0.3-1.4 s per size, once per process. TorchScript is deprecated in favour of ``torch.compile``, which here
-took 21 s to compile and gained nothing."""
+fuses each ReLU and sum into its convolution; the eager model re-packs weights on every call. ``bench/detector.py``
+side by side on a 2-core AMD EPYC (no AVX-512), three runs: 7.0-7.5 ms against 8.4-9.6 at 320x240, 4.0-4.1
+against 5.2-5.8 at the servo's 160 px on one thread, 14.8-17.5 against 16.6-20.8 at 640x480; the boxes are the
+same. Tracing and freezing take 0.3-1.4 s per size, once per process (``prepare`` does it ahead of a stream).
+TorchScript is deprecated in favour of ``torch.compile``, which here took 21 s to compile and gained nothing."""
 DEFAULT_THRESHOLD = 0.3
 """Operating threshold on the heatmap score (the model card reports precision and recall there)."""
 
@@ -74,6 +74,8 @@ class LearnedDetector:
     def prepare(self, width_px: int, height_px: int) -> None:
         """Trace and freeze the graph for images of this size now, not at the stream's second frame."""
         w, h = input_size_for(width_px, height_px, self.max_side_px)
+        if not self.freeze or (h, w) in self._frozen:  # nothing to do, as when each new pipeline asks again
+            return
         x = torch.zeros((1, 3, h, w)).contiguous(memory_format=torch.channels_last)
         self._seen.add((h, w))
         with torch.inference_mode():

@@ -17,7 +17,7 @@ import numpy as np
 
 from robot.description import URDF_PATH
 from robot.model import ARM_JOINTS, Joint, RobotModel, origin_transform
-from robot.transforms import FloatArray, skew
+from robot.transforms import FloatArray, axis_angle_to_matrices
 
 CHAIN_INDEX: dict[str, int] = {
     "link1": 1, "link2": 2, "link3": 3, "link4": 4, "link5": 5, "link6": 5,
@@ -95,6 +95,7 @@ class CollisionModel:
         self.boxes = boxes
         self.margin_m = margin_m
         self._order = self._joint_order()
+        self._pairs = self._pair_list()
 
     @classmethod
     def from_urdf(
@@ -146,6 +147,29 @@ class CollisionModel:
             joints = rest
         return ordered
 
+    def _pair_list(self) -> list[tuple[int, int, bool]]:
+        """The parts that may collide, in a fixed order (ties name the first pair): (capsule index, capsule or box
+        index, whether the second is a box). Each moving capsule against the moving capsules after it at least
+        ``MIN_CHAIN_GAP`` apart in the chain, then the base's capsules, then the base's boxes, bar the neighbours
+        that touch by design."""
+        pairs = []
+        moving = [i for i, c in enumerate(self.capsules) if c.link in CHAIN_INDEX]
+        for k, i in enumerate(moving):
+            ci = self.capsules[i]
+            for j in moving[k + 1 :]:
+                if abs(CHAIN_INDEX[ci.link] - CHAIN_INDEX[self.capsules[j].link]) >= MIN_CHAIN_GAP:
+                    pairs.append((i, j, False))
+            for j, cj in enumerate(self.capsules):
+                if cj.link not in CHAIN_INDEX and ci.link not in NEIGHBOURS_OF_BASE.get(cj.link, ()):
+                    pairs.append((i, j, False))
+            for j, box in enumerate(self.boxes):
+                if ci.link not in NEIGHBOURS_OF_BASE.get(box.link, ()):
+                    pairs.append((i, j, True))
+        return pairs
+
+    def _pair_name(self, i: int, j: int, is_box: bool) -> tuple[str, str]:
+        return (self.capsules[i].link, (self.boxes[j] if is_box else self.capsules[j]).link)
+
     def link_poses(self, q_arm: FloatArray, q_other: dict[str, float] | None = None) -> dict[str, FloatArray]:
         q = dict(q_other or {})
         q.update(zip(ARM_JOINTS, (float(v) for v in q_arm), strict=True))
@@ -157,32 +181,24 @@ class CollisionModel:
     def check(self, q_arm: FloatArray, q_other: dict[str, float] | None = None) -> CollisionReport:
         """Closest approach between parts that may collide, at one configuration."""
         poses = self.link_poses(q_arm, q_other)
-        world = []
+        ends = []
         for c in self.capsules:
             R, t = poses[c.link][:3, :3], poses[c.link][:3, 3]
-            world.append((c, R @ c.a_m + t, R @ c.b_m + t))
+            ends.append((R @ c.a_m + t, R @ c.b_m + t))
+        box_poses = [poses[box.link] @ box.T_link_box for box in self.boxes]
         best, pair = np.inf, None
-        moving = [w for w in world if w[0].link in CHAIN_INDEX]
-        for i, (ci, ai, bi) in enumerate(moving):
-            for cj, aj, bj in moving[i + 1 :]:
-                if abs(CHAIN_INDEX[ci.link] - CHAIN_INDEX[cj.link]) < MIN_CHAIN_GAP:
-                    continue
-                d = _segment_distance(ai, bi, aj, bj) - ci.radius_m - cj.radius_m
-                if d < best:
-                    best, pair = d, (ci.link, cj.link)
-            for cj, aj, bj in world:
-                if cj.link in CHAIN_INDEX or ci.link in NEIGHBOURS_OF_BASE.get(cj.link, ()):
-                    continue
-                d = _segment_distance(ai, bi, aj, bj) - ci.radius_m - cj.radius_m
-                if d < best:
-                    best, pair = d, (ci.link, cj.link)
-            for box in self.boxes:
-                if ci.link in NEIGHBOURS_OF_BASE.get(box.link, ()):
-                    continue
-                d = _segment_box_distance(ai, bi, poses[box.link] @ box.T_link_box, box.half_extents_m) - ci.radius_m
-                if d < best:
-                    best, pair = d, (ci.link, box.link)
-        return CollisionReport(bool(best >= self.margin_m), float(best), pair)
+        for i, j, is_box in self._pairs:
+            ci = self.capsules[i]
+            if is_box:
+                box = self.boxes[j]
+                d = _segment_box_distance(*ends[i], box_poses[j], box.half_extents_m) - ci.radius_m
+            else:
+                d = _segment_distance(*ends[i], *ends[j]) - ci.radius_m - self.capsules[j].radius_m
+            if d < best:
+                best, pair = d, (i, j, is_box)
+        return CollisionReport(
+            bool(best >= self.margin_m), float(best), None if pair is None else self._pair_name(*pair)
+        )
 
     def check_path(
         self,
@@ -229,35 +245,24 @@ class CollisionModel:
                 poses[j.child] = poses[j.parent] @ _joint_transforms(j, Q[:, column[j.name]])
             else:
                 poses[j.child] = poses[j.parent] @ j.T_parent_child(fixed.get(j.name, 0.0))
-        world = []
+        ends = []
         for c in self.capsules:
             R, t = poses[c.link][:, :3, :3], poses[c.link][:, :3, 3]
-            world.append((c, R @ c.a_m + t, R @ c.b_m + t))
-        columns: list[FloatArray] = []
-        names: list[tuple[str, str]] = []
-        moving = [w for w in world if w[0].link in CHAIN_INDEX]
-        for i, (ci, ai, bi) in enumerate(moving):  # the pairs in ``check``'s order, so ties name the same pair
-            for cj, aj, bj in moving[i + 1 :]:
-                if abs(CHAIN_INDEX[ci.link] - CHAIN_INDEX[cj.link]) < MIN_CHAIN_GAP:
-                    continue
-                columns.append(_segment_distances(ai, bi, aj, bj) - ci.radius_m - cj.radius_m)
-                names.append((ci.link, cj.link))
-            for cj, aj, bj in world:
-                if cj.link in CHAIN_INDEX or ci.link in NEIGHBOURS_OF_BASE.get(cj.link, ()):
-                    continue
-                columns.append(_segment_distances(ai, bi, aj, bj) - ci.radius_m - cj.radius_m)
-                names.append((ci.link, cj.link))
-            for box in self.boxes:
-                if ci.link in NEIGHBOURS_OF_BASE.get(box.link, ()):
-                    continue
-                T_box = poses[box.link][0] @ box.T_link_box  # the base does not move with the arm
-                columns.append(_segment_box_distances(ai, bi, T_box, box.half_extents_m) - ci.radius_m)
-                names.append((ci.link, box.link))
-        if not columns:
+            ends.append((R @ c.a_m + t, R @ c.b_m + t))
+        box_poses = [poses[box.link][0] @ box.T_link_box for box in self.boxes]  # the base does not move with the arm
+        if not self._pairs:
             return np.full(n, np.inf), [None] * n
+        columns = []
+        for i, j, is_box in self._pairs:
+            ci = self.capsules[i]
+            if is_box:
+                box = self.boxes[j]
+                columns.append(_segment_box_distances(*ends[i], box_poses[j], box.half_extents_m) - ci.radius_m)
+            else:
+                columns.append(_segment_distances(*ends[i], *ends[j]) - ci.radius_m - self.capsules[j].radius_m)
         D = np.stack(columns, axis=1)
         k = np.argmin(D, axis=1)
-        return D[np.arange(n), k], [names[i] for i in k]
+        return D[np.arange(n), k], [self._pair_name(*self._pairs[i]) for i in k]
 
 
 def _joint_transforms(joint: Joint, q: FloatArray) -> FloatArray:
@@ -266,9 +271,7 @@ def _joint_transforms(joint: Joint, q: FloatArray) -> FloatArray:
     if joint.type == "prismatic":
         M[:, :3, 3] = q[:, None] * joint.axis
     else:
-        axis = np.asarray(joint.axis, float)
-        k = skew(axis / np.linalg.norm(axis))
-        M[:, :3, :3] = np.eye(3) + np.sin(q)[:, None, None] * k + (1.0 - np.cos(q))[:, None, None] * (k @ k)
+        M[:, :3, :3] = axis_angle_to_matrices(joint.axis, q)
     return joint.T_parent_joint @ M
 
 
@@ -292,9 +295,15 @@ def _segment_distances(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: Float
 
 
 def _segment_box_distances(a: FloatArray, b: FloatArray, T_box: FloatArray, half: FloatArray) -> FloatArray:
-    """``_segment_box_distance`` for N segments of one length (end points (N, 3)) against one box."""
-    n = max(2, int(np.ceil(np.linalg.norm(b[0] - a[0]) / 0.005)) + 1)
-    pts = a[:, None, :] + (b - a)[:, None, :] * np.linspace(0.0, 1.0, n)[None, :, None]
-    local = (pts - T_box[:3, 3]) @ T_box[:3, :3]
-    outside = np.maximum(np.abs(local) - half, 0.0)
-    return np.min(np.linalg.norm(outside, axis=2), axis=1)
+    """``_segment_box_distance`` for N segments (end points (N, 3)) against one box. The segments are one capsule
+    at N poses; rounding can still give them sample counts one apart, so each count is sampled as the scalar
+    version samples it."""
+    counts = np.maximum(2, np.ceil(np.linalg.norm(b - a, axis=1) / 0.005).astype(int) + 1)
+    out = np.empty(len(a))
+    for n in np.unique(counts):
+        rows = counts == n
+        pts = a[rows, None, :] + (b - a)[rows, None, :] * np.linspace(0.0, 1.0, n)[None, :, None]
+        local = (pts - T_box[:3, 3]) @ T_box[:3, :3]
+        outside = np.maximum(np.abs(local) - half, 0.0)
+        out[rows] = np.min(np.linalg.norm(outside, axis=2), axis=1)
+    return out

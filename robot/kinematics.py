@@ -14,7 +14,7 @@ from functools import cached_property
 import numpy as np
 
 from robot.model import ARM_JOINTS, RobotModel
-from robot.transforms import FloatArray, axis_angle_to_matrix, rotation_log
+from robot.transforms import FloatArray, axis_angle_to_matrices, axis_angle_to_matrix, rotation_log
 
 TIP_FRAME = "tip_camera_optical"
 GRASP_FRAME = "grasp_center"
@@ -410,13 +410,11 @@ def _diagnosed(q: FloatArray, pe: float, re: float, pe_pos: float, pe_free: floa
 def _joint_motions(axis: FloatArray, angles: FloatArray) -> FloatArray:
     """``_joint_motion`` for each of N angles: (N, 4, 4)."""
     M = np.broadcast_to(np.eye(4), (len(angles), 4, 4)).copy()
-    c, s = np.cos(angles), np.sin(angles)
     if axis[2] == 1.0:
+        c, s = np.cos(angles), np.sin(angles)
         M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = c, -s, s, c
     else:
-        k = np.asarray(axis, float) / np.linalg.norm(axis)
-        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-        M[:, :3, :3] = np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * (K @ K)
+        M[:, :3, :3] = axis_angle_to_matrices(axis, angles)
     return M
 
 

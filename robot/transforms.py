@@ -82,6 +82,16 @@ def axis_angle_to_matrix(axis: FloatArray, angle: float) -> FloatArray:
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
+def axis_angle_to_matrices(axis: FloatArray, angles: FloatArray) -> FloatArray:
+    """:func:`axis_angle_to_matrix` for one axis at each of N angles: (N, 3, 3), computed the same way."""
+    angles = np.asarray(angles, dtype=float)
+    n = float(np.linalg.norm(axis))
+    if n < 1e-12:
+        return np.broadcast_to(np.eye(3), (len(angles), 3, 3)).copy()
+    k = skew(np.asarray(axis, dtype=float) / n)
+    return np.eye(3) + np.sin(angles)[:, None, None] * k + (1.0 - np.cos(angles))[:, None, None] * (k @ k)
+
+
 def rotation_log(R: FloatArray) -> FloatArray:
     """Rotation vector (axis * angle) of R, the inverse of :func:`axis_angle_to_matrix`."""
     cos_theta = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)

@@ -73,6 +73,5 @@ def test_distances_along_a_path_match_the_check_at_each_configuration(model: Rob
     distances, pairs = cm.distances_many(Q, other)
     single = [cm.check(q, other) for q in Q]
     assert 10 < sum(r.free for r in single) < len(Q) - 10  # free and colliding configurations both
-    # Boxes are sampled every 5 mm along a capsule; rounding may move one sample: micrometres.
-    np.testing.assert_allclose(distances, [r.min_distance_m for r in single], atol=1e-5)
+    np.testing.assert_allclose(distances, [r.min_distance_m for r in single], atol=1e-9)  # the same, up to rounding
     assert pairs == [r.pair for r in single]
