@@ -237,18 +237,8 @@ class CollisionModel:
         """``check``'s closest approach and pair at each row of ``Q_arm`` (N, 6), computed as arrays."""
         Q = np.asarray(Q_arm, float).reshape(-1, 6)
         n = len(Q)
-        fixed = dict(q_other or {})
-        column = {name: i for i, name in enumerate(ARM_JOINTS)}
-        poses: dict[str, FloatArray] = {self.model.root: np.broadcast_to(np.eye(4), (n, 4, 4))}
-        for j in self._order:
-            if j.name in column and j.movable:
-                poses[j.child] = poses[j.parent] @ _joint_transforms(j, Q[:, column[j.name]])
-            else:
-                poses[j.child] = poses[j.parent] @ j.T_parent_child(fixed.get(j.name, 0.0))
-        ends = []
-        for c in self.capsules:
-            R, t = poses[c.link][:, :3, :3], poses[c.link][:, :3, 3]
-            ends.append((R @ c.a_m + t, R @ c.b_m + t))
+        poses = self._link_poses_many(Q, q_other)
+        ends = [self._ends(c, poses) for c in self.capsules]
         box_poses = [poses[box.link][0] @ box.T_link_box for box in self.boxes]  # the base does not move with the arm
         if not self._pairs:
             return np.full(n, np.inf), [None] * n
@@ -259,10 +249,35 @@ class CollisionModel:
                 box = self.boxes[j]
                 columns.append(_segment_box_distances(*ends[i], box_poses[j], box.half_extents_m) - ci.radius_m)
             else:
-                columns.append(_segment_distances(*ends[i], *ends[j]) - ci.radius_m - self.capsules[j].radius_m)
+                columns.append(segment_distances(*ends[i], *ends[j]) - ci.radius_m - self.capsules[j].radius_m)
         D = np.stack(columns, axis=1)
         k = np.argmin(D, axis=1)
         return D[np.arange(n), k], [self._pair_name(*self._pairs[i]) for i in k]
+
+    def capsule_ends_many(
+        self, Q_arm: FloatArray, q_other: dict[str, float] | None = None, links: tuple[str, ...] | None = None
+    ) -> list[tuple[Capsule, FloatArray, FloatArray]]:
+        """Each capsule (of ``links``, default all) with its end points in the base frame at every row of ``Q_arm``
+        (N, 6): (capsule, (N, 3), (N, 3))."""
+        poses = self._link_poses_many(np.asarray(Q_arm, float).reshape(-1, 6), q_other)
+        return [(c, *self._ends(c, poses)) for c in self.capsules if links is None or c.link in links]
+
+    def _link_poses_many(self, Q: FloatArray, q_other: dict[str, float] | None) -> dict[str, FloatArray]:
+        """Every link's pose at each row of ``Q`` (N, 6): (N, 4, 4) per link."""
+        fixed = dict(q_other or {})
+        column = {name: i for i, name in enumerate(ARM_JOINTS)}
+        poses: dict[str, FloatArray] = {self.model.root: np.broadcast_to(np.eye(4), (len(Q), 4, 4))}
+        for j in self._order:
+            if j.name in column and j.movable:
+                poses[j.child] = poses[j.parent] @ _joint_transforms(j, Q[:, column[j.name]])
+            else:
+                poses[j.child] = poses[j.parent] @ j.T_parent_child(fixed.get(j.name, 0.0))
+        return poses
+
+    @staticmethod
+    def _ends(c: Capsule, poses: dict[str, FloatArray]) -> tuple[FloatArray, FloatArray]:
+        R, t = poses[c.link][:, :3, :3], poses[c.link][:, :3, 3]
+        return R @ c.a_m + t, R @ c.b_m + t
 
 
 def _joint_transforms(joint: Joint, q: FloatArray) -> FloatArray:
@@ -275,7 +290,7 @@ def _joint_transforms(joint: Joint, q: FloatArray) -> FloatArray:
     return joint.T_parent_joint @ M
 
 
-def _segment_distances(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray) -> FloatArray:
+def segment_distances(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray) -> FloatArray:
     """``_segment_distance`` for N pairs of segments (each end point (N, 3))."""
     d1, d2, r = q1 - p1, q2 - p2, p1 - p2
     a, e = np.einsum("ni,ni->n", d1, d1), np.einsum("ni,ni->n", d2, d2)

@@ -272,6 +272,7 @@ class Pipeline:
         plan = self.planner.plan(
             berry.id, p, self._camera_position(), self.backend.arm.joint_state().positions_rad, offset_m,
             obstacles_m=self.obstacles.near(p, reach), berry_radius_m=berry.radius_m,
+            known_berries_m=self._other_berries(berry),
         )  # fmt: skip
         self.plans[plan.id] = plan
         self.current_plan = plan
@@ -285,6 +286,19 @@ class Pipeline:
         else:
             self._enter(State.SELECT, f"no plan: {plan.reason}: {plan.detail}")
         return plan
+
+    def _other_berries(self, berry: BerryEstimate) -> FloatArray:
+        """Centres of the scanned berries whose stalks the arm keeps off: all but the target and those on its truss
+        (within ``stalk_exclusion_m`` of its scanned position; the planner also leaves out those near the point it
+        plans for, which an override may have moved)."""
+        near = self.planner.config.stalk_exclusion_m
+        return np.array(
+            [
+                b.p_base_m
+                for b in self.berries.all()
+                if b.id != berry.id and float(np.linalg.norm(b.p_base_m - berry.p_base_m)) > near
+            ]
+        ).reshape(-1, 3)
 
     def _camera_position(self) -> FloatArray:
         """Where the base camera was when it saw the berries: the centre of its pan-tilt sweep is close enough

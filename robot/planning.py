@@ -28,6 +28,7 @@ from robot.clearance import corridor_hits, hand_capsules
 from robot.collision import CollisionModel
 from robot.kinematics import GRASP_FRAME, TIP_FRAME, ArmKinematics, IKOptions, IKResult, Unreachable
 from robot.outcomes import FailureCause
+from robot.stalks import Stalks, arm_clearance_m, joint_path, stalks_above
 from robot.transforms import FloatArray
 
 
@@ -72,6 +73,20 @@ class PlanningConfig:
     """How far past the grasp pose the line is followed (the berry may sit deeper than its estimate)."""
     servo_line_alternatives: int = 4
     """How many more candidates whose lines near a singularity are tried before the first of them is taken."""
+    avoid_stalks: bool = True
+    """Keep the arm off the stalks the scan's berries imply (``robot/stalks.py``): a candidate whose forearm, wrist
+    or hand comes within ``stalk_margin_m`` of one, on the motion to the initial pose or along the servo's line, is
+    passed over for the next; when every candidate does, they are taken in the usual order. Simulated `base` runs
+    (2026-12-18), seeds 1 / 2 / 3: 35 / 30 / 31 of 40 against 32 / 28 / 30 without."""
+    stalk_rise_m: float = 0.035
+    """How far above a berry's centre its stalks reach: its radius (10-15 mm) and pedicel (12-20 mm) up to the
+    rachis, which runs through that height."""
+    stalk_radius_m: float = 0.004
+    """A stalk's radius (peduncles are 2 mm; the rest is the slack for where exactly the stalk runs)."""
+    stalk_exclusion_m: float = 0.05
+    """Berries this close to the target are on its own truss and not kept out of (the fingers reach in there)."""
+    stalk_margin_m: float = 0.003
+    """The gap kept between the arm's surface and a stalk's."""
     speed_scale: float = 1.0
     """Joint motions to the initial pose at this share of the Lite 6's limits (the TCP cap still applies)."""
     ik: IKOptions = field(default_factory=lambda: IKOptions(restarts=1, max_iterations=120))
@@ -141,6 +156,23 @@ class ApproachPlan:
         }
 
 
+@dataclass(frozen=True)
+class _Candidate:
+    """A candidate approach that passed the IK and self-collision checks."""
+
+    key: tuple[float, float, bool]  # (yaw, angle change, flipped): the try it came from
+    yaw: float
+    plane: ApproachPlane
+    angle: float
+    flipped: bool
+    T_tip: FloatArray
+    T_grasp: FloatArray
+    q_start: FloatArray
+    q_grasp: FloatArray
+    q_standoff: FloatArray | None
+    min_clearance_m: float
+
+
 STANDOFF_MAX_JOINT_STEP_RAD = 0.6
 """A waypoint whose joints differ more than this from the initial pose's is on another branch: skipped."""
 
@@ -187,9 +219,11 @@ class Planner:
         q_other: dict[str, float] | None = None,
         obstacles_m: FloatArray | None = None,
         berry_radius_m: float = 0.0125,
+        known_berries_m: FloatArray | None = None,
     ) -> ApproachPlan:
         """The approach to a berry, or an unreachable plan that says why. ``obstacles_m`` (N x 3, base frame):
-        surfaces the scan saw near the berry, to rank the candidate approaches by clearance."""
+        surfaces the scan saw near the berry, to rank the candidate approaches by clearance; ``known_berries_m``
+        (N x 3): the centres of the berries the scan found, whose stalks the arm keeps off (``avoid_stalks``)."""
         p = np.asarray(p_base_berry_m, float)
         offset = self.config.offset_m if offset_m is None else offset_m
         angle0, inside = self.calibration.angle_at(p)
@@ -227,7 +261,13 @@ class Planner:
 
         if cloud is not None and cfg.rank_by_clearance:  # a stable sort: the calibrated angle first among equals
             tries.sort(key=lambda t: clutter_of(t) // max(cfg.clearance_bucket_points, 1))
+        stalks = None
+        if cfg.avoid_stalks and known_berries_m is not None and len(known_berries_m) > 0:
+            stalks = stalks_above(
+                known_berries_m, p, cfg.stalk_rise_m, cfg.stalk_radius_m, cfg.stalk_exclusion_m
+            )  # fmt: skip
         fallback: ApproachPlan | None = None
+        near_stalks: list[_Candidate] = []
         near_singular = 0
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
         starts: dict[int, IKResult] = {}
@@ -244,6 +284,21 @@ class Planner:
                 T_grasps = np.array([candidate(tries[i])[3] for i in ok])
                 seeds = np.array([starts[i].q for i in ok])
                 grasps.update(zip(ok, self.kinematics.ik_many(T_grasps, seeds, cfg.ik), strict=True))
+
+        def propose(c: _Candidate, note: str) -> ApproachPlan:
+            hits = None if cloud is None else clutter_of(c.key)
+            gain = self._servo_line_gain(c.T_tip, c.T_grasp, c.q_start)
+            return ApproachPlan(
+                self.new_id(), berry_id, p, "proposed", None,
+                f"angle {math.degrees(c.angle):.0f} deg"
+                + (f", turned {math.degrees(c.yaw):+.0f} deg from the camera's plane" if c.yaw else "")
+                + ("" if inside else " (outside the calibration)")
+                + ("" if hits is None else f", {hits} scan points in the hand's way")
+                + note
+                + ("" if gain <= cfg.servo_line_max_gain else ", its servo line nears a singularity"),
+                c.plane, c.angle, c.flipped, offset, inside, c.T_tip, c.q_start, c.q_grasp,
+                c.min_clearance_m, hits, c.q_standoff, gain,
+            )  # fmt: skip
 
         for k, (yaw, da, flipped) in enumerate(tries):
             plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
@@ -269,24 +324,28 @@ class Planner:
             if not end.free:
                 causes.append((FailureCause.PLANNING_FAILURE, f"servo towards the berry: {end.pair} would collide"))
                 continue
-            hits = None if cloud is None else clutter_of((yaw, da, flipped))
-            gain = self._servo_line_gain(T_tip, T_grasp, start.q)
-            plan = ApproachPlan(
-                self.new_id(), berry_id, p, "proposed", None,
-                f"angle {math.degrees(angle):.0f} deg"
-                + (f", turned {math.degrees(yaw):+.0f} deg from the camera's plane" if yaw else "")
-                + ("" if inside else " (outside the calibration)")
-                + ("" if hits is None else f", {hits} scan points in the hand's way")
-                + ("" if gain <= cfg.servo_line_max_gain else ", its servo line nears a singularity"),
-                plane, angle, flipped, offset, inside, T_tip, start.q, grasp.q,
-                min(path.min_distance_m, end.min_distance_m), hits, q_standoff, gain,
+            found = _Candidate(
+                (yaw, da, flipped), yaw, plane, angle, flipped, T_tip, T_grasp, start.q, grasp.q, q_standoff,
+                min(path.min_distance_m, end.min_distance_m),
             )  # fmt: skip
-            if gain <= cfg.servo_line_max_gain:
+            if stalks is not None and self._near_stalks(found, q_now, stalks, q_other):
+                near_stalks.append(found)
+                continue
+            plan = propose(found, "")
+            if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
                 return plan
             fallback = fallback or plan
             near_singular += 1
             if near_singular > cfg.servo_line_alternatives:
                 break
+        if fallback is None and near_stalks:  # every candidate passes a stalk: take them in order, as without
+            for n, found in enumerate(near_stalks):
+                plan = propose(found, ", near a scanned berry's stalk (every candidate is)")
+                if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
+                    return plan
+                fallback = fallback or plan
+                if n >= cfg.servo_line_alternatives:
+                    break
         if fallback is not None:  # every good candidate's line nears a singularity: the first of them, as before
             return fallback
         # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
@@ -294,6 +353,13 @@ class Planner:
         collided = [(c, d) for c, d in causes if "would collide" in d]
         cause, detail = (collided or causes or [(FailureCause.WORKSPACE_LIMIT, "no candidate pose reachable")])[0]
         return self._unreachable(berry_id, p, base_plane, angle0, flip0, offset, inside, cause, detail)
+
+    def _near_stalks(self, c: _Candidate, q_now: FloatArray, stalks: Stalks, q_other: dict[str, float] | None) -> bool:
+        """Whether the arm comes within the margin of a stalk on the way to the candidate's initial pose (from the
+        standoff waypoint when there is one) or along its servo line (its joint-space chord, sampled finely)."""
+        q_from = q_now if c.q_standoff is None else c.q_standoff
+        Q = np.concatenate([joint_path(q_from, c.q_start, 0.05), joint_path(c.q_start, c.q_grasp, 0.02)])
+        return arm_clearance_m(self.collisions, Q, stalks, q_other=q_other) < self.config.stalk_margin_m
 
     def _servo_line_gain(self, T_start: FloatArray, T_grasp: FloatArray, q_start: FloatArray) -> float:
         """The largest ``translation_joint_gain`` on the servo's line, following it from ``q_start`` by inverse

@@ -1,0 +1,105 @@
+"""Stalks implied by the scan's berries, and the planner keeping the arm off them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robot.calibration import load as load_calibration
+from robot.collision import CollisionModel, _segment_distance
+from robot.kinematics import ArmKinematics
+from robot.planning import Planner, PlanningConfig
+from robot.stalks import ARM_LINKS, Stalks, arm_clearance_m, joint_path, stalks_above
+
+BERRY = np.array([0.05, 0.48, 0.55])  # as in tests/test_planning.py: in front of the arm, inside the calibration
+CAMERA = np.array([0.0, 0.0, 0.6])
+Q0 = np.array([1.57079633, -0.7, 0.6, 0.0, 1.3, 0.0])
+
+
+@pytest.fixture(scope="module")
+def collisions(kin: ArmKinematics) -> CollisionModel:
+    return CollisionModel.from_urdf(kin.model)
+
+
+def planner(kin: ArmKinematics, collisions: CollisionModel, **config: float | bool) -> Planner:
+    return Planner(kin, load_calibration(), collisions, PlanningConfig(**config))  # type: ignore[arg-type]
+
+
+def test_each_berry_away_from_the_target_stands_for_a_stalk_above_it() -> None:
+    target = np.array([0.0, 0.5, 0.5])
+    berries = list(target + np.array([[0.03, 0.0, 0.0], [0.0, 0.0, -0.12], [0.09, -0.02, 0.01]]))
+    stalks = stalks_above(berries, target, rise_m=0.035, radius_m=0.004, exclude_within_m=0.05)
+    assert len(stalks) == 2  # the neighbour 3 cm away is on the target's own truss
+    np.testing.assert_allclose(stalks.p0_m, [berries[1], berries[2]])
+    np.testing.assert_allclose(stalks.p1_m - stalks.p0_m, [[0, 0, 0.035]] * 2)
+    assert len(stalks_above([], target, 0.035, 0.004, 0.05)) == 0
+
+
+def test_capsule_ends_follow_the_link_poses(collisions: CollisionModel) -> None:
+    rng = np.random.default_rng(3)
+    Q = Q0 + rng.uniform(-0.5, 0.5, (5, 6))
+    for capsule, a, b in collisions.capsule_ends_many(Q, links=ARM_LINKS):
+        assert capsule.link in ARM_LINKS
+        for q, a_q, b_q in zip(Q, a, b, strict=True):
+            T = collisions.link_poses(q)[capsule.link]
+            np.testing.assert_allclose(a_q, T[:3, :3] @ capsule.a_m + T[:3, 3], atol=1e-12)
+            np.testing.assert_allclose(b_q, T[:3, :3] @ capsule.b_m + T[:3, 3], atol=1e-12)
+
+
+def test_arm_clearance_is_the_smallest_surface_gap_over_the_path(collisions: CollisionModel) -> None:
+    rng = np.random.default_rng(7)
+    stalks = Stalks(rng.uniform([-0.2, 0.3, 0.3], [0.2, 0.6, 0.7], (6, 3)), np.zeros((6, 3)), 0.004)
+    stalks = Stalks(stalks.p0_m, stalks.p0_m + np.array([0.0, 0.0, 0.035]), 0.004)
+    Q = joint_path(Q0, Q0 + np.array([0.4, 0.5, -0.3, 0.2, -0.4, 0.3]), 0.1)
+    expected = min(
+        _segment_distance(
+            collisions.link_poses(q)[c.link][:3, :3] @ c.a_m + collisions.link_poses(q)[c.link][:3, 3],
+            collisions.link_poses(q)[c.link][:3, :3] @ c.b_m + collisions.link_poses(q)[c.link][:3, 3],
+            p0, p1,
+        )
+        - c.radius_m - stalks.radius_m
+        for q in Q
+        for c in collisions.capsules
+        if c.link in ARM_LINKS
+        for p0, p1 in zip(stalks.p0_m, stalks.p1_m, strict=True)
+    )  # fmt: skip
+    assert arm_clearance_m(collisions, Q, stalks) == pytest.approx(expected, abs=1e-12)
+    assert arm_clearance_m(collisions, Q, Stalks(np.zeros((0, 3)), np.zeros((0, 3)), 0.004)) == np.inf
+
+
+def test_joint_path_samples_every_joint_finely_enough() -> None:
+    Q = joint_path(Q0, Q0 + np.array([0.0, 0.23, 0.0, -0.1, 0.0, 0.0]), 0.05)
+    np.testing.assert_allclose(Q[[0, -1]], [Q0, Q0 + np.array([0.0, 0.23, 0.0, -0.1, 0.0, 0.0])])
+    assert np.max(np.abs(np.diff(Q, axis=0))) <= 0.05 + 1e-12
+
+
+def test_the_planner_passes_over_a_candidate_through_a_stalk(kin: ArmKinematics, collisions: CollisionModel) -> None:
+    plain = planner(kin, collisions).plan("b", BERRY, CAMERA, Q0)
+    assert plain.ok and plain.q_rad is not None and plain.q_grasp_rad is not None
+    # A berry whose stalk runs through the wrist of the first candidate at its initial pose.
+    wrist = next(iter(collisions.capsule_ends_many(plain.q_rad, links=("link6",))))
+    p_wrist = (wrist[1][0] + wrist[2][0]) / 2
+    other = p_wrist - np.array([0.0, 0.0, 0.02])
+    assert np.linalg.norm(other - BERRY) > 0.05
+    avoiding = planner(kin, collisions).plan("b", BERRY, CAMERA, Q0, known_berries_m=np.array([other]))
+    assert avoiding.ok and avoiding.q_rad is not None and avoiding.q_grasp_rad is not None
+    assert (avoiding.angle_rad, avoiding.flipped, avoiding.detail) != (plain.angle_rad, plain.flipped, plain.detail)
+    stalk = stalks_above([other], BERRY, 0.035, 0.004, 0.05)
+    move, line = joint_path(Q0, avoiding.q_rad, 0.05), joint_path(avoiding.q_rad, avoiding.q_grasp_rad, 0.02)
+    path = np.concatenate([move, line])
+    assert arm_clearance_m(collisions, path, stalk) >= PlanningConfig().stalk_margin_m
+    # Turned off, the stalk changes nothing.
+    off = planner(kin, collisions, avoid_stalks=False).plan("b", BERRY, CAMERA, Q0, known_berries_m=np.array([other]))
+    np.testing.assert_allclose(off.q_rad, plain.q_rad)
+
+
+def test_when_every_candidate_passes_a_stalk_the_usual_one_stands_and_says_so(
+    kin: ArmKinematics, collisions: CollisionModel
+) -> None:
+    plain = planner(kin, collisions).plan("b", BERRY, CAMERA, Q0)
+    # Stalks so thick that every approach to the berry passes one.
+    everywhere = planner(kin, collisions, stalk_radius_m=0.3)
+    plan = everywhere.plan("b", BERRY, CAMERA, Q0, known_berries_m=np.array([BERRY + np.array([0.0, -0.1, 0.0])]))
+    assert plan.ok and "near a scanned berry's stalk (every candidate is)" in plan.detail
+    assert (plan.angle_rad, plan.flipped) == (plain.angle_rad, plain.flipped)
+    np.testing.assert_allclose(plan.q_rad, plain.q_rad)
