@@ -80,7 +80,8 @@ class PlanningConfig:
     (2026-12-18), seeds 1 / 2 / 3: 35 / 30 / 31 of 40 against 32 / 28 / 30 without."""
     stalk_rise_m: float = 0.035
     """How far above a berry's centre its stalks reach: its radius (10-15 mm) and pedicel (12-20 mm) up to the
-    rachis, which runs through that height."""
+    rachis, which runs through that height. Not tuned: 0.025 m, and 0.045 m with a 5 mm margin, each reached 95
+    of the 120 simulated berries above (35 / 30 / 30)."""
     stalk_radius_m: float = 0.004
     """A stalk's radius (peduncles are 2 mm; the rest is the slack for where exactly the stalk runs)."""
     stalk_exclusion_m: float = 0.05
@@ -117,6 +118,10 @@ class ApproachPlan:
     servo_line_gain: float | None = None
     """The largest joint speed per tip speed (rad/m) on the servo's line (``Planner._servo_line_gain``; inf where
     the arm cannot follow the line at fixed orientation; 0 with the check off)."""
+    stalks_m: FloatArray | None = None
+    """(M, 2, 3): the stalks the planner kept the arm off (``robot/stalks.py``), for the viewer; None: none given."""
+    clear_of_stalks: bool | None = None
+    """Whether the arm keeps off them (False: every candidate passed one, this is the usual first)."""
 
     @property
     def ok(self) -> bool:
@@ -153,12 +158,14 @@ class ApproachPlan:
             "servo_line_gain": None
             if self.servo_line_gain is None or math.isinf(self.servo_line_gain)
             else round(self.servo_line_gain, 1),
+            "stalks_m": arr(self.stalks_m),
+            "clear_of_stalks": self.clear_of_stalks,
         }
 
 
 @dataclass(frozen=True)
 class _Candidate:
-    """A candidate approach that passed the IK and self-collision checks."""
+    """A candidate approach whose initial and grasp poses have IK solutions."""
 
     key: tuple[float, float, bool]  # (yaw, angle change, flipped): the try it came from
     yaw: float
@@ -170,7 +177,8 @@ class _Candidate:
     q_start: FloatArray
     q_grasp: FloatArray
     q_standoff: FloatArray | None
-    min_clearance_m: float
+    min_clearance_m: float | None = None
+    """The closest the arm comes to itself on both paths, once they are checked."""
 
 
 STANDOFF_MAX_JOINT_STEP_RAD = 0.6
@@ -285,10 +293,24 @@ class Planner:
                 seeds = np.array([starts[i].q for i in ok])
                 grasps.update(zip(ok, self.kinematics.ik_many(T_grasps, seeds, cfg.ik), strict=True))
 
-        def propose(c: _Candidate, note: str) -> ApproachPlan:
+        def paths_checked(c: _Candidate) -> _Candidate | None:
+            """The candidate with its clearance when the joint paths to its initial pose and along its servo line
+            keep clear of the robot itself, else None (and the cause noted)."""
+            path = self.collisions.check_path(q_now if c.q_standoff is None else c.q_standoff, c.q_start, q_other)
+            if not path.free:
+                causes.append((FailureCause.PLANNING_FAILURE, f"path to the initial pose: {path.pair} would collide"))
+                return None
+            end = self.collisions.check_path(c.q_start, c.q_grasp, q_other)
+            if not end.free:
+                causes.append((FailureCause.PLANNING_FAILURE, f"servo towards the berry: {end.pair} would collide"))
+                return None
+            return replace(c, min_clearance_m=min(path.min_distance_m, end.min_distance_m))
+
+        def propose(c: _Candidate, clear: bool) -> ApproachPlan:
             hits = None if cloud is None else clutter_of(c.key)
             gain = self._servo_line_gain(c.T_tip, c.T_grasp, c.q_start)
-            return ApproachPlan(
+            note = "" if clear else ", near a scanned berry's stalk (every candidate is)"
+            plan = ApproachPlan(
                 self.new_id(), berry_id, p, "proposed", None,
                 f"angle {math.degrees(c.angle):.0f} deg"
                 + (f", turned {math.degrees(c.yaw):+.0f} deg from the camera's plane" if c.yaw else "")
@@ -299,6 +321,9 @@ class Planner:
                 c.plane, c.angle, c.flipped, offset, inside, c.T_tip, c.q_start, c.q_grasp,
                 c.min_clearance_m, hits, c.q_standoff, gain,
             )  # fmt: skip
+            if stalks is not None:
+                plan.stalks_m, plan.clear_of_stalks = np.stack([stalks.p0_m, stalks.p1_m], axis=1), clear
+            return plan
 
         for k, (yaw, da, flipped) in enumerate(tries):
             plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
@@ -316,22 +341,16 @@ class Planner:
                 causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
                 continue
             q_standoff = self._standoff(plane, p, angle, offset, flipped, start.q, q_now, q_other)
-            path = self.collisions.check_path(q_now if q_standoff is None else q_standoff, start.q, q_other)
-            if not path.free:
-                causes.append((FailureCause.PLANNING_FAILURE, f"path to the initial pose: {path.pair} would collide"))
-                continue
-            end = self.collisions.check_path(start.q, grasp.q, q_other)
-            if not end.free:
-                causes.append((FailureCause.PLANNING_FAILURE, f"servo towards the berry: {end.pair} would collide"))
-                continue
-            found = _Candidate(
-                (yaw, da, flipped), yaw, plane, angle, flipped, T_tip, T_grasp, start.q, grasp.q, q_standoff,
-                min(path.min_distance_m, end.min_distance_m),
+            pending = _Candidate(
+                (yaw, da, flipped), yaw, plane, angle, flipped, T_tip, T_grasp, start.q, grasp.q, q_standoff
             )  # fmt: skip
-            if stalks is not None and self._near_stalks(found, q_now, stalks, q_other):
-                near_stalks.append(found)
+            if stalks is not None and self._near_stalks(pending, q_now, stalks, q_other):
+                near_stalks.append(pending)  # its paths are checked only if every candidate passes a stalk
                 continue
-            plan = propose(found, "")
+            found = paths_checked(pending)
+            if found is None:
+                continue
+            plan = propose(found, True)
             if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
                 return plan
             fallback = fallback or plan
@@ -339,12 +358,17 @@ class Planner:
             if near_singular > cfg.servo_line_alternatives:
                 break
         if fallback is None and near_stalks:  # every candidate passes a stalk: take them in order, as without
-            for n, found in enumerate(near_stalks):
-                plan = propose(found, ", near a scanned berry's stalk (every candidate is)")
+            near_singular = 0
+            for pending in near_stalks:
+                found = paths_checked(pending)
+                if found is None:
+                    continue
+                plan = propose(found, False)
                 if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
                     return plan
                 fallback = fallback or plan
-                if n >= cfg.servo_line_alternatives:
+                near_singular += 1
+                if near_singular > cfg.servo_line_alternatives:
                     break
         if fallback is not None:  # every good candidate's line nears a singularity: the first of them, as before
             return fallback

@@ -156,6 +156,14 @@ class ConsoleScene:
             scene.add_line_segments(
                 "/plan/line", np.asarray(line, np.float32)[None], colors=(255, 230, 60), thickness=0.004
             )
+        stalks = plan.get("stalks_m")
+        if stalks:
+            # The stalks the planner kept the arm off (robot/stalks.py): magenta (the cloud is green), or orange
+            # when every candidate passed one and this plan is the usual first.
+            color = (220, 60, 200) if plan.get("clear_of_stalks") else (255, 140, 30)
+            scene.add_line_segments("/plan/stalks", np.asarray(stalks, np.float32), colors=color, thickness=0.004)
+        else:
+            scene.remove_by_name("/plan/stalks")
         if q_named is not None:
             if self._ghost is None:
                 self._ghost = ViserUrdf(
@@ -166,7 +174,7 @@ class ConsoleScene:
     def clear_plan(self) -> None:
         # Removing the ghost's root takes all under it (ViserUrdf.remove() would leave its root frames behind).
         self._ghost = None
-        for name in ("/plan/ghost", "/plan/plane", "/plan/plane_edge", "/plan/line"):
+        for name in ("/plan/ghost", "/plan/plane", "/plan/plane_edge", "/plan/line", "/plan/stalks"):
             self.server.scene.remove_by_name(name)
 
     def show_tip_frustum(self, T_base_tip: FloatArray, image: np.ndarray, hfov_rad: float) -> None:

@@ -46,10 +46,15 @@ def test_a_plan_shows_its_plane_line_and_ghost_until_cleared() -> None:
             "status": "proposed",
             "plane_polygon_m": [[0.3, -0.1, 0.2], [0.3, 0.1, 0.2], [0.3, 0.1, 0.5], [0.3, -0.1, 0.5]],
             "approach_line_m": [[0.2, 0.0, 0.3], [0.3, 0.0, 0.35]],
+            "stalks_m": [[[0.1, 0.4, 0.5], [0.1, 0.4, 0.535]]],
+            "clear_of_stalks": True,
         }
         names = server.scene._handle_from_node_name
         scene.show_plan(plan, dict.fromkeys(scene._joint_names, 0.0))
-        assert {"/plan/plane", "/plan/plane_edge", "/plan/line"} <= set(names)
+        assert {"/plan/plane", "/plan/plane_edge", "/plan/line", "/plan/stalks"} <= set(names)
+        scene.show_plan({**plan, "stalks_m": None}, None)  # a plan without stalks leaves none from the last
+        assert "/plan/stalks" not in names
+        scene.show_plan(plan, None)
         assert any(n.startswith("/plan/ghost/") for n in names)
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # viser warns when a node is removed twice

@@ -88,6 +88,10 @@ def test_the_planner_passes_over_a_candidate_through_a_stalk(kin: ArmKinematics,
     move, line = joint_path(Q0, avoiding.q_rad, 0.05), joint_path(avoiding.q_rad, avoiding.q_grasp_rad, 0.02)
     path = np.concatenate([move, line])
     assert arm_clearance_m(collisions, path, stalk) >= PlanningConfig().stalk_margin_m
+    shown = avoiding.as_dict()  # for the viewer: the stalk kept clear of
+    assert shown["clear_of_stalks"] is True
+    np.testing.assert_allclose(shown["stalks_m"], [[other, other + np.array([0.0, 0.0, 0.035])]], atol=1e-5)
+    assert plain.as_dict()["stalks_m"] is None
     # Turned off, the stalk changes nothing.
     off = planner(kin, collisions, avoid_stalks=False).plan("b", BERRY, CAMERA, Q0, known_berries_m=np.array([other]))
     np.testing.assert_allclose(off.q_rad, plain.q_rad)
@@ -101,5 +105,6 @@ def test_when_every_candidate_passes_a_stalk_the_usual_one_stands_and_says_so(
     everywhere = planner(kin, collisions, stalk_radius_m=0.3)
     plan = everywhere.plan("b", BERRY, CAMERA, Q0, known_berries_m=np.array([BERRY + np.array([0.0, -0.1, 0.0])]))
     assert plan.ok and "near a scanned berry's stalk (every candidate is)" in plan.detail
+    assert plan.clear_of_stalks is False
     assert (plan.angle_rad, plan.flipped) == (plain.angle_rad, plain.flipped)
     np.testing.assert_allclose(plan.q_rad, plain.q_rad)
