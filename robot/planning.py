@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -276,7 +277,6 @@ class Planner:
             )  # fmt: skip
         fallback: ApproachPlan | None = None
         near_stalks: list[_Candidate] = []
-        near_singular = 0
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
         starts: dict[int, IKResult] = {}
         grasps: dict[int, IKResult] = {}
@@ -325,53 +325,51 @@ class Planner:
                 plan.stalks_m, plan.clear_of_stalks = np.stack([stalks.p0_m, stalks.p1_m], axis=1), clear
             return plan
 
-        for k, (yaw, da, flipped) in enumerate(tries):
-            plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
-            if k > 0 and not starts:
-                solve_alternatives()
-            start = self.kinematics.ik(T_tip, q_now, cfg.ik) if k == 0 else starts[k]
-            if not start.ok:
-                assert start.reason is not None
-                if k == 0:  # undiagnosed alternatives would only say "no solution"
-                    causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
-                continue
-            grasp = self.solve_pose(T_grasp, start.q) if k == 0 else grasps[k]
-            if not grasp.ok:
-                assert grasp.reason is not None
-                causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
-                continue
-            q_standoff = self._standoff(plane, p, angle, offset, flipped, start.q, q_now, q_other)
-            pending = _Candidate(
-                (yaw, da, flipped), yaw, plane, angle, flipped, T_tip, T_grasp, start.q, grasp.q, q_standoff
-            )  # fmt: skip
-            if stalks is not None and self._near_stalks(pending, q_now, stalks, q_other):
-                near_stalks.append(pending)  # its paths are checked only if every candidate passes a stalk
-                continue
-            found = paths_checked(pending)
-            if found is None:
-                continue
-            plan = propose(found, True)
-            if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
-                return plan
-            fallback = fallback or plan
-            near_singular += 1
-            if near_singular > cfg.servo_line_alternatives:
-                break
-        if fallback is None and near_stalks:  # every candidate passes a stalk: take them in order, as without
-            near_singular = 0
+        def first_pass() -> Iterator[_Candidate]:
+            """The candidates that pass every check, in order; those near a stalk are set aside."""
+            for k, (yaw, da, flipped) in enumerate(tries):
+                plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
+                if k > 0 and not starts:
+                    solve_alternatives()
+                start = self.kinematics.ik(T_tip, q_now, cfg.ik) if k == 0 else starts[k]
+                if not start.ok:
+                    assert start.reason is not None
+                    if k == 0:  # undiagnosed alternatives would only say "no solution"
+                        causes.append((_IK_CAUSE[start.reason], f"initial pose: {start.detail or start.reason.value}"))
+                    continue
+                grasp = self.solve_pose(T_grasp, start.q) if k == 0 else grasps[k]
+                if not grasp.ok:
+                    assert grasp.reason is not None
+                    causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
+                    continue
+                q_standoff = self._standoff(plane, p, angle, offset, flipped, start.q, q_now, q_other)
+                pending = _Candidate(
+                    (yaw, da, flipped), yaw, plane, angle, flipped, T_tip, T_grasp, start.q, grasp.q, q_standoff
+                )  # fmt: skip
+                if stalks is not None and self._near_stalks(pending, q_now, stalks, q_other):
+                    near_stalks.append(pending)  # its paths are checked only if every candidate passes a stalk
+                    continue
+                found = paths_checked(pending)
+                if found is not None:
+                    yield found
+
+        def second_pass() -> Iterator[_Candidate]:
+            """When every candidate passes a stalk: those set aside, in order, as without the stalks."""
             for pending in near_stalks:
                 found = paths_checked(pending)
-                if found is None:
-                    continue
-                plan = propose(found, False)
+                if found is not None:
+                    yield found
+
+        for clear, found_in_order in ((True, first_pass()), (False, second_pass())):
+            for near_singular, found in enumerate(found_in_order, start=1):
+                plan = propose(found, clear)
                 if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
                     return plan
                 fallback = fallback or plan
-                near_singular += 1
                 if near_singular > cfg.servo_line_alternatives:
                     break
-        if fallback is not None:  # every good candidate's line nears a singularity: the first of them, as before
-            return fallback
+            if fallback is not None:  # every good candidate's line nears a singularity: the first of them, as before
+                return fallback
         # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
         # the calibrated pose was out of reach.
         collided = [(c, d) for c, d in causes if "would collide" in d]
