@@ -84,7 +84,8 @@ class PlanningConfig:
     rachis, which runs through that height. Not tuned: 0.025 m, and 0.045 m with a 5 mm margin, each reached 95
     of the 120 simulated berries above (35 / 30 / 30)."""
     stalk_radius_m: float = 0.004
-    """A stalk's radius (peduncles are 2 mm; the rest is the slack for where exactly the stalk runs)."""
+    """A stalk's radius (peduncles are 2 mm; the rest is the slack for where exactly the stalk runs). As thick as a
+    berry (12.5 mm) it reached 92 of the 120 simulated berries against 96: fewer candidates stay clear."""
     stalk_exclusion_m: float = 0.05
     """Berries this close to the target are on its own truss and not kept out of (the fingers reach in there)."""
     stalk_margin_m: float = 0.003
