@@ -13,6 +13,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
@@ -43,7 +44,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     seed = np.array([np.pi / 2, -0.7, 0.6, 0.0, 1.3, 0.0])
     opts = PlanningConfig().ik
-    quick = IKOptions(**{**opts.__dict__, "diagnose": False})
+    quick = replace(opts, diagnose=False)
     rows = []
     agree = []
 

@@ -213,10 +213,9 @@ class CollisionModel:
         ``leaving``: the start may lie inside the margin, not touching (where a servo under the canopy can leave
         the elbow), if the clearance only grows until the path is outside the margin; from there on, the margin
         holds as usual."""
-        q0, q1 = np.asarray(q_start, float), np.asarray(q_goal, float)
-        n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step_rad)) + 1)
-        fractions = np.linspace(0.0, 1.0, n)
-        distances, pairs = self.distances_many(q0 + fractions[:, None] * (q1 - q0), q_other)
+        samples = joint_path(q_start, q_goal, step_rad)
+        fractions = np.linspace(0.0, 1.0, len(samples))
+        distances, pairs = self.distances_many(samples, q_other)
         closest = CollisionReport(True, np.inf, None)
         escaping, previous = leaving, 0.0
         for s, d, pair in zip(fractions, distances, pairs, strict=True):
@@ -278,6 +277,14 @@ class CollisionModel:
     def _ends(c: Capsule, poses: dict[str, FloatArray]) -> tuple[FloatArray, FloatArray]:
         R, t = poses[c.link][:, :3, :3], poses[c.link][:, :3, 3]
         return R @ c.a_m + t, R @ c.b_m + t
+
+
+def joint_path(q_start: FloatArray, q_goal: FloatArray, step_rad: float) -> FloatArray:
+    """The straight joint-space path (what the trapezoidal motions follow), sampled at most ``step_rad`` apart in
+    every joint, ends included: (N, 6)."""
+    q0, q1 = np.asarray(q_start, float), np.asarray(q_goal, float)
+    n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step_rad)) + 1)
+    return q0 + np.linspace(0.0, 1.0, n)[:, None] * (q1 - q0)
 
 
 def _joint_transforms(joint: Joint, q: FloatArray) -> FloatArray:

@@ -26,10 +26,10 @@ from robot.approach import (
     yawed,
 )
 from robot.clearance import corridor_hits, hand_capsules
-from robot.collision import CollisionModel
+from robot.collision import CollisionModel, joint_path
 from robot.kinematics import GRASP_FRAME, TIP_FRAME, ArmKinematics, IKOptions, IKResult, Unreachable
 from robot.outcomes import FailureCause
-from robot.stalks import Stalks, arm_clearance_m, joint_path, stalks_above
+from robot.stalks import Stalks, arm_clearance_m, stalks_above
 from robot.transforms import FloatArray
 
 
@@ -170,10 +170,8 @@ class _Candidate:
     """A candidate approach whose initial and grasp poses have IK solutions."""
 
     key: tuple[float, float, bool]  # (yaw, angle change, flipped): the try it came from
-    yaw: float
     plane: ApproachPlane
     angle: float
-    flipped: bool
     T_tip: FloatArray
     T_grasp: FloatArray
     q_start: FloatArray
@@ -181,6 +179,14 @@ class _Candidate:
     q_standoff: FloatArray | None
     min_clearance_m: float | None = None
     """The closest the arm comes to itself on both paths, once they are checked."""
+
+    @property
+    def yaw(self) -> float:
+        return self.key[0]
+
+    @property
+    def flipped(self) -> bool:
+        return self.key[2]
 
 
 STANDOFF_MAX_JOINT_STEP_RAD = 0.6
@@ -276,6 +282,7 @@ class Planner:
             stalks = stalks_above(
                 known_berries_m, p, cfg.stalk_rise_m, cfg.stalk_radius_m, cfg.stalk_exclusion_m
             )  # fmt: skip
+        stalks_m = None if stalks is None else stalks.segments_m  # what each plan shows
         fallback: ApproachPlan | None = None
         near_stalks: list[_Candidate] = []
         quick = replace(cfg.ik, diagnose=False)  # alternatives: only success matters, the first try says why
@@ -322,8 +329,8 @@ class Planner:
                 c.plane, c.angle, c.flipped, offset, inside, c.T_tip, c.q_start, c.q_grasp,
                 c.min_clearance_m, hits, c.q_standoff, gain,
             )  # fmt: skip
-            if stalks is not None:
-                plan.stalks_m, plan.clear_of_stalks = np.stack([stalks.p0_m, stalks.p1_m], axis=1), clear
+            if stalks_m is not None:
+                plan.stalks_m, plan.clear_of_stalks = stalks_m, clear
             return plan
 
         def first_pass() -> Iterator[_Candidate]:
@@ -344,9 +351,7 @@ class Planner:
                     causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
                     continue
                 q_standoff = self._standoff(plane, p, angle, offset, flipped, start.q, q_now, q_other)
-                pending = _Candidate(
-                    (yaw, da, flipped), yaw, plane, angle, flipped, T_tip, T_grasp, start.q, grasp.q, q_standoff
-                )  # fmt: skip
+                pending = _Candidate((yaw, da, flipped), plane, angle, T_tip, T_grasp, start.q, grasp.q, q_standoff)
                 if stalks is not None and self._near_stalks(pending, q_now, stalks, q_other):
                     near_stalks.append(pending)  # its paths are checked only if every candidate passes a stalk
                     continue

@@ -35,6 +35,11 @@ class Stalks:
     def __len__(self) -> int:
         return len(self.p0_m)
 
+    @property
+    def segments_m(self) -> FloatArray:
+        """(M, 2, 3): each stalk's two ends."""
+        return np.stack([self.p0_m, self.p1_m], axis=1)
+
 
 def stalks_above(
     berry_centers_m: Iterable[FloatArray],
@@ -74,10 +79,3 @@ def arm_clearance_m(
         )  # fmt: skip
         best = min(best, float(d.min()) - capsule.radius_m - stalks.radius_m)
     return best
-
-
-def joint_path(q_start: FloatArray, q_goal: FloatArray, step_rad: float) -> FloatArray:
-    """The straight joint-space path, sampled at most ``step_rad`` apart in every joint (ends included)."""
-    q0, q1 = np.asarray(q_start, float), np.asarray(q_goal, float)
-    n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step_rad)) + 1)
-    return q0 + np.linspace(0.0, 1.0, n)[:, None] * (q1 - q0)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from robot.calibration import load as load_calibration
-from robot.collision import CollisionModel, _segment_distance
+from robot.collision import Capsule, CollisionModel, _segment_distance, joint_path
 from robot.kinematics import ArmKinematics
 from robot.planning import Planner, PlanningConfig
-from robot.stalks import ARM_LINKS, Stalks, arm_clearance_m, joint_path, stalks_above
+from robot.stalks import ARM_LINKS, Stalks, arm_clearance_m, stalks_above
 
 BERRY = np.array([0.05, 0.48, 0.55])  # as in tests/test_planning.py: in front of the arm, inside the calibration
 CAMERA = np.array([0.0, 0.0, 0.6])
@@ -48,21 +48,21 @@ def test_capsule_ends_follow_the_link_poses(collisions: CollisionModel) -> None:
 
 def test_arm_clearance_is_the_smallest_surface_gap_over_the_path(collisions: CollisionModel) -> None:
     rng = np.random.default_rng(7)
-    stalks = Stalks(rng.uniform([-0.2, 0.3, 0.3], [0.2, 0.6, 0.7], (6, 3)), np.zeros((6, 3)), 0.004)
-    stalks = Stalks(stalks.p0_m, stalks.p0_m + np.array([0.0, 0.0, 0.035]), 0.004)
+    p0 = rng.uniform([-0.2, 0.3, 0.3], [0.2, 0.6, 0.7], (6, 3))
+    stalks = Stalks(p0, p0 + np.array([0.0, 0.0, 0.035]), 0.004)
     Q = joint_path(Q0, Q0 + np.array([0.4, 0.5, -0.3, 0.2, -0.4, 0.3]), 0.1)
+
+    def ends(q: np.ndarray, c: Capsule) -> tuple[np.ndarray, np.ndarray]:
+        T = collisions.link_poses(q)[c.link]
+        return T[:3, :3] @ c.a_m + T[:3, 3], T[:3, :3] @ c.b_m + T[:3, 3]
+
     expected = min(
-        _segment_distance(
-            collisions.link_poses(q)[c.link][:3, :3] @ c.a_m + collisions.link_poses(q)[c.link][:3, 3],
-            collisions.link_poses(q)[c.link][:3, :3] @ c.b_m + collisions.link_poses(q)[c.link][:3, 3],
-            p0, p1,
-        )
-        - c.radius_m - stalks.radius_m
+        _segment_distance(*ends(q, c), a, b) - c.radius_m - stalks.radius_m
         for q in Q
         for c in collisions.capsules
         if c.link in ARM_LINKS
-        for p0, p1 in zip(stalks.p0_m, stalks.p1_m, strict=True)
-    )  # fmt: skip
+        for a, b in zip(stalks.p0_m, stalks.p1_m, strict=True)
+    )
     assert arm_clearance_m(collisions, Q, stalks) == pytest.approx(expected, abs=1e-12)
     assert arm_clearance_m(collisions, Q, Stalks(np.zeros((0, 3)), np.zeros((0, 3)), 0.004)) == np.inf
 
