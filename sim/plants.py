@@ -193,14 +193,48 @@ def _grow_truss(
         lateral = (1.0 if j % 2 == 0 else -1.0) * cfg.berry_side_offset_diameters * diameter
         p = center + along * offset + side * lateral + rng.normal(0, 0.0015, 3)
         ripe = bool(j < ripe_until)
+        color = berry_color(rng, ripe)  # drawn before the berry may be dropped: the rest of the row stays the same
+        placed = clear_of_berries(p, float(r), layout.berries, side)
+        if placed is None:
+            continue
         berry = Berry(
-            id=f"p{plant}t{truss}b{j}", center_m=p, radius_m=float(r), ripe=ripe,
-            color=berry_color(rng, ripe), placement=placement, plant=plant, truss=truss,
+            id=f"p{plant}t{truss}b{j}", center_m=placed, radius_m=float(r), ripe=ripe,
+            color=color, placement=placement, plant=plant, truss=truss,
         )  # fmt: skip
+        p = placed
         layout.berries.append(berry)
         top = p + np.array([0.0, 0.0, r * 0.95])
         on_rachis = rachis_start + (rachis_end - rachis_start) * (j + 0.5) / n
         layout.stems.append(Stem(on_rachis, top, 0.0010, "pedicel", STEM_GREEN, plant))
+
+
+BERRY_GAP_M = 0.0005
+"""Fruit of different trusses (or plants) grown into the same space are moved apart until this gap is left."""
+
+
+def clear_of_berries(
+    p: FloatArray, radius_m: float, grown: list[Berry], away: FloatArray, pushes: int = 8
+) -> FloatArray | None:
+    """``p`` moved as little as needed, along the line from the centre of the fruit it enters, so that a berry of
+    ``radius_m`` there touches no fruit already grown but does not pass into it (trusses are sampled independently
+    and can overlap; real fruit push each other aside). ``away``: the direction for a coincident centre. None
+    when it still overlaps after ``pushes`` moves (it is squeezed between others and is not grown)."""
+    if not grown:
+        return p
+    centers = np.array([b.center_m for b in grown])
+    radii = np.array([b.radius_m for b in grown])
+    for k in range(pushes + 1):
+        gaps = np.linalg.norm(centers - p, axis=1) - radii - radius_m
+        worst = int(np.argmin(gaps))
+        if gaps[worst] >= 0.0:
+            return p
+        if k == pushes:
+            break
+        d = p - centers[worst]
+        n = float(np.linalg.norm(d))
+        u = d / n if n > 1e-6 else away
+        p = centers[worst] + u * (radii[worst] + radius_m + BERRY_GAP_M)
+    return None
 
 
 def _grow_leaf(

@@ -11,6 +11,7 @@ from robot.interfaces import RobotBackend
 from robot.limits import LITE6_LIMITS
 from sim.backend import make_sim_backend
 from sim.config import SCENES, get_scene
+from sim.plants import BERRY_GAP_M, Berry, clear_of_berries, grow_row
 from sim.scorer import plucked_berry
 from sim.snapshot import park_tip_before_berry
 from sim.world import SimWorld
@@ -284,3 +285,36 @@ def test_a_clean_grasp_plucks_the_berry_and_the_open_fingers_drop_it_out_of_the_
         world.advance(0.3)  # the world steps on without it
     finally:
         world.close()
+
+
+def test_no_two_berries_of_a_row_share_space() -> None:
+    """Trusses are sampled independently; where two would grow fruit into each other, the later fruit is moved
+    aside to touch, not enter (sim/plants.py). Before that, 57 of 120 harvest worlds held such a pair."""
+    cam = np.array([0.0, 0.0, 0.45])
+    pushed = 0
+    for seed in range(40):
+        layout = grow_row(get_scene("base").row, cam, np.random.default_rng(seed))
+        c = np.array([b.center_m for b in layout.berries])
+        r = np.array([b.radius_m for b in layout.berries])
+        gap = np.linalg.norm(c[:, None] - c[None], axis=-1) - r[:, None] - r[None]
+        np.fill_diagonal(gap, np.inf)
+        assert gap.min() >= -1e-9, (seed, gap.min())
+        pushed += int(np.sum(np.isclose(gap, BERRY_GAP_M, atol=1e-7)) // 2)
+    assert pushed > 0  # the rule was exercised, not vacuous
+
+
+def test_a_berry_grown_into_another_is_pushed_out_along_their_centres() -> None:
+    other = Berry("a", np.array([0.0, 0.0, 0.5]), 0.012, True, (1.0, 0.0, 0.0), "periphery", 0, 0)
+    away = np.array([1.0, 0.0, 0.0])
+    p = clear_of_berries(np.array([0.0, 0.01, 0.5]), 0.010, [other], away)
+    assert p is not None
+    np.testing.assert_allclose(p, [0.0, 0.022 + BERRY_GAP_M, 0.5])
+    free = np.array([0.1, 0.0, 0.5])
+    assert clear_of_berries(free, 0.010, [other], away) is free  # untouched when clear
+    coincident = clear_of_berries(other.center_m.copy(), 0.010, [other], away)
+    assert coincident is not None
+    np.testing.assert_allclose(coincident, [0.022 + BERRY_GAP_M, 0.0, 0.5])
+    # Squeezed between two fruit on either side with no room: not grown.
+    left = Berry("l", np.array([-0.0125, 0.0, 0.5]), 0.012, True, (1.0, 0.0, 0.0), "periphery", 0, 0)
+    right = Berry("r", np.array([0.0125, 0.0, 0.5]), 0.012, True, (1.0, 0.0, 0.0), "periphery", 0, 0)
+    assert clear_of_berries(np.array([0.0, 0.0, 0.5]), 0.010, [left, right], np.array([1.0, 0.0, 0.0]), 3) is None
