@@ -8,6 +8,7 @@ means the gripper points downwards (it comes from above).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -62,16 +63,25 @@ def approach_plane(p_base_camera_m: FloatArray, p_base_berry_m: FloatArray) -> A
 
 
 def initial_tip_pose(
-    plane: ApproachPlane, p_base_berry_m: FloatArray, angle_rad: float, offset_m: float, flipped: bool = False
+    plane: ApproachPlane,
+    p_base_berry_m: FloatArray,
+    angle_rad: float,
+    offset_m: float,
+    flipped: bool = False,
+    roll_rad: float = 0.0,
 ) -> FloatArray:
     """T_base_tip: the tip camera ``offset_m`` back from the berry along the approach line, looking at it.
 
     Tip axes: z along the approach, x along the plane normal (fingers close horizontally, so the stalk above
     a hanging berry passes between them), y = z x x. ``flipped`` turns the gripper half a turn about the
     approach line (same finger plane, image upside down): the bent distal link often reaches only one of the two.
+    ``roll_rad`` then turns it a little further about the approach line (fingers closing at a slant), which moves
+    the wrist and the bent link up or down by a few centimetres.
     """
     z = plane.direction(angle_rad)
     x = -plane.normal if flipped else plane.normal
+    if roll_rad:
+        x = math.cos(roll_rad) * x + math.sin(roll_rad) * np.cross(z, x)
     y = np.cross(z, x)
     return make_transform(np.column_stack([x, y, z]), np.asarray(p_base_berry_m, float) - offset_m * z)
 

@@ -567,7 +567,9 @@ class Pipeline:
         assert plan.plane is not None and plan.q_rad is not None
         cfg = self.config.search
         t0 = self.backend.clock.now()
-        poses = search_poses(plan.plane, plan.p_base_berry_m, plan.angle_rad, plan.offset_m, plan.flipped, cfg)
+        poses = search_poses(
+            plan.plane, plan.p_base_berry_m, plan.angle_rad, plan.offset_m, plan.flipped, cfg, plan.roll_rad
+        )
         for pose in poses[1:]:  # the first is the initial pose, already seen
             if self.backend.clock.now() - t0 > cfg.budget_s:
                 break

@@ -5,7 +5,8 @@ offset back along the approach line. A plan is good when inverse kinematics reac
 and the grasp pose further down the same line (so the servo can finish within the workspace), the arm can
 follow that line at fixed orientation without nearing a singularity (where velocity commands cannot be obeyed),
 and the joint-space motion from where the arm is stands clear of the arm itself and the robot's base. When the
-calibrated angle fails, nearby angles and the other gripper roll are tried, nearest first.
+calibrated angle fails, nearby angles and the other gripper roll are tried, nearest first, then the plane turned
+about the vertical, then the gripper rolled part of the way about the approach line.
 """
 
 from __future__ import annotations
@@ -42,6 +43,13 @@ class PlanningConfig:
     yaw_alternatives_rad: tuple[float, ...] = tuple(math.radians(a) for a in (12.0, -12.0, 24.0, -24.0, 36.0, -36.0))
     """Then the plane itself turned about the vertical through the berry (an approach a little from the side);
     36 degrees reaches berries far to the side whose calibrated approach leaves the wrist's range."""
+    roll_alternatives_rad: tuple[float, ...] = (math.radians(45.0), math.radians(-45.0))
+    """Last, the gripper turned about the approach line by these angles (``initial_tip_pose``'s roll), at the
+    calibrated angle and +-8 deg: the bent distal link and the wrist then sit a few centimetres higher or lower
+    and can pass a stalk that every level candidate meets. The fingers close at a slant; at 45 deg the berry's own
+    pedicel still leaves the grip beside the upper finger (7 mm wide), where at 90 deg it would be pinched.
+    Simulated `base` runs (2026-12-18), seeds 1 / 2 / 3: 36 / 33 / 32 of 40 against 35 / 32 / 32 without; +-30 deg
+    gave the same totals, +-60 deg 35 / 32 / 33. Tried only when every level candidate passes a stalk or fails."""
     rank_by_clearance: bool = False
     """With a scan's point cloud, try candidate approaches in order of how few of its points the hand would sweep
     through (robot/clearance.py), the calibrated angle first among equals; else in the fixed order. Off by
@@ -124,6 +132,8 @@ class ApproachPlan:
     """(M, 2, 3): the stalks the planner kept the arm off (``robot/stalks.py``), for the viewer; None: none given."""
     clear_of_stalks: bool | None = None
     """Whether the arm keeps off them (False: every candidate passed one, this is the usual first)."""
+    roll_rad: float = 0.0
+    """The gripper's turn about the approach line beyond ``flipped`` (``PlanningConfig.roll_alternatives_rad``)."""
 
     @property
     def ok(self) -> bool:
@@ -149,6 +159,7 @@ class ApproachPlan:
             "p_base_berry_m": arr(self.p_base_berry_m),
             "angle_rad": round(self.angle_rad, 5),
             "flipped": self.flipped,
+            "roll_rad": round(self.roll_rad, 5),
             "offset_m": self.offset_m,
             "inside_calibration": self.inside_calibration,
             "plane_polygon_m": arr(self.plane.polygon(self.p_base_berry_m)) if self.plane is not None else None,
@@ -169,7 +180,7 @@ class ApproachPlan:
 class _Candidate:
     """A candidate approach whose initial and grasp poses have IK solutions."""
 
-    key: tuple[float, float, bool]  # (yaw, angle change, flipped): the try it came from
+    key: tuple[float, float, bool, float]  # (yaw, angle change, flipped, roll): the try it came from
     plane: ApproachPlane
     angle: float
     T_tip: FloatArray
@@ -187,6 +198,10 @@ class _Candidate:
     @property
     def flipped(self) -> bool:
         return self.key[2]
+
+    @property
+    def roll(self) -> float:
+        return self.key[3]
 
 
 STANDOFF_MAX_JOINT_STEP_RAD = 0.6
@@ -251,24 +266,26 @@ class Planner:
             return self._unreachable(berry_id, p, None, angle0, flip0, offset, inside, cause, str(exc))
         causes: list[tuple[FailureCause, str]] = []
         cfg = self.config
-        tries = [(0.0, da, f) for da in (0.0, *cfg.angle_alternatives_rad) for f in (flip0, not flip0)]
-        tries += [(yaw, da, flip0) for yaw in cfg.yaw_alternatives_rad for da in (0.0, *cfg.angle_alternatives_rad[:2])]
+        nearest = (0.0, *cfg.angle_alternatives_rad[:2])
+        tries = [(0.0, da, f, 0.0) for da in (0.0, *cfg.angle_alternatives_rad) for f in (flip0, not flip0)]
+        tries += [(yaw, da, flip0, 0.0) for yaw in cfg.yaw_alternatives_rad for da in nearest]
+        tries += [(0.0, da, flip0, roll) for roll in cfg.roll_alternatives_rad for da in nearest]
         base_plane = plane
-        clutter: dict[tuple[float, float, bool], int] = {}
+        clutter: dict[tuple[float, float, bool, float], int] = {}
         cloud = obstacles_m if obstacles_m is not None and len(obstacles_m) > 0 else None
 
-        def candidate(t: tuple[float, float, bool]) -> tuple[ApproachPlane, float, FloatArray, FloatArray]:
-            """The plane, angle, initial tip pose and grasp tip pose of one try (yaw, angle change, flip)."""
-            yaw, da, flipped = t
+        def candidate(t: tuple[float, float, bool, float]) -> tuple[ApproachPlane, float, FloatArray, FloatArray]:
+            """The plane, angle, initial tip pose and grasp tip pose of one try (yaw, angle change, flip, roll)."""
+            yaw, da, flipped, roll = t
             pl = yawed(base_plane, yaw, p) if yaw else base_plane
             angle = angle0 + da
             return (
                 pl, angle,
-                initial_tip_pose(pl, p, angle, offset, flipped),
-                initial_tip_pose(pl, p, angle, self.grasp_back_m, flipped),
+                initial_tip_pose(pl, p, angle, offset, flipped, roll),
+                initial_tip_pose(pl, p, angle, self.grasp_back_m, flipped, roll),
             )  # fmt: skip
 
-        def clutter_of(t: tuple[float, float, bool]) -> int:
+        def clutter_of(t: tuple[float, float, bool, float]) -> int:
             if t not in clutter:
                 assert cloud is not None
                 _, _, T_start, T_grasp = candidate(t)
@@ -322,6 +339,7 @@ class Planner:
                 self.new_id(), berry_id, p, "proposed", None,
                 f"angle {math.degrees(c.angle):.0f} deg"
                 + (f", turned {math.degrees(c.yaw):+.0f} deg from the camera's plane" if c.yaw else "")
+                + (f", gripper rolled {math.degrees(c.roll):+.0f} deg" if c.roll else "")
                 + ("" if inside else " (outside the calibration)")
                 + ("" if hits is None else f", {hits} scan points in the hand's way")
                 + note
@@ -331,12 +349,13 @@ class Planner:
             )  # fmt: skip
             if stalks_m is not None:
                 plan.stalks_m, plan.clear_of_stalks = stalks_m, clear
+            plan.roll_rad = c.roll
             return plan
 
         def first_pass() -> Iterator[_Candidate]:
             """The candidates that pass every check, in order; those near a stalk are set aside."""
-            for k, (yaw, da, flipped) in enumerate(tries):
-                plane, angle, T_tip, T_grasp = candidate((yaw, da, flipped))
+            for k, key in enumerate(tries):
+                plane, angle, T_tip, T_grasp = candidate(key)
                 if k > 0 and not starts:
                     solve_alternatives()
                 start = self.kinematics.ik(T_tip, q_now, cfg.ik) if k == 0 else starts[k]
@@ -350,8 +369,8 @@ class Planner:
                     assert grasp.reason is not None
                     causes.append((_IK_CAUSE[grasp.reason], f"grasp pose: {grasp.detail or grasp.reason.value}"))
                     continue
-                q_standoff = self._standoff(plane, p, angle, offset, flipped, start.q, q_now, q_other)
-                pending = _Candidate((yaw, da, flipped), plane, angle, T_tip, T_grasp, start.q, grasp.q, q_standoff)
+                q_standoff = self._standoff(T_tip, start.q, q_now, q_other)
+                pending = _Candidate(key, plane, angle, T_tip, T_grasp, start.q, grasp.q, q_standoff)
                 if stalks is not None and self._near_stalks(pending, q_now, stalks, q_other):
                     near_stalks.append(pending)  # its paths are checked only if every candidate passes a stalk
                     continue
@@ -417,22 +436,15 @@ class Planner:
         return worst
 
     def _standoff(
-        self,
-        plane: ApproachPlane,
-        p: FloatArray,
-        angle: float,
-        offset: float,
-        flipped: bool,
-        q_start: FloatArray,
-        q_now: FloatArray,
-        q_other: dict[str, float] | None,
+        self, T_tip: FloatArray, q_start: FloatArray, q_now: FloatArray, q_other: dict[str, float] | None
     ) -> FloatArray | None:
         """Joints at the waypoint behind the initial pose, on the same IK branch (seeded from it, and close to it
         in every joint, so that the short motion in follows the line), with a collision-free path from
         ``q_now``; None when there is no such waypoint."""
         if self.config.standoff_m <= 0.0:
             return None
-        T = initial_tip_pose(plane, p, angle, offset + self.config.standoff_m, flipped)
+        T = T_tip.copy()
+        T[:3, 3] -= self.config.standoff_m * T_tip[:3, 2]  # further back along the approach line (tip z)
         ik = self.kinematics.ik(T, q_start, replace(self.config.ik, diagnose=False, restarts=0))
         if not ik.ok or float(np.max(np.abs(ik.q - q_start))) > STANDOFF_MAX_JOINT_STEP_RAD:
             return None

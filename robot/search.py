@@ -58,12 +58,13 @@ def search_poses(
     offset_m: float,
     flipped: bool,
     cfg: SearchConfig = SearchConfig(),
+    roll_rad: float = 0.0,
 ) -> list[SearchPose]:
-    """Every pose the search may visit, in order; the first is the initial pose itself."""
+    """Every pose the search may visit, in order; the first is the initial pose itself (the plan's roll kept)."""
     poses: list[SearchPose] = []
 
     def ring(angle: float, offset: float, flip: bool, tag: str) -> None:
-        T0 = initial_tip_pose(plane, p_base_berry_m, angle, offset, flip)
+        T0 = initial_tip_pose(plane, p_base_berry_m, angle, offset, flip, roll_rad)
         poses.append(SearchPose(f"{tag}", T0, angle, offset, flip))
         for name, axis, a in (
             ("left", UP, cfg.turn_rad),
@@ -80,7 +81,7 @@ def search_poses(
             poses.append(
                 SearchPose(
                     f"candidate{math.degrees(da):+.0f}deg{'/flipped' if flip != flipped else ''}",
-                    initial_tip_pose(plane, p_base_berry_m, angle_rad + da, offset_m, flip),
+                    initial_tip_pose(plane, p_base_berry_m, angle_rad + da, offset_m, flip, roll_rad),
                     angle_rad + da,
                     offset_m,
                     flip,

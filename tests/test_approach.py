@@ -34,6 +34,23 @@ def test_plane_holds_the_ray_and_the_vertical(cam: np.ndarray, berry: np.ndarray
     assert np.all(np.abs((corners - cam) @ plane.normal) < 1e-9)
 
 
+@given(points, points, st.floats(-1.2, 1.2), st.booleans(), st.floats(-1.6, 1.6))
+def test_a_roll_turns_the_gripper_about_the_approach_line_only(
+    cam: np.ndarray, berry: np.ndarray, angle: float, flipped: bool, roll: float
+) -> None:
+    assume(np.linalg.norm((berry - cam)[:2]) > 1e-3)
+    plane = approach_plane(cam, berry)
+    level = initial_tip_pose(plane, berry, angle, 0.1, flipped)
+    T = initial_tip_pose(plane, berry, angle, 0.1, flipped, roll)
+    R = T[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) > 0.999
+    np.testing.assert_allclose(T[:3, 2:], level[:3, 2:], atol=1e-12)  # same line, same tip position
+    # The fingers' closing axis turns by the roll, towards the image's y axis.
+    assert np.dot(R[:, 0], level[:3, 0]) == pytest.approx(np.cos(roll), abs=1e-9)
+    assert np.dot(R[:, 0], level[:3, 1]) == pytest.approx(np.sin(roll), abs=1e-9)
+
+
 def test_degenerate_plane_is_an_error() -> None:
     with pytest.raises(DegenerateApproach):
         approach_plane(np.zeros(3), np.array([0.0, 0.0, 1.0]))

@@ -108,3 +108,37 @@ def test_when_every_candidate_passes_a_stalk_the_usual_one_stands_and_says_so(
     assert plan.clear_of_stalks is False
     assert (plan.angle_rad, plan.flipped) == (plain.angle_rad, plain.flipped)
     np.testing.assert_allclose(plan.q_rad, plain.q_rad)
+
+
+def test_a_rolled_gripper_is_tried_when_every_level_candidate_passes_a_stalk(
+    kin: ArmKinematics, collisions: CollisionModel
+) -> None:
+    few = {"angle_alternatives_rad": (), "yaw_alternatives_rad": ()}  # only the calibrated angle, either flip
+    rolls = PlanningConfig().roll_alternatives_rad
+    assert rolls and all(0 < abs(r) < np.pi / 2 for r in rolls)  # partly rolled, never fingers top and bottom
+    plain = planner(kin, collisions, **few).plan("b", BERRY, CAMERA, Q0)  # type: ignore[arg-type]
+    assert plain.ok and plain.q_rad is not None and plain.roll_rad == 0.0
+    # Berries whose stalks run through the wrist of each level candidate (either flip) at its initial pose.
+    level_only = planner(kin, collisions, **few, roll_alternatives_rad=())  # type: ignore[arg-type]
+    known = np.zeros((0, 3))
+    level = plain
+    while level.clear_of_stalks is not False:
+        assert level.q_rad is not None and len(known) < 2
+        wrist = next(iter(collisions.capsule_ends_many(level.q_rad, links=("link6",))))
+        known = np.vstack([known, (wrist[1][0] + wrist[2][0]) / 2 - np.array([0.0, 0.0, 0.02])])
+        level = level_only.plan("b", BERRY, CAMERA, Q0, known_berries_m=known)
+    assert np.all(np.linalg.norm(known - BERRY, axis=1) > 0.05)
+    rolled = planner(kin, collisions, **few)  # type: ignore[arg-type]
+    plan = rolled.plan("b", BERRY, CAMERA, Q0, known_berries_m=known)
+    assert plan.ok and plan.q_rad is not None and plan.q_grasp_rad is not None
+    assert plan.clear_of_stalks is True and plan.roll_rad in rolls and "gripper rolled" in plan.detail
+    assert plan.as_dict()["roll_rad"] == pytest.approx(plan.roll_rad, abs=1e-5)
+    # The approach line is the level one's; the gripper is turned about it.
+    assert plan.T_base_tip is not None and plain.T_base_tip is not None
+    np.testing.assert_allclose(plan.T_base_tip[:3, 2:], plain.T_base_tip[:3, 2:], atol=1e-9)
+    reached = kin.fk(plan.q_rad)  # within the IK's tolerances (0.1 mm, 1 mrad)
+    np.testing.assert_allclose(reached[:3, 3], plan.T_base_tip[:3, 3], atol=2e-4)
+    np.testing.assert_allclose(reached[:3, :3], plan.T_base_tip[:3, :3], atol=2e-3)
+    stalk = stalks_above(known, BERRY, 0.035, 0.004, 0.05)
+    path = np.concatenate([joint_path(Q0, plan.q_rad, 0.05), joint_path(plan.q_rad, plan.q_grasp_rad, 0.02)])
+    assert arm_clearance_m(collisions, path, stalk) >= PlanningConfig().stalk_margin_m
