@@ -306,10 +306,14 @@ class Planner:
         starts: dict[int, IKResult] = {}
         grasps: dict[int, IKResult] = {}
 
-        def solve_alternatives() -> None:
-            """Initial and grasp poses of every try after the first, solved together (``ik_many``): the same
-            answers as one by one, in a fraction of the time when many have none."""
-            rest = list(range(1, len(tries)))
+        level = [i for i in range(1, len(tries)) if not tries[i][3]]
+        rolled = [i for i in range(1, len(tries)) if tries[i][3]]
+
+        def solve_alternatives(k: int) -> None:
+            """Initial and grasp poses of the tries after the first, solved together (``ik_many``): the same
+            answers as one by one, in a fraction of the time when many have none. The level tries come first and
+            the rolled ones (``k`` among them) only once the first pass reaches them."""
+            rest = level if k in level else rolled
             T_starts = np.array([candidate(tries[i])[2] for i in rest]).reshape(-1, 4, 4)
             starts.update(zip(rest, self.kinematics.ik_many(T_starts, q_now, quick), strict=True))
             ok = [i for i in rest if starts[i].ok]
@@ -356,8 +360,8 @@ class Planner:
             """The candidates that pass every check, in order; those near a stalk are set aside."""
             for k, key in enumerate(tries):
                 plane, angle, T_tip, T_grasp = candidate(key)
-                if k > 0 and not starts:
-                    solve_alternatives()
+                if k > 0 and k not in starts:
+                    solve_alternatives(k)
                 start = self.kinematics.ik(T_tip, q_now, cfg.ik) if k == 0 else starts[k]
                 if not start.ok:
                     assert start.reason is not None
