@@ -201,9 +201,8 @@ def _grow_truss(
             id=f"p{plant}t{truss}b{j}", center_m=placed, radius_m=float(r), ripe=ripe,
             color=color, placement=placement, plant=plant, truss=truss,
         )  # fmt: skip
-        p = placed
         layout.berries.append(berry)
-        top = p + np.array([0.0, 0.0, r * 0.95])
+        top = placed + np.array([0.0, 0.0, r * 0.95])
         on_rachis = rachis_start + (rachis_end - rachis_start) * (j + 0.5) / n
         layout.stems.append(Stem(on_rachis, top, 0.0010, "pedicel", STEM_GREEN, plant))
 
