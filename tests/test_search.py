@@ -52,3 +52,17 @@ def test_search_poses_turn_about_the_tip_and_back_off_along_the_line(
     candidates = [p for p in poses if p.label.startswith("candidate")]
     assert len(candidates) == 2 * len(cfg.candidate_angles_rad)
     assert {p.flipped for p in candidates} == {True, False}
+
+
+def test_a_rolled_plan_searches_with_its_roll() -> None:
+    berry = np.array([0.05, 0.45, 0.5])
+    plane = approach_plane(CAMERA, berry)
+    roll = math.radians(45.0)
+    level = search_poses(plane, berry, -0.28, 0.1, False)
+    rolled = search_poses(plane, berry, -0.28, 0.1, False, SearchConfig(), roll)
+    assert [p.label for p in rolled] == [p.label for p in level]
+    np.testing.assert_allclose(rolled[0].T_base_tip, initial_tip_pose(plane, berry, -0.28, 0.1, False, roll))
+    for a, b in zip(level, rolled, strict=True):
+        # The same positions and viewing directions; the fingers' axis turned by the roll about it.
+        np.testing.assert_allclose(b.T_base_tip[:3, 2:], a.T_base_tip[:3, 2:], atol=1e-9)
+        assert math.isclose(float(a.T_base_tip[:3, 0] @ b.T_base_tip[:3, 0]), math.cos(roll), abs_tol=1e-9)
