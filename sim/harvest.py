@@ -113,6 +113,10 @@ class TrialRecord:
     detail: str = ""
     pipeline_cause: str | None = None
     pipeline_reached: bool = False
+    pipeline_detail: str = ""
+    """What the pipeline said of its own outcome (why it stopped, when it did)."""
+    plan_detail: str = ""
+    """The executed plan's detail: which candidate approach it took (angle, turn, roll) and its caveats."""
     selected_estimate_error_m: float | None = None
     world_seed: int = 0
     sim_s: float = 0.0
@@ -309,6 +313,9 @@ class Harvester:
             t_selected = backend.clock.now()
             outcome = pipeline.harvest(chosen.id, override)
             record.pipeline_cause, record.pipeline_reached = outcome.cause, outcome.reached
+            record.pipeline_detail = outcome.detail
+            plan = pipeline.current_plan
+            record.plan_detail = plan.detail if plan is not None and plan.id == outcome.plan_id else ""
             record.search_poses_tried, record.servo_frames = outcome.search_poses_tried, outcome.servo_frames
             judged = score(world, target.id, t_selected, None if outcome.reached else outcome.cause)
             record.success, record.failure_cause = judged.success, judged.cause

@@ -37,6 +37,8 @@ def test_two_trials_end_to_end_write_results(tmp_path: Path) -> None:
         if t["success"]:
             assert t["final_error_m"] < 0.02 and 0 < t["time_to_reach_s"] < 45
         assert t["wall_s"] > 0 and t["sim_s"] > 0
+        assert t["plan_detail"].startswith("angle ")  # the candidate the executed plan took
+        assert not t["pipeline_cause"] or t["pipeline_detail"]  # a stop says why
     s = on_disk["summary"]
     assert s["trials"] == 2 and 0.0 <= s["success_rate"] <= 1.0
     assert sum(s["failures"].values()) == sum(not t["success"] for t in on_disk["trials"])
