@@ -339,7 +339,7 @@ class Planner:
             hits = None if cloud is None else clutter_of(c.key)
             gain = self._servo_line_gain(c.T_tip, c.T_grasp, c.q_start)
             note = "" if clear else ", near a scanned berry's stalk (every candidate is)"
-            plan = ApproachPlan(
+            return ApproachPlan(
                 self.new_id(), berry_id, p, "proposed", None,
                 f"angle {math.degrees(c.angle):.0f} deg"
                 + (f", turned {math.degrees(c.yaw):+.0f} deg from the camera's plane" if c.yaw else "")
@@ -349,12 +349,8 @@ class Planner:
                 + note
                 + ("" if gain <= cfg.servo_line_max_gain else ", its servo line nears a singularity"),
                 c.plane, c.angle, c.flipped, offset, inside, c.T_tip, c.q_start, c.q_grasp,
-                c.min_clearance_m, hits, c.q_standoff, gain,
+                c.min_clearance_m, hits, c.q_standoff, gain, stalks_m, None if stalks_m is None else clear, c.roll,
             )  # fmt: skip
-            if stalks_m is not None:
-                plan.stalks_m, plan.clear_of_stalks = stalks_m, clear
-            plan.roll_rad = c.roll
-            return plan
 
         def first_pass() -> Iterator[_Candidate]:
             """The candidates that pass every check, in order; those near a stalk are set aside."""

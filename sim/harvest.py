@@ -314,8 +314,8 @@ class Harvester:
             outcome = pipeline.harvest(chosen.id, override)
             record.pipeline_cause, record.pipeline_reached = outcome.cause, outcome.reached
             record.pipeline_detail = outcome.detail
-            plan = pipeline.current_plan
-            record.plan_detail = plan.detail if plan is not None and plan.id == outcome.plan_id else ""
+            plan = pipeline.plans.get(outcome.plan_id) if outcome.plan_id is not None else None
+            record.plan_detail = "" if plan is None else plan.detail
             record.search_poses_tried, record.servo_frames = outcome.search_poses_tried, outcome.servo_frames
             judged = score(world, target.id, t_selected, None if outcome.reached else outcome.cause)
             record.success, record.failure_cause = judged.success, judged.cause
