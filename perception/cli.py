@@ -151,8 +151,8 @@ def evaluate_cmd(
     report = evaluate(
         det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px, ignore_dir=ignore
     )
-    for key, value in report.as_dict().items():
-        typer.echo(f"{key:22s} {value:.4f}" if isinstance(value, float) else f"{key:22s} {value}")
+    for line in report.lines():
+        typer.echo(line)
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(report.as_dict(), indent=1))

@@ -11,10 +11,26 @@ from tqdm import tqdm
 
 from perception.data import list_images, read_rgb, read_yolo_labels
 from perception.detection import Detection, Detector
-from perception.metrics import average_precision, by_label, latency_ms, precision_recall
+from perception.metrics import SizeRange, average_precision, by_label, latency_ms, precision_recall
 
 AP_SCORE_FLOOR = 0.05
 """Detections down to this score are ranked for AP; precision and recall use the operating threshold."""
+SIZE_BINS_PX: dict[str, SizeRange] = {
+    "under 8 px": (0.0, 8.0),
+    "8-16 px": (8.0, 16.0),
+    "16-32 px": (16.0, 32.0),
+    "32 px and over": (32.0, float("inf")),
+}
+"""Fruit sizes (square root of the box's area) for the ripe AP by size: a far berry in the tip camera's wide view
+is a few pixels, one between the fingers fills the frame."""
+
+
+@dataclass(frozen=True)
+class Breakdown:
+    """Ripe AP50 of one part of an evaluation: fruit of some sizes, or the images of one size (one camera)."""
+
+    ripe_ap50: float
+    ripe_boxes: int
 
 
 @dataclass(frozen=True)
@@ -34,9 +50,25 @@ class EvalReport:
     all_boxes: int
     latency_median_ms: float
     latency_p95_ms: float
+    by_fruit_size: dict[str, Breakdown]
+    """Ripe AP50 of the fruit in each of ``SIZE_BINS_PX``: the others are ignore boxes (COCO's rule for AP by area)."""
+    by_image_size: dict[str, Breakdown]
+    """Ripe AP50 over the images of each size, "WxH" (in our synthetic sets: 320x240 tip, 640x480 base camera)."""
 
-    def as_dict(self) -> dict[str, float | int | str]:
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
+
+    def lines(self) -> list[str]:
+        """The report as aligned text lines, the breakdowns indented under their headings."""
+        out = []
+        for key, value in self.as_dict().items():
+            if isinstance(value, dict):
+                out.append(f"{key}:")
+                for part, v in value.items():
+                    out.append(f"  {part:20s} {v['ripe_ap50']:.4f} ({v['ripe_boxes']} ripe boxes)")
+            else:
+                out.append(f"{key:22s} {value:.4f}" if isinstance(value, float) else f"{key:22s} {value}")
+        return out
 
 
 def evaluate(
@@ -58,6 +90,7 @@ def evaluate(
     ripe_ignore: dict[str, np.ndarray] = {}
     all_ignore: dict[str, np.ndarray] = {}
     preds: dict[str, list[Detection]] = {}
+    image_size: dict[str, str] = {}
     n_ignore = 0
     paths = list_images(images_dir)
     if not paths:
@@ -66,6 +99,7 @@ def evaluate(
     for path in tqdm(paths, disable=not progress, unit="img", desc="evaluating"):
         image = read_rgb(path)
         first = image if first is None else first
+        image_size[path.stem] = f"{image.shape[1]}x{image.shape[0]}"
         boxes, classes = read_yolo_labels(labels_dir / f"{path.stem}.txt", image.shape[1], image.shape[0])
         small = np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) < min_box_px
         ripe = np.isin(classes, list(ripe_classes))
@@ -83,6 +117,17 @@ def evaluate(
     ripe_ap = average_precision(ripe_preds, ripe_truth, ignore=ripe_ignore)
     all_ap = average_precision(all_preds, all_truth, ignore=all_ignore)
     precision, recall = precision_recall(ripe_preds, ripe_truth, operating_threshold, ignore=ripe_ignore)
+    by_fruit = {}
+    for name, size_range in SIZE_BINS_PX.items():
+        part = average_precision(ripe_preds, ripe_truth, ignore=ripe_ignore, size_range=size_range)
+        by_fruit[name] = Breakdown(part.ap, part.n_ground_truth)
+    by_image = {}
+    for size in sorted(set(image_size.values()), key=lambda s: [int(v) for v in s.split("x")]):
+        stems = [k for k, v in image_size.items() if v == size]
+        part = average_precision(
+            {k: ripe_preds[k] for k in stems}, {k: ripe_truth[k] for k in stems}, ignore=ripe_ignore
+        )
+        by_image[size] = Breakdown(part.ap, part.n_ground_truth)
     assert first is not None
     med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
     return EvalReport(
@@ -90,5 +135,5 @@ def evaluate(
         ripe_precision=precision, ripe_recall=recall, operating_threshold=operating_threshold, min_box_px=min_box_px,
         ignore_regions=n_ignore,
         ripe_boxes=ripe_ap.n_ground_truth, all_boxes=all_ap.n_ground_truth,
-        latency_median_ms=med, latency_p95_ms=p95,
+        latency_median_ms=med, latency_p95_ms=p95, by_fruit_size=by_fruit, by_image_size=by_image,
     )  # fmt: skip

@@ -34,17 +34,41 @@ class APResult:
     n_predictions: int
 
 
+SizeRange = tuple[float, float]
+"""Box sizes in pixels, lowest included, highest not; a box's size is the square root of its area."""
+
+
+def box_size_px(boxes: NDArray[np.floating]) -> NDArray[np.float64]:
+    """The size of boxes (N, 4) as ``SizeRange`` measures it: the side of a square of the same area."""
+    b = np.asarray(boxes, float).reshape(-1, 4)
+    return np.sqrt(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None))
+
+
+def _in_range(boxes: NDArray[np.floating], size_range: SizeRange) -> NDArray[np.bool_]:
+    size = box_size_px(boxes)
+    return (size >= size_range[0]) & (size < size_range[1])
+
+
 def match(
     predictions: Sequence[tuple[float, NDArray[np.float64]]],
     truth: NDArray[np.floating],
     iou: float,
     ignore: NDArray[np.floating] | None = None,
+    size_range: SizeRange | None = None,
 ) -> list[tuple[float, bool]]:
     """Greedy matching in score order for one image: (score, is_true_positive) per prediction.
 
     A prediction that matches no true box but does match an ``ignore`` box (too small or too hidden to
-    demand) is left out rather than counted as a false positive, as KITTI and COCO do.
+    demand) is left out rather than counted as a false positive, as KITTI and COCO do. With ``size_range``
+    only true boxes of those sizes are demanded, as in COCO's small / medium / large AP: the others become
+    ignore boxes, and a prediction outside the range that matches nothing is left out too.
     """
+    if size_range is not None:
+        truth = np.asarray(truth, float).reshape(-1, 4)
+        inside = _in_range(truth, size_range)
+        extra = truth[~inside]
+        ignore = extra if ignore is None else np.concatenate([np.asarray(ignore, float).reshape(-1, 4), extra])
+        truth = truth[inside]
     order = sorted(range(len(predictions)), key=lambda i: -predictions[i][0])
     pred_boxes = np.array([p[1] for p in predictions]).reshape(-1, 4)
     used = np.zeros(len(truth), bool)
@@ -62,6 +86,8 @@ def match(
                 continue
         if ignore_iou is not None and ignore_iou[i].max() >= iou:
             continue
+        if size_range is not None and not _in_range(pred_boxes[i], size_range)[0]:
+            continue
         out.append((score, False))
     return out
 
@@ -71,12 +97,18 @@ def average_precision(
     truth: dict[str, NDArray[np.floating]],
     iou: float = 0.5,
     ignore: dict[str, NDArray[np.floating]] | None = None,
+    size_range: SizeRange | None = None,
 ) -> APResult:
-    """AP over a set of images: area under the precision envelope of the ranked predictions."""
+    """AP over a set of images: area under the precision envelope of the ranked predictions; ``size_range``:
+    of the true boxes of those sizes only (see ``match``)."""
     scored: list[tuple[float, bool]] = []
     for image, gt in truth.items():
-        scored += match(predictions.get(image, []), gt, iou, None if ignore is None else ignore.get(image))
-    n_gt = int(sum(len(g) for g in truth.values()))
+        image_ignore = None if ignore is None else ignore.get(image)
+        scored += match(predictions.get(image, []), gt, iou, image_ignore, size_range)
+    if size_range is None:
+        n_gt = int(sum(len(g) for g in truth.values()))
+    else:
+        n_gt = int(sum(_in_range(g, size_range).sum() for g in truth.values()))
     if n_gt == 0:
         return APResult(float("nan"), 0, len(scored))
     if not scored:

@@ -52,11 +52,14 @@ def dataset(
     calyces: Annotated[
         bool, typer.Option(help="Draw calyces (sepals) on the berries; --no-calyces: the same images without them.")
     ] = True,
+    tip_fraction: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Share of images taken with the tip camera (the rest: base camera).")
+    ] = 0.5,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
-    cfg = DatasetConfig(calyces=calyces)
+    cfg = DatasetConfig(calyces=calyces, tip_fraction=tip_fraction)
     if light is not None:
         cfg = replace(cfg, light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)

@@ -87,6 +87,18 @@ def test_no_calyces_renders_the_same_views_without_them(dataset: Path, tmp_path:
     assert max(differ) > 0.0 and min(differ) < 20.0, differ  # a few sepals, not another scene
 
 
+@pytest.mark.parametrize(("share", "camera"), [("1", "tip"), ("0", "base")])
+def test_tip_fraction_picks_the_camera(tmp_path: Path, share: str, camera: str) -> None:
+    args = ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "5", "--tip-fraction", share]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    images = sorted((tmp_path / "images").glob("*.jpg"))
+    assert len(images) == 3 and all(p.stem.endswith(f"_{camera}") for p in images)
+    assert {cv2.imread(str(p)).shape[1] for p in images} == {320 if camera == "tip" else 640}
+    bad = CliRunner().invoke(app, ["detector", "dataset", "--out", str(tmp_path / "x"), "--tip-fraction", "1.5"])
+    assert bad.exit_code != 0 and not (tmp_path / "x").exists()
+
+
 def test_recolouring_keeps_ripe_red_and_gives_some_unripe_berries_turning_colours() -> None:
     """Ripe berries stay pinkish to orange-red; unripe ones are green or turning (yellow-orange, hue 24-50 deg),
     so that a detector learns that an orange fruit is not ripe yet."""

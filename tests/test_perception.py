@@ -239,6 +239,11 @@ def test_predict_and_eval_commands(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     report = json.loads(report_path.read_text())
     assert report["ripe_ap50"] == pytest.approx(1.0) and report["ripe_boxes"] == 3
+    parts = report["by_fruit_size"]
+    assert sum(part["ripe_boxes"] for part in parts.values()) == 3
+    assert all(part["ripe_ap50"] == pytest.approx(1.0) for part in parts.values() if part["ripe_boxes"])
+    assert {size: part["ripe_boxes"] for size, part in report["by_image_size"].items()} == {"320x240": 3}
+    assert "by_fruit_size:" in result.output
 
 
 def test_train_runs_resumes_and_fine_tunes(tmp_path: Path) -> None:
@@ -503,6 +508,22 @@ def test_ignored_boxes_are_neither_missed_nor_false() -> None:
     preds = {"a": [(0.9, _boxes((50, 50, 53, 53))[0]), (0.8, _boxes((0, 0, 10, 10))[0])]}
     assert average_precision(preds, truth).ap == pytest.approx(0.5)
     assert average_precision(preds, truth, ignore=ignore).ap == pytest.approx(1.0)
+
+
+def test_ap_by_fruit_size_demands_only_the_fruit_of_that_size() -> None:
+    truth = {"a": _boxes((0, 0, 40, 40), (100, 100, 106, 106))}
+    # The large fruit found; the small one missed; a small false positive ranked first; a large one last.
+    preds = {"a": [(0.95, _boxes((200, 200, 205, 205))[0]), (0.9, _boxes((0, 0, 40, 40))[0]),
+                   (0.2, _boxes((300, 300, 340, 340))[0])]}  # fmt: skip
+    large = average_precision(preds, truth, size_range=(32.0, float("inf")))
+    # The small fruit and the small false positive are left out: the large fruit first, then a large error.
+    assert large.n_ground_truth == 1 and large.n_predictions == 2 and large.ap == pytest.approx(1.0)
+    small = average_precision(preds, truth, size_range=(0.0, 8.0))
+    assert small.n_ground_truth == 1 and small.ap == 0.0
+    # A prediction matching the small fruit counts for the small bin, however large the box it draws.
+    hit = {"a": [(0.9, _boxes((100, 100, 106, 106))[0])]}
+    assert average_precision(hit, truth, size_range=(0.0, 8.0)).ap == pytest.approx(1.0)
+    assert average_precision(hit, truth, size_range=(32.0, float("inf"))).ap == 0.0
 
 
 def test_a_torch_that_cannot_freeze_runs_the_net_eagerly(random_weights: Path, monkeypatch: pytest.MonkeyPatch) -> None:
