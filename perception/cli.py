@@ -61,12 +61,8 @@ def train(
         typer.Option(min=0.0, max=1.0, help="Share of the other crops kept at the image's own scale (0.8-1.25x)."),
     ] = 0.0,
     arch: Annotated[
-        str | None,
-        typer.Option(
-            help="Network layout: small, medium, wide or wide_s2 (see the model card). Default: small from scratch, "
-            "the --init weights' own when fine-tuning; another than theirs starts from the layers the two share."
-        ),
-    ] = None,
+        str, typer.Option(help="Network size for training from scratch: small, medium or wide (see the model card).")
+    ] = "small",
     box_iou: Annotated[
         float, typer.Option(min=0.0, help="Weight of a GIoU loss on each fruit's box, beside the L1 size and offset.")
     ] = 0.0,
@@ -80,7 +76,7 @@ def train(
             raise typer.BadParameter(f"{d} has no images/ folder", param_hint="--data")
     from perception.model import ARCHITECTURES
 
-    if arch is not None and arch not in ARCHITECTURES:
+    if arch not in ARCHITECTURES:
         raise typer.BadParameter(f"unknown architecture {arch!r}; choose one of: {', '.join(ARCHITECTURES)}")
     cfg = TrainConfig(
         epochs=epochs,

@@ -171,12 +171,11 @@ def augment(
     return canvas, boxes.astype(np.float32), classes, ignore.astype(np.float32)
 
 
-def ignore_weights(ignore_px: NDArray[np.float32], size: tuple[int, int], stride: int = STRIDE) -> NDArray[np.float32]:
-    """(H/stride, W/stride): 0 on the heatmap cells an ignore region touches, 1 elsewhere (weights of the
-    negatives)."""
-    W, H = size[0] // stride, size[1] // stride
+def ignore_weights(ignore_px: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float32]:
+    """(H/4, W/4): 0 on the heatmap cells an ignore region touches, 1 elsewhere (weights of the negatives)."""
+    W, H = size[0] // STRIDE, size[1] // STRIDE
     weights = np.ones((H, W), np.float32)
-    for x1, y1, x2, y2 in np.asarray(ignore_px, np.float32).reshape(-1, 4) / stride:
+    for x1, y1, x2, y2 in np.asarray(ignore_px, np.float32).reshape(-1, 4) / STRIDE:
         c0, r0 = max(0, math.floor(x1)), max(0, math.floor(y1))
         c1, r1 = min(W, math.ceil(x2)), min(H, math.ceil(y2))
         weights[r0:r1, c0:c1] = 0.0
@@ -184,17 +183,13 @@ def ignore_weights(ignore_px: NDArray[np.float32], size: tuple[int, int], stride
 
 
 def make_targets(
-    boxes_px: NDArray[np.float32],
-    classes: NDArray[np.int64],
-    size: tuple[int, int],
-    reg_radius: int = 0,
-    stride: int = STRIDE,
+    boxes_px: NDArray[np.float32], classes: NDArray[np.int64], size: tuple[int, int], reg_radius: int = 0
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
-    """Heatmap (C, H/s, W/s), size and offset targets (2, H/s, W/s) at the network's stride s, and the weights of
-    the cells that learn the box: 1 at each centre cell and, within ``reg_radius`` cells of it, the heatmap's
-    Gaussian (offsets there are measured from that cell, so a peak one cell off still decodes the right box). A
-    centre cell is never taken by another fruit's neighbourhood."""
-    W, H = size[0] // stride, size[1] // stride
+    """Heatmap (C, H/4, W/4), size and offset targets (2, H/4, W/4), and the weights of the cells that learn the
+    box: 1 at each centre cell and, within ``reg_radius`` cells of it, the heatmap's Gaussian (offsets there are
+    measured from that cell, so a peak one cell off still decodes the right box). A centre cell is never taken
+    by another fruit's neighbourhood."""
+    W, H = size[0] // STRIDE, size[1] // STRIDE
     heat = np.zeros((NUM_CLASSES, H, W), np.float32)
     wh = np.zeros((2, H, W), np.float32)
     off = np.zeros((2, H, W), np.float32)
@@ -203,7 +198,7 @@ def make_targets(
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     order = np.argsort(-(boxes_px[:, 2] - boxes_px[:, 0]) * (boxes_px[:, 3] - boxes_px[:, 1]))  # small ones win
     for i in order:
-        x1, y1, x2, y2 = boxes_px[i] / stride
+        x1, y1, x2, y2 = boxes_px[i] / STRIDE
         bw, bh = max(x2 - x1, 1e-3), max(y2 - y1, 1e-3)
         cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
         ix, iy = min(int(cx), W - 1), min(int(cy), H - 1)

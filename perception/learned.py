@@ -57,7 +57,6 @@ class LearnedDetector:
         state, self.meta = load_weights(weights)
         model = model_for(self.meta)
         model.load_state_dict(state)
-        self.stride = model.stride
         # Folded batch norm and channels-last memory: about 4x faster than the plain model on this CPU.
         self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.threshold = threshold
@@ -113,8 +112,7 @@ class LearnedDetector:
         x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
             heat, size, offset = self._forward(x)
-            score = self.threshold if threshold is None else threshold
-            out = decode(heat, size, offset, score, stride=self.stride)[0].numpy()
+            out = decode(heat, size, offset, self.threshold if threshold is None else threshold)[0].numpy()
         if len(out) == 0:
             return []
         boxes = box.to_image(out[:, :4])

@@ -12,7 +12,6 @@ import torch.nn.functional as F
 from torch import nn
 
 STRIDE = 4
-"""The output stride of the first networks (``BerryNet.stride``: 4, or 2 for the "wide_s2" layout)."""
 NUM_CLASSES = 2
 MAX_LOG_SIZE = 6.0
 """Predicted log sizes (in stride cells) are clamped to this before ``exp``: no box beyond ~400 cells."""
@@ -37,24 +36,11 @@ class SepConv(nn.Sequential):
 
 
 class BerryNet(nn.Module):
-    def __init__(
-        self,
-        width: int = 48,
-        channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128),
-        stride: int = STRIDE,
-        fine_width: int = 24,
-    ) -> None:
-        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's.
-        ``stride`` 2 adds one more pyramid level, on the stem's features, and puts the head there (``fine_width``
-        channels): a cell of 2 px, for fruit only a few pixels across; the layers down to stride 4 are the same."""
+    def __init__(self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128)) -> None:
+        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's."""
         super().__init__()
-        if stride not in (2, 4):
-            raise ValueError(f"BerryNet's output stride is 2 or 4, not {stride}")
-        self.stride = stride
-        self.layers: dict[str, object] = {"width": width, "channels": list(channels)}
+        self.layers = {"width": width, "channels": list(channels)}
         """The sizes, stored with the weights (``perception.train.save_weights``) so any file rebuilds its net."""
-        if stride != STRIDE:
-            self.layers |= {"stride": stride, "fine_width": fine_width}
         c2, c4, c8, c16, c32 = channels
         self.stem = ConvBN(3, c2, 3, 2)  # /2
         self.s4 = nn.Sequential(SepConv(c2, c4, 2), SepConv(c4, c4))  # /4
@@ -68,24 +54,16 @@ class BerryNet(nn.Module):
         self.fuse16 = SepConv(width, width)
         self.fuse8 = SepConv(width, width)
         self.fuse4 = SepConv(width, width)
-        head_width = width
-        if stride == 2:
-            head_width = fine_width
-            self.reduce4 = ConvBN(width, fine_width, 1)
-            self.lat2 = ConvBN(c2, fine_width, 1)
-            self.fuse2 = SepConv(fine_width, fine_width)
-        self.head = SepConv(head_width, head_width)
-        self.heatmap = nn.Conv2d(head_width, NUM_CLASSES, 1)
-        self.size = nn.Conv2d(head_width, 2, 1)  # log(w / stride), log(h / stride)
-        self.offset = nn.Conv2d(head_width, 2, 1)  # sub-cell centre offset, in cells
+        self.head = SepConv(width, width)
+        self.heatmap = nn.Conv2d(width, NUM_CLASSES, 1)
+        self.size = nn.Conv2d(width, 2, 1)  # log(w / STRIDE), log(h / STRIDE)
+        self.offset = nn.Conv2d(width, 2, 1)  # sub-cell centre offset, in cells
         assert self.heatmap.bias is not None
         nn.init.constant_(self.heatmap.bias, -2.19)  # start at p = 0.1, as CenterNet does
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x: (B, 3, H, W) floats in [0, 1], H and W multiples of 32. Returns heatmap logits, size, offset at
-        H / ``stride``."""
-        c2 = self.stem(x)
-        c4 = self.s4(c2)
+        """x: (B, 3, H, W) floats in [0, 1], H and W multiples of 32. Returns heatmap logits, size, offset at H/4."""
+        c4 = self.s4(self.stem(x))
         c8 = self.s8(c4)
         c16 = self.s16(c8)
         c32 = self.s32(c16)
@@ -93,8 +71,6 @@ class BerryNet(nn.Module):
         p = self.fuse16(F.interpolate(p, size=c16.shape[-2:], mode="nearest") + self.lat16(c16))
         p = self.fuse8(F.interpolate(p, size=c8.shape[-2:], mode="nearest") + self.lat8(c8))
         p = self.fuse4(F.interpolate(p, size=c4.shape[-2:], mode="nearest") + self.lat4(c4))
-        if self.stride == 2:
-            p = self.fuse2(F.interpolate(self.reduce4(p), size=c2.shape[-2:], mode="nearest") + self.lat2(c2))
         f = self.head(p)
         return self.heatmap(f), self.size(f), self.offset(f)
 
@@ -103,12 +79,10 @@ ARCHITECTURES: dict[str, dict] = {
     "small": {"width": 48, "channels": (16, 24, 48, 80, 128)},
     "medium": {"width": 48, "channels": (16, 24, 64, 192, 320)},
     "wide": {"width": 48, "channels": (16, 32, 96, 192, 320)},
-    "wide_s2": {"width": 48, "channels": (16, 32, 96, 192, 320), "stride": 2, "fine_width": 24},
 }
-"""Named sizes. "medium" widens the coarse stages (strides 16 and 32), where the feature maps are small: four times
-the parameters of "small" at a fraction of the cost. "wide" also widens strides 4 and 8, which costs more at
-640x480 (see the model card). "wide_s2" is "wide" with its head at stride 2; it can start from "wide" weights
-(``perception.train.train``: the layers they share are copied)."""
+"""Named sizes for training from scratch. "medium" widens the coarse stages (strides 16 and 32), where the feature
+maps are small: four times the parameters of "small" at a fraction of the cost. "wide" also widens strides 4 and 8,
+which costs more at 640x480 (see the model card)."""
 
 
 def build_model(arch: str = "small") -> BerryNet:
@@ -121,22 +95,14 @@ def model_for(meta: dict) -> BerryNet:
     """The network a weights file was trained as: its stored sizes, else its architecture's name, else "small"
     (files from before sizes were stored)."""
     if "layers" in meta:
-        layers = meta["layers"]
-        c2, c4, c8, c16, c32 = (int(c) for c in layers["channels"])
-        stride, fine_width = int(layers.get("stride", STRIDE)), int(layers.get("fine_width", 24))
-        return BerryNet(int(layers["width"]), (c2, c4, c8, c16, c32), stride, fine_width)
+        return BerryNet(int(meta["layers"]["width"]), tuple(int(c) for c in meta["layers"]["channels"]))  # type: ignore[arg-type]
     return build_model(meta.get("arch", "small"))
 
 
 def decode(
-    heat_logits: torch.Tensor,
-    size: torch.Tensor,
-    offset: torch.Tensor,
-    threshold: float,
-    top_k: int = 100,
-    stride: int = STRIDE,
+    heat_logits: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, threshold: float, top_k: int = 100
 ) -> list[torch.Tensor]:
-    """Per image, a (N, 6) tensor of x1, y1, x2, y2 (input pixels), score, class; ``stride``: the network's."""
+    """Per image, a (N, 6) tensor of x1, y1, x2, y2 (input pixels), score, class."""
     heat = torch.sigmoid(heat_logits)
     peaks = (heat == F.max_pool2d(heat, 3, 1, 1)) & (heat >= threshold)
     out = []
@@ -152,9 +118,9 @@ def decode(
         cell = idx % (H * W)
         ys, xs = (cell // W).float(), (cell % W).float()
         ox, oy = offset[b, 0].reshape(-1)[cell], offset[b, 1].reshape(-1)[cell]
-        w = torch.exp(size[b, 0].reshape(-1)[cell].clamp(max=MAX_LOG_SIZE)) * stride
-        h = torch.exp(size[b, 1].reshape(-1)[cell].clamp(max=MAX_LOG_SIZE)) * stride
-        cx, cy = (xs + ox) * stride, (ys + oy) * stride
+        w = torch.exp(size[b, 0].reshape(-1)[cell].clamp(max=MAX_LOG_SIZE)) * STRIDE
+        h = torch.exp(size[b, 1].reshape(-1)[cell].clamp(max=MAX_LOG_SIZE)) * STRIDE
+        cx, cy = (xs + ox) * STRIDE, (ys + oy) * STRIDE
         out.append(torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2, top, cls.float()], dim=1))
     return out
 

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
-from perception.model import MAX_LOG_SIZE, STRIDE, BerryNet, build_model, focal_loss, model_for
+from perception.model import MAX_LOG_SIZE, BerryNet, build_model, focal_loss, model_for
 
 
 @dataclass(frozen=True)
@@ -39,26 +39,23 @@ class TrainConfig:
     """Cells around each centre that also learn its box, weighted by the heatmap's Gaussian (0: the centre only)."""
     native_prob: float = 0.0
     """Share of the other crops kept at the image's own scale (0.8-1.25x) instead of mostly shrunk (0.3-1.25x)."""
-    arch: str | None = None
-    """One of ``perception.model.ARCHITECTURES``; None: "small" from scratch, the ``init`` weights' own when
-    fine-tuning. Another one than the ``init`` weights' starts from the layers the two share (``warm_start``)."""
+    arch: str = "small"
+    """One of ``perception.model.ARCHITECTURES``; fine-tuning keeps the architecture of the ``init`` weights."""
     max_minutes: float | None = None
     """Stop (after a finished epoch, with a checkpoint) once this much wall time has passed."""
 
 
-def _batch(
-    samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator, stride: int = STRIDE
-) -> tuple[torch.Tensor, ...]:
+def _batch(samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
     imgs, heats, whs, offs, masks, neg_weights = [], [], [], [], [], []
     for s in samples:
         img, boxes, classes, ignore = augment(s, cfg.input_size, rng, cfg.zoom_prob, cfg.native_prob)
-        heat, wh, off, mask = make_targets(boxes, classes, cfg.input_size, cfg.reg_radius, stride)
+        heat, wh, off, mask = make_targets(boxes, classes, cfg.input_size, cfg.reg_radius)
         imgs.append(img.transpose(2, 0, 1))
         heats.append(heat)
         whs.append(wh)
         offs.append(off)
         masks.append(mask)
-        neg_weights.append(ignore_weights(ignore, cfg.input_size, stride))
+        neg_weights.append(ignore_weights(ignore, cfg.input_size))
     x = torch.from_numpy(np.stack(imgs)).float().div_(255.0)
     return x, *(torch.from_numpy(np.stack(a)) for a in (heats, whs, offs, masks, neg_weights))
 
@@ -119,18 +116,12 @@ def train(
     if not samples:
         raise ValueError(f"no images found under {', '.join(str(d / 'images') for d in data_dirs)}")
     init_state = None
-    warm = False
     if init is not None:
         init_state, init_meta = load_weights(init)
-        init_arch = init_meta.get("arch", "small")
-        if cfg.arch is None or cfg.arch == init_arch:
-            cfg = replace(cfg, arch=init_arch)
-            model = model_for(init_meta)
-        else:
-            model, warm = build_model(cfg.arch), True
+        cfg = replace(cfg, arch=init_meta.get("arch", "small"))
+        model = model_for(init_meta)
     else:
-        cfg = replace(cfg, arch=cfg.arch or "small")
-        model = build_model(cfg.arch or "small")
+        model = build_model(cfg.arch)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(samples) // cfg.batch_size)
     total_steps = cfg.epochs * steps_per_epoch
@@ -145,10 +136,6 @@ def train(
         history = ckpt.get("history", [])
         if progress:
             print(f"resuming from {ckpt_path} at epoch {start_epoch}")
-    elif init_state is not None and warm:
-        copied, total = warm_start(model, init_state)
-        if progress:
-            print(f"started {cfg.arch} from {init}: {copied} of {total} tensors copied, the rest initialised afresh")
     elif init_state is not None:
         model.load_state_dict(init_state)
     t_start = time.monotonic()
@@ -165,7 +152,7 @@ def train(
             for g in opt.param_groups:
                 g["lr"] = lr * warm
             idx = order[step * cfg.batch_size : (step + 1) * cfg.batch_size]
-            batch = _batch([samples[i] for i in idx], cfg, rng, model.stride)
+            batch = _batch([samples[i] for i in idx], cfg, rng)
             loss, terms = loss_terms(model, batch, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -194,15 +181,6 @@ def train(
                 print(f"stopping after epoch {epoch + 1}: {cfg.max_minutes} min budget spent (resume to continue)")
             break
     return out
-
-
-def warm_start(model: BerryNet, state: dict[str, torch.Tensor]) -> tuple[int, int]:
-    """Copy into ``model`` every tensor of ``state`` with the same name and shape (another layout's weights, e.g.
-    "wide" into "wide_s2"); returns how many of the model's tensors were copied, and how many it has."""
-    own = model.state_dict()
-    shared = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
-    model.load_state_dict(own | shared)
-    return len(shared), len(own)
 
 
 def save_weights(model: BerryNet, path: Path, meta: dict) -> None:

@@ -90,21 +90,20 @@ def test_ap_hand_made_cases() -> None:
     assert (p, rec) == (pytest.approx(0.5), pytest.approx(0.5))
 
 
-@pytest.mark.parametrize("stride", [4, 2])
-def test_targets_and_decode_agree(stride: int) -> None:
+def test_targets_and_decode_agree() -> None:
     size = (320, 256)
-    boxes = np.array([[100, 80, 124, 106], [200, 40, 260, 100], [30, 30, 36, 35]], np.float32)
-    classes = np.array([0, 1, 0])
-    heat, wh, off, mask = make_targets(boxes, classes, size, stride=stride)
-    assert heat.shape == (2, 256 // stride, 320 // stride) and mask.sum() == 3
+    boxes = np.array([[100, 80, 124, 106], [200, 40, 260, 100]], np.float32)
+    classes = np.array([0, 1])
+    heat, wh, off, mask = make_targets(boxes, classes, size)
+    assert heat.shape == (2, 64, 80) and mask.sum() == 2
     assert heat[0].max() == 1.0 and heat[1].max() == 1.0
     # Turn the targets into "perfect" network outputs and decode them.
     logits = torch.from_numpy(np.log(np.clip(heat, 1e-6, 1 - 1e-6) / (1 - np.clip(heat, 1e-6, 1 - 1e-6))))[None]
-    maps = torch.from_numpy(wh)[None], torch.from_numpy(off)[None]
-    out = decode(logits, *maps, threshold=0.5, stride=stride)[0].numpy()
-    assert len(out) == 3
-    for box in boxes:
-        assert np.abs(out[:, :4] - box).max(axis=1).min() < 1e-3
+    out = decode(logits, torch.from_numpy(wh)[None], torch.from_numpy(off)[None], threshold=0.5)[0].numpy()
+    assert len(out) == 2
+    for box, cls in zip(boxes, classes, strict=True):
+        row = out[out[:, 5] == cls][0]
+        np.testing.assert_allclose(row[:4], box, atol=1e-3)
 
 
 def test_box_targets_around_the_centre_decode_the_same_box() -> None:
@@ -128,13 +127,12 @@ def test_box_targets_around_the_centre_decode_the_same_box() -> None:
         assert min(np.abs(decoded - b).max() for b in boxes) < 1e-3  # every supervised cell decodes a real box
 
 
-@pytest.mark.parametrize("stride", [STRIDE, 2])
-def test_network_shapes_and_folding(stride: int) -> None:
-    model = BerryNet(stride=stride).eval()
+def test_network_shapes_and_folding() -> None:
+    model = BerryNet().eval()
     x = torch.rand(1, 3, 256, 320)
     heat, size, offset = model(x)
-    assert heat.shape == (1, 2, 256 // stride, 320 // stride)
-    assert size.shape == offset.shape == (1, 2, 256 // stride, 320 // stride)
+    assert heat.shape == (1, 2, 256 // STRIDE, 320 // STRIDE)
+    assert size.shape == offset.shape == (1, 2, 64, 80)
     with torch.no_grad():
         ref = model(x)
     folded = fold_batchnorm(model)
@@ -307,40 +305,6 @@ def test_architecture_travels_with_the_weights(tmp_path: Path) -> None:
     tuned = tmp_path / "tuned.pt"
     train([data], tuned, TrainConfig(epochs=1, batch_size=2, input_size=(128, 96)), init=out, progress=False)
     assert load_weights(tuned)[1]["arch"] == "medium"
-
-
-def test_a_stride_2_net_starts_from_wide_weights_and_keeps_its_stride(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    from perception.model import build_model
-    from perception.train import TrainConfig, load_weights, train, warm_start
-
-    wide, fine = build_model("wide"), build_model("wide_s2")
-    copied, total = warm_start(fine, wide.state_dict())
-    assert 0 < copied < total  # the backbone and pyramid down to stride 4; not the new level and the head
-    torch.testing.assert_close(fine.s32[0][1][0].weight, wide.s32[0][1][0].weight)
-    assert fine.heatmap.weight.shape[1] < wide.heatmap.weight.shape[1]
-    with pytest.raises(ValueError, match="stride"):
-        BerryNet(stride=8)
-    data = _yolo_folder(tmp_path / "data")
-    init, out = tmp_path / "wide.pt", tmp_path / "s2.pt"
-    save_weights(wide, init, {"arch": "wide", "layers": wide.layers})
-    train([data], out, TrainConfig(epochs=1, batch_size=2, input_size=(128, 96), arch="wide_s2"), init=init,
-          progress=False)  # fmt: skip
-    meta = load_weights(out)[1]
-    assert meta["arch"] == "wide_s2" and meta["layers"]["stride"] == 2
-    import perception.learned
-
-    seen: list[tuple[tuple[int, ...], int]] = []
-
-    def spy(heat: torch.Tensor, *args: torch.Tensor | float, **kw: int) -> list[torch.Tensor]:
-        seen.append((tuple(heat.shape), kw["stride"]))
-        return decode(heat, *args, **kw)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(perception.learned, "decode", spy)
-    det = LearnedDetector(out, threshold=0.0)
-    det.detect(np.zeros((240, 320, 3), np.uint8))
-    assert det.stride == 2 and seen == [((1, 2, 128, 160), 2)]  # the head's map and its stride, for 320x256 in
 
 
 def test_augment_keeps_boxes_on_the_berry() -> None:
