@@ -35,9 +35,12 @@ def test_default_weights_are_the_wide_net() -> None:
 
 def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detector: LearnedDetector) -> None:
     """The model card's recipe: the tenth session's wide net (kept beside it) fine-tuned with box targets around
-    each centre and native-scale crops."""
+    each centre and native-scale crops, 14 epochs at a peak learning rate of 3e-3 on 4,800 renders."""
     config = detector.meta["config"]
-    assert (config["reg_radius"], config["native_prob"], config["epochs"], config["seed"]) == (1, 0.5, 8, 6)
+    recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
+    assert recipe == (1, 0.5, 0.4, 14, 0.003) and config["seed"] == 6 and detector.meta["images"] == 4800
+    card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
+    assert "--epochs 14 --lr 0.003 --zoom 0.4 --native 0.5 --reg-radius 1 --seed 6" in card
     base = DEFAULT_WEIGHTS.with_name("berrynet_wide_v1.pt")
     assert base.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
     assert LearnedDetector(base).meta["layers"] == detector.meta["layers"]
