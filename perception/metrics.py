@@ -74,6 +74,7 @@ def match(
     used = np.zeros(len(truth), bool)
     ious = iou_matrix(pred_boxes, truth)
     ignore_iou = iou_matrix(pred_boxes, ignore) if ignore is not None and len(ignore) else None
+    countable = np.ones(len(pred_boxes), bool) if size_range is None else _in_range(pred_boxes, size_range)
     out = []
     for i in order:
         score = predictions[i][0]
@@ -86,7 +87,7 @@ def match(
                 continue
         if ignore_iou is not None and ignore_iou[i].max() >= iou:
             continue
-        if size_range is not None and not _in_range(pred_boxes[i], size_range)[0]:
+        if not countable[i]:  # a false positive only inside the size range
             continue
         out.append((score, False))
     return out
