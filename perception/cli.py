@@ -66,6 +66,12 @@ def train(
     box_iou: Annotated[
         float, typer.Option(min=0.0, help="Weight of a GIoU loss on each fruit's box, beside the L1 size and offset.")
     ] = 0.0,
+    offset_relative: Annotated[
+        float,
+        typer.Option(
+            min=0.0, help="Weigh each box's centre error by this many cells over its size (0.5-4x; 0: all alike)."
+        ),
+    ] = 0.0,
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
     from perception.train import TrainConfig
@@ -90,6 +96,7 @@ def train(
         threads=threads,
         arch=arch,
         box_iou_weight=box_iou,
+        offset_relative=offset_relative,
     )
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")

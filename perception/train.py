@@ -33,6 +33,10 @@ class TrainConfig:
     box_iou_weight: float = 0.0
     """Weight of a GIoU loss on the decoded box at each centre cell, beside the L1 terms on size and offset: it
     pays for the overlap AP50 counts, so a small box a pixel off costs as much as a large box a few pixels off."""
+    offset_relative: float = 0.0
+    """When above 0, the offset error at each cell is divided by the box's size in cells over this many (clipped
+    to 0.5-4 times), so that a small box a pixel off costs about what a large box a few pixels off does (IoU
+    sees it so); 0: the same weight for every box."""
     zoom_prob: float = 0.0
     """Share of training crops enlarged around one fruit (50-150 px across): close-ups and photos."""
     reg_radius: int = 0
@@ -69,7 +73,10 @@ def loss_terms(
     m = mask.unsqueeze(1)
     n = mask.sum().clamp(min=1.0)
     l_wh = (F.l1_loss(p_wh, wh, reduction="none") * m).sum() / n
-    l_off = (F.l1_loss(p_off, off, reduction="none") * m).sum() / n
+    l_off_cells = F.l1_loss(p_off, off, reduction="none")
+    if cfg.offset_relative > 0:
+        l_off_cells = l_off_cells * (cfg.offset_relative * torch.exp(-wh)).clamp(0.5, 4.0)
+    l_off = (l_off_cells * m).sum() / n
     total = l_heat + cfg.size_weight * l_wh * 10 + cfg.offset_weight * l_off
     terms = {"heat": l_heat.item(), "size": l_wh.item(), "offset": l_off.item()}
     if cfg.box_iou_weight > 0:

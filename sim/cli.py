@@ -55,11 +55,18 @@ def dataset(
     tip_fraction: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="Share of images taken with the tip camera (the rest: base camera).")
     ] = 0.5,
+    distractors: Annotated[
+        bool,
+        typer.Option(
+            help="Paint flowers, blotches, clips and soil grit where no berry is; --no-distractors: the same images "
+            "without them, as the generator made them before it had distractors."
+        ),
+    ] = True,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
-    cfg = DatasetConfig(calyces=calyces, tip_fraction=tip_fraction)
+    cfg = DatasetConfig(calyces=calyces, tip_fraction=tip_fraction, distractors=distractors)
     if light is not None:
         cfg = replace(cfg, light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)

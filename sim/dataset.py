@@ -4,7 +4,8 @@ Domain randomisation, per world: plant layout, berry size, calyces on half to al
 ground and berry colours (within each ripeness class); per image: camera (base camera at random pan and
 tilt, or the tip camera anywhere from 3 to 30 cm of a berry, fingers in view when the arm can get there),
 light from dim to beyond 20x, its direction, colour temperature, a random background where the render is
-empty, motion blur, sensor noise and JPEG artefacts. Labels are the visible parts of berries from the
+empty, distractors painted where no berry is (flowers, leaf blotches, clips and debris of any colour, soil
+grit), motion blur, sensor noise and JPEG artefacts. Labels are the visible parts of berries from the
 segmentation mask.
 
 Layout written: ``DIR/images/NAME.jpg``, ``DIR/labels/NAME.txt`` (``class cx cy w h``, normalised; class 0
@@ -56,6 +57,9 @@ class DatasetConfig:
     jpeg_quality: tuple[int, int] = (55, 95)
     calyces: bool = True
     """Draw calyces on half to all berries of each world; False renders the same worlds and views without them."""
+    distractors: bool = True
+    """Paint things that are not berries (flowers, blotches, clips, soil grit) on leaves, ground and background;
+    drawn from a side stream, so False renders the same images without them."""
 
 
 def _hsv(h: float, s: float, v: float) -> list[float]:
@@ -162,6 +166,120 @@ def texture_foliage(rgb: NDArray[np.uint8], mask: NDArray[np.bool_], rng: np.ran
     return out.astype(np.uint8)
 
 
+def _side_stream(rng: np.random.Generator, salt: int) -> np.random.Generator:
+    """A generator seeded from ``rng``'s state without drawing from it: what it adds leaves the main stream's
+    later draws, so the rest of the dataset, unchanged."""
+    state = rng.bit_generator.state["state"]
+    return np.random.default_rng([int(state["state"]) % 2**63, int(state["inc"]) % 2**63, salt])
+
+
+def _lit(color: list[float], under: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """A painted surface of albedo ``color`` lit as the pixels it covers: brightness taken from theirs, assuming
+    an albedo of about 0.45 under them; saturates as they do under strong light."""
+    lum = float(under.reshape(-1, 3).mean()) / 255.0 if under.size else 0.5
+    return np.asarray(color, np.float32)[:3] * 255.0 * float(np.clip(lum / 0.45, 0.15, 3.0))
+
+
+def _flower(layer: NDArray[np.float32], alpha: NDArray[np.float32], center: tuple[int, int], r: float,
+            rng: np.random.Generator, under: NDArray[np.uint8]) -> None:  # fmt: skip
+    """A tomato flower seen from anywhere: five to six narrow yellow petals and a yellow-green cone."""
+    petal = _lit(_hsv(rng.uniform(45, 62), rng.uniform(0.55, 1.0), rng.uniform(0.75, 1.0)), under)
+    squash = rng.uniform(0.35, 1.0)  # seen from the side the petals foreshorten
+    tilt = rng.uniform(0, 180)
+    for k in range(int(rng.integers(5, 7))):
+        a = np.radians(tilt + k * 360 / 6 + rng.normal(0, 8))
+        dx, dy = np.cos(a) * r * 0.55, np.sin(a) * r * 0.55 * squash
+        c = (int(center[0] + dx), int(center[1] + dy))
+        axes = (max(1, int(r * 0.5)), max(1, int(r * 0.16)))
+        angle = float(np.degrees(np.arctan2(dy, dx)))
+        cv2.ellipse(layer, c, axes, angle, 0, 360, petal.tolist(), -1, cv2.LINE_AA)
+        cv2.ellipse(alpha, c, axes, angle, 0, 360, 1.0, -1, cv2.LINE_AA)
+    cone = _lit(_hsv(rng.uniform(50, 80), rng.uniform(0.5, 0.9), rng.uniform(0.5, 0.85)), under)
+    cv2.circle(layer, center, max(1, int(r * 0.22)), cone.tolist(), -1, cv2.LINE_AA)
+    cv2.circle(alpha, center, max(1, int(r * 0.22)), 1.0, -1, cv2.LINE_AA)
+
+
+def _sliver(layer: NDArray[np.float32], alpha: NDArray[np.float32], center: tuple[int, int], r: float,
+            rng: np.random.Generator, under: NDArray[np.uint8]) -> None:  # fmt: skip
+    """Clips, tags, twine, dead leaf bits: an irregular elongated polygon of any colour, reds included, so that
+    colour alone never makes a berry."""
+    n = int(rng.integers(3, 8))
+    ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+    aspect = rng.uniform(2.5, 6.0)
+    rad = r * rng.uniform(0.5, 1.0, n)
+    pts = np.stack([np.cos(ang) * rad, np.sin(ang) * rad / aspect], 1)
+    rot = rng.uniform(0, np.pi)
+    rot_m = np.array([[np.cos(rot), -np.sin(rot)], [np.sin(rot), np.cos(rot)]])
+    poly = (pts @ rot_m.T + np.asarray(center)).astype(np.int32)
+    color = _lit(_hsv(rng.uniform(0, 360), rng.uniform(0.15, 0.95), rng.uniform(0.2, 1.0)), under)
+    cv2.fillPoly(layer, [poly], color.tolist(), cv2.LINE_AA)
+    cv2.fillPoly(alpha, [poly], 1.0, cv2.LINE_AA)
+
+
+def add_distractors(
+    rgb: NDArray[np.uint8], body: NDArray[np.integer], berry_bodies: list[int], foliage: list[int],
+    robot: int, rng: np.random.Generator,
+) -> NDArray[np.uint8]:  # fmt: skip
+    """Things in a tunnel that are not fruit, painted where no berry and no part of the robot is (those stay in
+    front of them): flowers and blotches on the leaves, elongated clips, tags and debris of any colour, grit on
+    the soil and mulch."""
+    h, w = body.shape
+    berry = np.isin(body, berry_bodies) | (body == robot)
+    leaf = np.isin(body, foliage)
+    ground = (body >= 0) & ~berry & ~leaf
+    layer = np.zeros((h, w, 3), np.float32)
+    alpha = np.zeros((h, w), np.float32)
+    scale = w / 320.0
+
+    def spot(mask: NDArray[np.bool_]) -> tuple[int, int] | None:
+        ys, xs = np.nonzero(mask[::4, ::4])
+        if not len(ys):
+            return None
+        i = int(rng.integers(len(ys)))
+        return int(xs[i] * 4), int(ys[i] * 4)
+
+    def under(c: tuple[int, int], r: float) -> NDArray[np.uint8]:
+        x0, y0, rr = max(0, int(c[0] - r)), max(0, int(c[1] - r)), int(r) + 1
+        return rgb[y0 : c[1] + rr, x0 : c[0] + rr]
+
+    anywhere = ~berry
+    for _ in range(int(rng.integers(0, 9))):
+        c = spot(leaf if rng.random() < 0.8 else anywhere)
+        if c is not None:
+            r = float(np.exp(rng.uniform(np.log(2.0), np.log(16.0)))) * scale
+            _flower(layer, alpha, c, r, rng, under(c, r))
+    for _ in range(int(rng.integers(0, 10))):
+        c = spot(anywhere)
+        if c is not None:
+            r = float(np.exp(rng.uniform(np.log(3.0), np.log(20.0)))) * scale
+            _sliver(layer, alpha, c, r, rng, under(c, r))
+    for _ in range(int(rng.integers(0, 12))):  # necrotic or sun-scald blotches on leaves
+        c = spot(leaf)
+        if c is not None:
+            r = float(rng.uniform(1.5, 8.0)) * scale
+            color = _lit(_hsv(rng.uniform(15, 55), rng.uniform(0.3, 0.8), rng.uniform(0.25, 0.8)), under(c, r))
+            axes = (max(1, int(r)), max(1, int(r * rng.uniform(0.4, 1.0))))
+            cv2.ellipse(layer, c, axes, float(rng.uniform(0, 180)), 0, 360, color.tolist(), -1, cv2.LINE_AA)
+            cv2.ellipse(alpha, c, axes, float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0.4, 0.9)), -1)
+    if ground.any() and rng.random() < 0.8:  # grit, stones and crumbs on the soil and mulch, one to five px
+        dots = (ground & (rng.random((h, w), dtype=np.float32) < rng.uniform(0.0005, 0.006))).astype(np.uint8)
+        hsv = np.stack([rng.uniform(0, 45, (h, w)), rng.uniform(0.0, 0.7, (h, w)), rng.uniform(0.1, 0.95, (h, w))], -1)
+        grit = cv2.cvtColor(hsv.astype(np.float32), cv2.COLOR_HSV2RGB) * 255.0
+        shade = cv2.blur(rgb.astype(np.float32).mean(axis=2), (9, 9)) / (255.0 * 0.45)
+        grit *= np.clip(shade, 0.15, 3.0)[..., None]
+        size = int(rng.integers(1, 4)) * 2 + 1
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+        big = cv2.dilate(dots * (rng.random((h, w)) < 0.3), disc)
+        grit_alpha = np.maximum(dots, big).astype(np.float32) * float(rng.uniform(0.5, 1.0))
+        grit = np.where(big[..., None] > 0, cv2.dilate(grit, disc), grit)
+        fresh = grit_alpha > alpha
+        layer[fresh] = grit[fresh]
+        alpha[fresh] = grit_alpha[fresh]
+    a = (np.clip(alpha, 0, 1) * anywhere)[..., None]
+    out = rgb.astype(np.float32) * (1 - a) + np.clip(layer, 0, 255) * a
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
 def degrade(rgb: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
     """Colour temperature, motion or focus blur, sensor noise."""
     img = rgb.astype(np.float32)
@@ -231,6 +349,9 @@ def render_view(
     rgb = texture_foliage(result.rgb, np.isin(result.body, world_foliage(world)), rng)
     empty = result.body < 0
     rgb[empty] = random_background(rng, K.height_px, K.width_px)[empty]
+    if cfg.distractors:
+        berries = list(world.truth.berry_bodies)
+        rgb = add_distractors(rgb, result.body, berries, world_foliage(world), world.robot, _side_stream(rng, 7))
     rgb = degrade(auto_exposure(rgb, lighting), rng)
     labels: list[YoloBox] = []
     ignore: list[YoloBox] = []

@@ -128,3 +128,40 @@ def test_recolouring_keeps_ripe_red_and_gives_some_unripe_berries_turning_colour
     turning = (unripe >= 23.5) & (unripe <= 50.5)
     assert 0.1 < turning.mean() < 0.45
     assert np.all(turning | (unripe >= 54.5))  # the rest green to yellow-green
+
+
+def test_no_distractors_renders_the_same_views_and_labels_without_them(dataset: Path, tmp_path: Path) -> None:
+    """`--no-distractors`: the distractors come from a side stream, so the same worlds, cameras, light and labels;
+    only the painted flowers, clips, blotches and grit are missing."""
+    result = CliRunner().invoke(
+        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", "--no-distractors"]
+    )
+    assert result.exit_code == 0, result.output
+    plain = sorted((tmp_path / "images").glob("*.jpg"))
+    assert [p.name for p in plain] == [p.name for p in sorted((dataset / "images").glob("*.jpg"))[:3]]
+    for folder in ("labels", "ignore"):
+        for p in sorted((tmp_path / folder).glob("*.txt")):
+            assert p.read_text() == (dataset / folder / p.name).read_text()
+    differ = [
+        float(np.abs(cv2.imread(str(p)).astype(int) - cv2.imread(str(dataset / "images" / p.name)).astype(int)).mean())
+        for p in plain
+    ]
+    assert max(differ) > 0.0 and min(differ) < 20.0, differ
+
+
+def test_distractors_leave_berries_and_the_robot_alone_and_land_on_leaves_and_ground() -> None:
+    from sim.dataset import add_distractors
+
+    h, w = 240, 320
+    body = np.full((h, w), -1, np.int32)
+    body[:, :100] = 5  # a leaf
+    body[:, 100:200] = 9  # ground
+    body[100:140, 140:180] = 2  # a berry on the ground
+    body[:, 280:] = 1  # the robot
+    rgb = np.full((h, w, 3), 120, np.uint8)
+    changed = np.zeros((h, w), bool)
+    for seed in range(20):
+        out = add_distractors(rgb, body, [2], [5], 1, np.random.default_rng(seed))
+        changed |= np.any(out != rgb, axis=2)
+    assert not changed[body == 2].any() and not changed[body == 1].any()
+    assert changed[body == 5].mean() > 0.01 and changed[body == 9].mean() > 0.01

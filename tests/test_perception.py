@@ -276,6 +276,25 @@ def test_giou_loss_on_hand_made_boxes() -> None:
     assert giou_loss(*maps(1, 1, 0, 0), *maps(1, 1, 2, 0)).item() == pytest.approx(1 + 1 / 3)
 
 
+def test_relative_offset_weighs_a_small_box_centre_error_more() -> None:
+    """The same 0.2-cell centre error on a 1-cell and a 10-cell box: alike by default; with
+    ``offset_relative=3`` the small box's weighs 3 / 1 = 3 and the large one's 3 / 10, raised to the floor 0.5."""
+    from perception.train import TrainConfig, loss_terms
+
+    wh = torch.log(torch.tensor([1.0, 10.0])).view(1, 1, 1, 2).expand(1, 2, 1, 2).contiguous()
+    off = torch.full((1, 2, 1, 2), 0.5)
+    mask = torch.ones(1, 1, 2)
+
+    def model(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return torch.zeros(1, 2, 1, 2), wh, off + 0.2
+
+    batch = (torch.zeros(1, 3, 4, 8), torch.zeros(1, 2, 1, 2), wh, off, mask, torch.ones(1, 1, 2))
+    plain = loss_terms(model, batch, TrainConfig())[1]["offset"]  # type: ignore[arg-type]
+    relative = loss_terms(model, batch, TrainConfig(offset_relative=3.0))[1]["offset"]  # type: ignore[arg-type]
+    assert plain == pytest.approx(2 * 0.2 * 2 / 2)
+    assert relative == pytest.approx(2 * 0.2 * (3.0 + 0.5) / 2)
+
+
 def test_train_with_the_box_loss_reports_it(tmp_path: Path) -> None:
     from perception.train import TrainConfig, load_weights, train
 
