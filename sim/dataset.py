@@ -167,8 +167,8 @@ def texture_foliage(rgb: NDArray[np.uint8], mask: NDArray[np.bool_], rng: np.ran
 
 
 def _side_stream(rng: np.random.Generator, salt: int) -> np.random.Generator:
-    """A generator seeded from ``rng``'s state without drawing from it: what it adds leaves the main stream's
-    later draws, so the rest of the dataset, unchanged."""
+    """A generator seeded from ``rng``'s state without drawing from it: drawing from it leaves the main stream,
+    and so the rest of the dataset, unchanged."""
     state = rng.bit_generator.state["state"]
     return np.random.default_rng([int(state["state"]) % 2**63, int(state["inc"]) % 2**63, salt])
 
@@ -259,9 +259,10 @@ def add_distractors(
             r = float(rng.uniform(1.5, 8.0)) * scale
             color = _lit(_hsv(rng.uniform(15, 55), rng.uniform(0.3, 0.8), rng.uniform(0.25, 0.8)), under(c, r))
             axes = (max(1, int(r)), max(1, int(r * rng.uniform(0.4, 1.0))))
-            cv2.ellipse(layer, c, axes, float(rng.uniform(0, 180)), 0, 360, color.tolist(), -1, cv2.LINE_AA)
-            cv2.ellipse(alpha, c, axes, float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0.4, 0.9)), -1)
-    if ground.any() and rng.random() < 0.8:  # grit, stones and crumbs on the soil and mulch, one to five px
+            angle = float(rng.uniform(0, 180))
+            cv2.ellipse(layer, c, axes, angle, 0, 360, color.tolist(), -1, cv2.LINE_AA)
+            cv2.ellipse(alpha, c, axes, angle, 0, 360, float(rng.uniform(0.4, 0.9)), -1, cv2.LINE_AA)
+    if ground.any() and rng.random() < 0.8:  # grit, stones and crumbs on the soil and mulch, 1-7 px
         dots = (ground & (rng.random((h, w), dtype=np.float32) < rng.uniform(0.0005, 0.006))).astype(np.uint8)
         hsv = np.stack([rng.uniform(0, 45, (h, w)), rng.uniform(0.0, 0.7, (h, w)), rng.uniform(0.1, 0.95, (h, w))], -1)
         grit = cv2.cvtColor(hsv.astype(np.float32), cv2.COLOR_HSV2RGB) * 255.0
