@@ -54,6 +54,8 @@ class LearnedDetector:
         (the benchmark's baseline)."""
         self.max_side_px = max_side_px
         self.freeze = freeze
+        self.name = Path(weights).name
+        """The weights file's name, for what the console and logs report."""
         state, self.meta = load_weights(weights)
         model = model_for(self.meta)
         model.load_state_dict(state)

@@ -25,7 +25,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Redirect
 from starlette.responses import PlainTextResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from perception.learned import LearnedDetector
+from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
 from robot.interfaces import TipFrame
 from robot.model import ARM_JOINTS
 from server import auth
@@ -88,8 +88,14 @@ class Console:
         token = auth.load_or_create_token(settings.data_dir, settings.token)
         session = RobotSession.create(settings)
         store = Store(settings.data_dir)
+        weights = settings.weights or DEFAULT_WEIGHTS
         service = ConsoleService(
-            settings, session, store, LearnedDetector(), LearnedDetector.for_tip_camera(), judge=sim_judge(session)
+            settings,
+            session,
+            store,
+            LearnedDetector(weights),
+            LearnedDetector.for_tip_camera(weights),
+            judge=sim_judge(session),
         )
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):

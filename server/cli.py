@@ -59,6 +59,13 @@ def serve(
             "it scanned from (--no-retreat: leave it where the trial ended; POST /api/retreat does it on request)."
         ),
     ] = True,
+    weights: Annotated[
+        Path | None,
+        typer.Option(
+            help="BerryNet weights for both cameras (default: the shipped perception/weights/berrynet.pt; the "
+            "model card lists the others)."
+        ),
+    ] = None,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
     from server.app import serve as make_server
@@ -70,6 +77,8 @@ def serve(
         raise typer.BadParameter(f"unknown backend {backend!r}; available: {', '.join(sorted(BACKENDS))}")
     if scenario not in SCENES:
         raise typer.BadParameter(f"unknown scene {scenario!r}; choose one of: {', '.join(SCENES)}")
+    if weights is not None and not weights.is_file():
+        raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
     from server.auth import load_or_create_token
 
     token = load_or_create_token(data_dir, token)
@@ -82,6 +91,7 @@ def serve(
         data_dir=data_dir,
         token=token,
         retreat_after_trial=retreat,
+        weights=weights,
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     typer.echo(f"    http://{host}:{port}/?token={token}")

@@ -23,3 +23,5 @@ class Settings:
     from (the gripper opens first). Stoppable like a trial; the console stays busy until the arm is back."""
     token: str | None = None
     """Access token; None: a random one, kept in data_dir/token."""
+    weights: Path | None = None
+    """BerryNet weights for both cameras; None: the shipped default (perception/weights/berrynet.pt)."""

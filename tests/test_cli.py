@@ -41,6 +41,12 @@ def test_serve_rejects_unknown_backend() -> None:
     assert "unknown backend" in result.output
 
 
+def test_serve_rejects_a_missing_weights_file(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["serve", "--weights", str(tmp_path / "nope.pt"), "--data-dir", str(tmp_path / "d")])
+    assert result.exit_code != 0 and "no weights file" in result.output
+    assert not (tmp_path / "d").exists()  # refused before anything was written
+
+
 def test_max_side_applies_to_either_detector() -> None:
     """`detector eval --max-side N` compares both detectors on the same input size (the colour baseline once
     quietly kept 1280 px, which made "at 640 px" comparisons unfair to the learned detector)."""

@@ -32,9 +32,18 @@ def test_health_is_open_and_state_needs_the_token(client: TestClient) -> None:
     r = client.get("/api/state")
     assert r.status_code == 401 and "token" in r.json()["detail"]
     state = client.get("/api/state", headers=AUTH).json()
-    assert state["backend"].startswith("sim:base")
+    assert state["backend"].startswith("sim:base") and state["detector"] == "berrynet.pt"
     assert set(state["joints_rad"]) >= {"joint1", "joint6", "camera_pan", "camera_tilt"}
     assert state["state"] == "idle"
+
+
+def test_the_console_runs_the_weights_it_is_given(tmp_path: Path) -> None:
+    from perception.learned import DEFAULT_WEIGHTS
+
+    small = DEFAULT_WEIGHTS.with_name("berrynet_small.pt")
+    settings = Settings(seed=2, realtime=False, data_dir=tmp_path, token=TOKEN, weights=small)
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/api/state", headers=AUTH).json()["detector"] == "berrynet_small.pt"
 
 
 def test_every_route_but_health_answers_401_without_the_token(client: TestClient) -> None:
