@@ -165,3 +165,44 @@ def test_distractors_leave_berries_and_the_robot_alone_and_land_on_leaves_and_gr
         changed |= np.any(out != rgb, axis=2)
     assert not changed[body == 2].any() and not changed[body == 1].any()
     assert changed[body == 5].mean() > 0.01 and changed[body == 9].mean() > 0.01
+
+
+def test_two_tone_turns_only_turning_fruit_red_below_and_yellow_green_above() -> None:
+    """`two_tone`: a half-ripe fruit's pixels get a hue that runs from yellow-green at the top to red-orange at the
+    bottom, shading kept; other bodies, ripe fruit included, keep every pixel."""
+    from sim.dataset import two_tone
+
+    h, w = 120, 160
+    body = np.full((h, w), -1, np.int32)
+    yy, xx = np.mgrid[:h, :w]
+    body[(yy - 60) ** 2 + (xx - 50) ** 2 < 30**2] = 4  # a turning berry
+    body[(yy - 60) ** 2 + (xx - 120) ** 2 < 20**2] = 6  # a ripe one
+    shade = np.clip(80 + yy, 0, 255).astype(np.uint8)
+    rgb = np.stack([shade, (shade * 0.6).astype(np.uint8), (shade * 0.1).astype(np.uint8)], axis=2)  # orange, shaded
+    bottoms = []
+    for seed in range(10):
+        out = two_tone(rgb, body, frozenset({4}), np.random.default_rng(seed))
+        assert np.array_equal(out[body != 4], rgb[body != 4])
+        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV_FULL).astype(float)
+        hue = hsv[..., 0] * 360.0 / 256.0
+        mine = body == 4
+        top, bottom = hue[mine & (yy < 38)], hue[mine & (yy > 82)]
+        bottom = np.where(bottom > 180, bottom - 360, bottom)
+        assert np.median(top) > np.median(bottom) + 15
+        assert 35 <= np.median(top) <= 95 and -10 <= np.median(bottom) <= 50
+        bottoms.append(float(np.median(bottom)))
+        value = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV_FULL)[..., 2].astype(float)
+        assert np.abs(hsv[..., 2][mine] - value[mine]).max() <= 3  # shading kept
+    assert np.median(bottoms) < 30  # most reach red-orange at the blossom end
+    assert two_tone(rgb, body, frozenset(), np.random.default_rng(0)) is rgb
+
+
+def test_two_tone_flag_keeps_worlds_views_and_labels(dataset: Path, tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", "--two-tone"]
+    )
+    assert result.exit_code == 0, result.output
+    for folder in ("labels", "ignore"):
+        for p in sorted((tmp_path / folder).glob("*.txt")):
+            assert p.read_text() == (dataset / folder / p.name).read_text()
+    assert len(list((tmp_path / "images").glob("*.jpg"))) == 3
