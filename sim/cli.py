@@ -62,18 +62,11 @@ def dataset(
             "without them, as the generator made them before it had distractors."
         ),
     ] = True,
-    two_tone: Annotated[
-        bool,
-        typer.Option(
-            help="Shade turning (half-ripe) fruit red-orange below and yellow-green at the shoulders instead of one "
-            "yellow-orange; the same worlds, views and labels either way."
-        ),
-    ] = False,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
-    cfg = DatasetConfig(calyces=calyces, tip_fraction=tip_fraction, distractors=distractors, two_tone=two_tone)
+    cfg = DatasetConfig(calyces=calyces, tip_fraction=tip_fraction, distractors=distractors)
     if light is not None:
         cfg = replace(cfg, light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)

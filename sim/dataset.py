@@ -60,8 +60,6 @@ class DatasetConfig:
     distractors: bool = True
     """Paint things that are not berries (flowers, blotches, clips, soil grit) on leaves, ground and background;
     drawn from a side stream, so False renders the same images without them."""
-    two_tone: bool = False
-    """Shade turning fruit from red-orange below to yellow-green at the shoulders (``two_tone``); a side stream too."""
 
 
 def _hsv(h: float, s: float, v: float) -> list[float]:
@@ -85,10 +83,8 @@ def randomized_scene(rng: np.random.Generator, calyces: bool = True) -> SceneCon
     return replace(base, row=row, base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)))
 
 
-def randomize_colors(world: SimWorld, rng: np.random.Generator) -> frozenset[int]:
-    """Re-colour leaves, stems, ground and berries (berries stay within their ripeness class); returns the bodies
-    of the berries coloured as turning fruit."""
-    turning: set[int] = set()
+def randomize_colors(world: SimWorld, rng: np.random.Generator) -> None:
+    """Re-colour leaves, stems, ground and berries (berries stay within their ripeness class)."""
     c = world.client
     by_id = {b.id: b for b in world.truth.layout.berries}
     leaf_h, leaf_s, leaf_v = rng.uniform(65, 130), rng.uniform(0.3, 0.85), rng.uniform(0.2, 0.65)
@@ -104,13 +100,11 @@ def randomize_colors(world: SimWorld, rng: np.random.Generator) -> frozenset[int
             color = _hsv(rng.uniform(-12, 20), rng.uniform(0.55, 0.97), rng.uniform(0.45, 1.0))
         elif rng.random() < TURNING_SHARE:  # breaker to turning: yellow-orange, not ripe yet
             color = _hsv(rng.uniform(24, 50), rng.uniform(0.45, 0.9), rng.uniform(0.55, 0.95))
-            turning.add(body)
         else:  # green to yellow-green, pale or dark
             color = _hsv(rng.uniform(55, 115), rng.uniform(0.3, 0.85), rng.uniform(0.35, 0.85))
         pb.changeVisualShape(body, -1, rgbaColor=color, specularColor=[rng.uniform(0.2, 1.0)] * 3, physicsClientId=c)
     ground = _hsv(rng.uniform(0, 60), rng.uniform(0.0, 0.6), rng.uniform(0.15, 0.8))
     pb.changeVisualShape(world.ground, -1, rgbaColor=ground, physicsClientId=c)
-    return frozenset(turning)
 
 
 def random_lighting(rng: np.random.Generator, light_range: tuple[float, float]) -> Lighting:
@@ -220,30 +214,6 @@ def _sliver(layer: NDArray[np.float32], alpha: NDArray[np.float32], center: tupl
     color = _lit(_hsv(rng.uniform(0, 360), rng.uniform(0.15, 0.95), rng.uniform(0.2, 1.0)), under)
     cv2.fillPoly(layer, [poly], color.tolist(), cv2.LINE_AA)
     cv2.fillPoly(alpha, [poly], 1.0, cv2.LINE_AA)
-
-
-def two_tone(rgb: NDArray[np.uint8], body: NDArray[np.integer], turning: frozenset[int],
-             rng: np.random.Generator) -> NDArray[np.uint8]:  # fmt: skip
-    """Turning fruit ripen from the blossom end: red-orange below, yellow-green at the shoulders. Shifts the hue of
-    each turning berry's pixels along a roughly vertical line across it, keeping their saturation and shading."""
-    out = rgb
-    for b in turning:
-        ys, xs = np.nonzero(body == b)
-        if len(ys) < 4:
-            continue
-        if out is rgb:
-            out = rgb.copy()
-        tilt = rng.uniform(-0.7, 0.7)
-        u = (xs - xs.mean()) * np.sin(tilt) + (ys - ys.mean()) * np.cos(tilt)  # down the fruit
-        u = (u - u.min()) / max(float(u.max() - u.min()), 1.0)
-        w = 1.0 / (1.0 + np.exp(-(u - rng.uniform(0.25, 0.75)) / rng.uniform(0.05, 0.2)))  # 0 top, 1 bottom
-        top, bottom = rng.uniform(40, 90), rng.uniform(-5, 25)
-        hsv = cv2.cvtColor(out[ys, xs][None], cv2.COLOR_RGB2HSV_FULL).astype(np.float32)[0]
-        hue = (top + (bottom - top) * w) % 360.0
-        hsv[:, 0] = hue * 256.0 / 360.0
-        hsv[:, 1] = np.clip(hsv[:, 1] * rng.uniform(0.9, 1.2), 0, 255)
-        out[ys, xs] = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8)[None], cv2.COLOR_HSV2RGB_FULL)[0]
-    return out
 
 
 def add_distractors(
@@ -357,7 +327,7 @@ YoloBox = tuple[int, float, float, float, float]
 
 
 def render_view(
-    world: SimWorld, rng: np.random.Generator, cfg: DatasetConfig, turning: frozenset[int] = frozenset()
+    world: SimWorld, rng: np.random.Generator, cfg: DatasetConfig
 ) -> tuple[NDArray[np.uint8], list[YoloBox], list[YoloBox], str]:
     """One randomised image, its YOLO labels and its ignore regions."""
     lighting = random_lighting(rng, cfg.light_range)
@@ -380,8 +350,6 @@ def render_view(
     rgb = texture_foliage(result.rgb, np.isin(result.body, world_foliage(world)), rng)
     empty = result.body < 0
     rgb[empty] = random_background(rng, K.height_px, K.width_px)[empty]
-    if cfg.two_tone and turning:
-        rgb = two_tone(rgb, result.body, turning, _side_stream(rng, 11))
     if cfg.distractors:
         berries = list(world.truth.berry_bodies)
         rgb = add_distractors(rgb, result.body, berries, world_foliage(world), world.robot, _side_stream(rng, 7))
@@ -409,9 +377,9 @@ def iter_views(
         scene = randomized_scene(rng, cfg.calyces)
         world = SimWorld(scene, seed=int(rng.integers(2**31)))
         try:
-            turning = randomize_colors(world, rng)
+            randomize_colors(world, rng)
             for _ in range(min(cfg.views_per_world, n_images - made)):
-                rgb, labels, ignore, camera = render_view(world, rng, cfg, turning)
+                rgb, labels, ignore, camera = render_view(world, rng, cfg)
                 yield f"s{seed}_w{world_index:04d}_{made:06d}_{camera}", rgb, labels, ignore
                 made += 1
         finally:
