@@ -40,8 +40,6 @@ DEFAULT_THRESHOLD = 0.3
 
 
 class LearnedDetector:
-    name = "berrynet"
-
     def __init__(
         self,
         weights: Path = DEFAULT_WEIGHTS,

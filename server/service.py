@@ -283,7 +283,7 @@ class ConsoleService:
         return {
             "backend": s.backend.name,
             "scene": self.settings.scene,
-            "detector": getattr(self.pipeline.detector, "name", type(self.pipeline.detector).__name__),
+            "detector": self.pipeline.detector.name,
             "time_s": s.backend.clock.now(),
             "state": self.pipeline.state.value,
             "busy": self.busy,
