@@ -36,17 +36,11 @@ class SepConv(nn.Sequential):
 
 
 class BerryNet(nn.Module):
-    def __init__(
-        self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128), fine: bool = False
-    ) -> None:
-        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's.
-        ``fine``: also feed the stem's stride-2 features to the stride-4 head, each 2x2 block of them stacked into
-        channels (``lat2``), so the head sees detail finer than its cells: small fruit's edges and centres."""
+    def __init__(self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128)) -> None:
+        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's."""
         super().__init__()
-        self.layers: dict[str, object] = {"width": width, "channels": list(channels)}
+        self.layers = {"width": width, "channels": list(channels)}
         """The sizes, stored with the weights (``perception.train.save_weights``) so any file rebuilds its net."""
-        if fine:
-            self.layers["fine"] = True  # only when set, so the files from before it keep their meta
         c2, c4, c8, c16, c32 = channels
         self.stem = ConvBN(3, c2, 3, 2)  # /2
         self.s4 = nn.Sequential(SepConv(c2, c4, 2), SepConv(c4, c4))  # /4
@@ -57,13 +51,6 @@ class BerryNet(nn.Module):
         self.lat16 = ConvBN(c16, width, 1)
         self.lat8 = ConvBN(c8, width, 1)
         self.lat4 = ConvBN(c4, width, 1)
-        self.lat2 = ConvBN(4 * c2, width, 1, act=False) if fine else None
-        if self.lat2 is not None:
-            # Starts at zero (no ReLU after it, so the scale still learns): a fine-tune from weights without it
-            # begins from exactly the network it was given.
-            bn = self.lat2[1]
-            assert isinstance(bn, nn.BatchNorm2d)
-            nn.init.zeros_(bn.weight)
         self.fuse16 = SepConv(width, width)
         self.fuse8 = SepConv(width, width)
         self.fuse4 = SepConv(width, width)
@@ -76,18 +63,14 @@ class BerryNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """x: (B, 3, H, W) floats in [0, 1], H and W multiples of 32. Returns heatmap logits, size, offset at H/4."""
-        c2 = self.stem(x)
-        c4 = self.s4(c2)
+        c4 = self.s4(self.stem(x))
         c8 = self.s8(c4)
         c16 = self.s16(c8)
         c32 = self.s32(c16)
         p = self.lat32(c32)
         p = self.fuse16(F.interpolate(p, size=c16.shape[-2:], mode="nearest") + self.lat16(c16))
         p = self.fuse8(F.interpolate(p, size=c8.shape[-2:], mode="nearest") + self.lat8(c8))
-        p = F.interpolate(p, size=c4.shape[-2:], mode="nearest") + self.lat4(c4)
-        if self.lat2 is not None:
-            p = p + self.lat2(F.pixel_unshuffle(c2, 2))
-        p = self.fuse4(p)
+        p = self.fuse4(F.interpolate(p, size=c4.shape[-2:], mode="nearest") + self.lat4(c4))
         f = self.head(p)
         return self.heatmap(f), self.size(f), self.offset(f)
 
@@ -102,21 +85,18 @@ maps are small: four times the parameters of "small" at a fraction of the cost. 
 which costs more at 640x480 (see the model card)."""
 
 
-def build_model(arch: str = "small", fine: bool = False) -> BerryNet:
+def build_model(arch: str = "small") -> BerryNet:
     if arch not in ARCHITECTURES:
         raise ValueError(f"unknown BerryNet architecture {arch!r}; choose one of: {', '.join(ARCHITECTURES)}")
-    return BerryNet(**ARCHITECTURES[arch], fine=fine)
+    return BerryNet(**ARCHITECTURES[arch])
 
 
-def model_for(meta: dict, fine: bool = False) -> BerryNet:
+def model_for(meta: dict) -> BerryNet:
     """The network a weights file was trained as: its stored sizes, else its architecture's name, else "small"
-    (files from before sizes were stored). ``fine``: with the fine lateral (``BerryNet``) even if the file has
-    none, to fine-tune it so."""
+    (files from before sizes were stored)."""
     if "layers" in meta:
-        layers = meta["layers"]
-        channels = tuple(int(c) for c in layers["channels"])
-        return BerryNet(int(layers["width"]), channels, fine=fine or bool(layers.get("fine", False)))  # type: ignore[arg-type]
-    return build_model(meta.get("arch", "small"), fine=fine)
+        return BerryNet(int(meta["layers"]["width"]), tuple(int(c) for c in meta["layers"]["channels"]))  # type: ignore[arg-type]
+    return build_model(meta.get("arch", "small"))
 
 
 def decode(

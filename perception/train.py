@@ -45,9 +45,6 @@ class TrainConfig:
     """Share of the other crops kept at the image's own scale (0.8-1.25x) instead of mostly shrunk (0.3-1.25x)."""
     arch: str = "small"
     """One of ``perception.model.ARCHITECTURES``; fine-tuning keeps the architecture of the ``init`` weights."""
-    fine: bool = False
-    """Add the fine lateral (``perception.model.BerryNet``): the stem's stride-2 features into the head. From
-    ``init`` weights without it, it starts at zero; weights that have it keep it whatever this says."""
     max_minutes: float | None = None
     """Stop (after a finished epoch, with a checkpoint) once this much wall time has passed."""
 
@@ -128,10 +125,10 @@ def train(
     init_state = None
     if init is not None:
         init_state, init_meta = load_weights(init)
-        model = model_for(init_meta, fine=cfg.fine)
-        cfg = replace(cfg, arch=init_meta.get("arch", "small"), fine=model.lat2 is not None)
+        cfg = replace(cfg, arch=init_meta.get("arch", "small"))
+        model = model_for(init_meta)
     else:
-        model = build_model(cfg.arch, fine=cfg.fine)
+        model = build_model(cfg.arch)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(samples) // cfg.batch_size)
     total_steps = cfg.epochs * steps_per_epoch
@@ -147,10 +144,7 @@ def train(
         if progress:
             print(f"resuming from {ckpt_path} at epoch {start_epoch}")
     elif init_state is not None:
-        missing, unexpected = model.load_state_dict(init_state, strict=False)
-        new = [k for k in missing if not k.startswith("lat2.")]
-        if new or unexpected:
-            raise ValueError(f"{init} does not fit this network: missing {new}, unexpected {unexpected}")
+        model.load_state_dict(init_state)
     t_start = time.monotonic()
     for epoch in range(start_epoch, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])

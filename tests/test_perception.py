@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -325,45 +324,6 @@ def test_architecture_travels_with_the_weights(tmp_path: Path) -> None:
     tuned = tmp_path / "tuned.pt"
     train([data], tuned, TrainConfig(epochs=1, batch_size=2, input_size=(128, 96)), init=out, progress=False)
     assert load_weights(tuned)[1]["arch"] == "medium"
-
-
-def test_the_fine_lateral_starts_at_zero_and_travels_with_the_weights(tmp_path: Path) -> None:
-    """``--fine`` on weights without the lateral: the tuned net starts as the net it was given (the lateral's
-    scale is zero), learns it, stores it in its meta, and a detector rebuilds it from the file alone."""
-    from perception.model import model_for
-    from perception.train import TrainConfig, load_weights, train
-
-    torch.manual_seed(0)
-    plain = BerryNet().eval()
-    fine = model_for({"layers": plain.layers}, fine=True).eval()
-    fine.load_state_dict(plain.state_dict(), strict=False)
-    x = torch.rand(1, 3, 128, 160)
-    with torch.no_grad():
-        for a, b in zip(plain(x), fine(x), strict=True):
-            torch.testing.assert_close(a, b)
-    assert "fine" not in plain.layers and fine.layers["fine"] is True
-    data = _yolo_folder(tmp_path / "data")
-    base = tmp_path / "base.pt"
-    cfg = TrainConfig(epochs=1, batch_size=2, input_size=(128, 96))
-    train([data], base, cfg, progress=False)
-    tuned = tmp_path / "tuned.pt"
-    train([data], tuned, replace(cfg, fine=True), init=base, progress=False)
-    state, meta = load_weights(tuned)
-    assert meta["layers"]["fine"] is True and meta["config"]["fine"] is True
-    assert state["lat2.1.weight"].abs().max() > 0  # it learned something
-    det = LearnedDetector(tuned)
-    assert det.model.lat2 is not None
-    det.detect(np.zeros((240, 320, 3), np.uint8))
-    # Fine-tuning a file that has the lateral keeps it, and the folded net gives the same answers.
-    again = tmp_path / "again.pt"
-    train([data], again, cfg, init=tuned, progress=False)
-    assert load_weights(again)[1]["layers"]["fine"] is True
-    net = model_for(meta).eval()
-    net.load_state_dict(state)
-    with torch.no_grad():
-        ref = net(x)
-        for a, b in zip(ref, fold_batchnorm(net)(x), strict=True):
-            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
 def test_augment_keeps_boxes_on_the_berry() -> None:
