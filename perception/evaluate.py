@@ -39,6 +39,11 @@ class EvalReport:
     images: int
     ripe_ap50: float
     all_ap50: float
+    ripe_ap30: float
+    """Ripe AP at IoU 0.3: above ``ripe_ap50`` by what boxes on the fruit but a pixel or two off cost."""
+    ripe_ap50_unripe_ignored: float
+    """Ripe AP50 with ripe boxes on unripe-labelled fruit (IoU 0.5) counted neither way: above ``ripe_ap50`` by
+    what calling unripe fruit ripe costs."""
     ripe_precision: float
     ripe_recall: float
     operating_threshold: float
@@ -87,6 +92,7 @@ def evaluate(
         raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
     ripe_truth: dict[str, np.ndarray] = {}
     all_truth: dict[str, np.ndarray] = {}
+    unripe_truth: dict[str, np.ndarray] = {}
     ripe_ignore: dict[str, np.ndarray] = {}
     all_ignore: dict[str, np.ndarray] = {}
     preds: dict[str, list[Detection]] = {}
@@ -105,6 +111,7 @@ def evaluate(
         ripe = np.isin(classes, list(ripe_classes))
         ripe_truth[path.stem], ripe_ignore[path.stem] = boxes[ripe & ~small], boxes[ripe & small]
         all_truth[path.stem], all_ignore[path.stem] = boxes[~small], boxes[small]
+        unripe_truth[path.stem] = boxes[~ripe]
         if ignore_dir is not None:
             regions, region_classes = read_yolo_labels(ignore_dir / f"{path.stem}.txt", image.shape[1], image.shape[0])
             n_ignore += len(regions)
@@ -116,6 +123,9 @@ def evaluate(
     all_preds = {k: by_label(v, None) for k, v in preds.items()}
     ripe_ap = average_precision(ripe_preds, ripe_truth, ignore=ripe_ignore)
     all_ap = average_precision(all_preds, all_truth, ignore=all_ignore)
+    ripe_ap30 = average_precision(ripe_preds, ripe_truth, iou=0.3, ignore=ripe_ignore)
+    unripe_as_ignore = {k: np.concatenate([v, unripe_truth[k]]) for k, v in ripe_ignore.items()}
+    ripe_ap_unripe_ignored = average_precision(ripe_preds, ripe_truth, ignore=unripe_as_ignore)
     precision, recall = precision_recall(ripe_preds, ripe_truth, operating_threshold, ignore=ripe_ignore)
     by_fruit = {}
     for name, size_range in SIZE_BINS_PX.items():
@@ -132,6 +142,7 @@ def evaluate(
     med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
     return EvalReport(
         detector=detector.name, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
+        ripe_ap30=ripe_ap30.ap, ripe_ap50_unripe_ignored=ripe_ap_unripe_ignored.ap,
         ripe_precision=precision, ripe_recall=recall, operating_threshold=operating_threshold, min_box_px=min_box_px,
         ignore_regions=n_ignore,
         ripe_boxes=ripe_ap.n_ground_truth, all_boxes=all_ap.n_ground_truth,

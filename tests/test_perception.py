@@ -438,6 +438,35 @@ def test_eval_counts_a_detection_on_an_ignore_region_as_neither_right_nor_wrong(
     assert result.exit_code != 0 and "no ignore folder" in str(result.exception or result.output)
 
 
+def test_eval_says_what_localisation_and_ripeness_calls_cost(tmp_path: Path) -> None:
+    """Three ripe berries, one unripe fruit labelled beside the first. A scripted detector puts its top box, ripe,
+    on the unripe fruit, boxes the first and third berries exactly and the second 13 px off (IoU 0.41): AP50 1/3,
+    at IoU 0.3 the shifted box counts (3/4), and with ripe boxes on unripe fruit left out, 1/3 + 1/3 * 2/3."""
+    from perception.evaluate import evaluate
+
+    data = _yolo_folder(tmp_path / "data")
+    label = data / "labels" / "im0.txt"
+    label.write_text(label.read_text() + f"1 {260.5 / 320} {60.5 / 240} {31 / 320} {31 / 240}\n")
+
+    class Scripted:
+        name = "scripted"
+
+        def detect(self, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
+            xs = np.nonzero(image[:, :, 0] > 150)[1]
+            u = round((xs.mean() - 80) / 40)  # which image: its berry is at x = 80 + 40 i
+            cx = 80.5 + 40 * u + (13 if u == 1 else 0)
+            out = [Detection(cx - 15.5, 105, cx + 15.5, 136, 0.9 - 0.1 * u, "ripe")]
+            if u == 0:
+                out.append(Detection(245, 45, 276, 76, 0.95, "ripe"))
+            return out
+
+    report = evaluate(Scripted(), data / "images", data / "labels", progress=False)
+    assert report.ripe_ap50 == pytest.approx(1 / 3)
+    assert report.ripe_ap30 == pytest.approx(3 / 4)
+    assert report.ripe_ap50_unripe_ignored == pytest.approx(1 / 3 + 2 / 9)
+    assert report.ripe_boxes == 3 and report.all_boxes == 4
+
+
 # ----------------------------------------------------------------------------- localisation
 
 K = Intrinsics.from_vertical_fov(640, 480, math.radians(42.5))
