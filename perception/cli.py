@@ -72,7 +72,6 @@ def train(
             min=0.0, help="Weigh each box's centre error by this many cells over its size (0.5-4x; 0: all alike)."
         ),
     ] = 0.0,
-    head_blocks: Annotated[int, typer.Option(min=0, help="Residual blocks added after the head (experiment).")] = 0,
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
     from perception.train import TrainConfig
@@ -98,7 +97,6 @@ def train(
         arch=arch,
         box_iou_weight=box_iou,
         offset_relative=offset_relative,
-        head_blocks=head_blocks,
     )
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")

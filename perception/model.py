@@ -36,16 +36,11 @@ class SepConv(nn.Sequential):
 
 
 class BerryNet(nn.Module):
-    def __init__(
-        self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128), head_blocks: int = 0
-    ) -> None:
-        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's.
-        ``head_blocks``: residual depthwise-separable blocks after the head, each starting as the identity."""
+    def __init__(self, width: int = 48, channels: tuple[int, int, int, int, int] = (16, 24, 48, 80, 128)) -> None:
+        """``channels``: the stem's and stages' widths (strides 2 to 32); ``width``: the pyramid's and head's."""
         super().__init__()
-        self.layers: dict[str, object] = {"width": width, "channels": list(channels)}
+        self.layers = {"width": width, "channels": list(channels)}
         """The sizes, stored with the weights (``perception.train.save_weights``) so any file rebuilds its net."""
-        if head_blocks:
-            self.layers["head_blocks"] = head_blocks
         c2, c4, c8, c16, c32 = channels
         self.stem = ConvBN(3, c2, 3, 2)  # /2
         self.s4 = nn.Sequential(SepConv(c2, c4, 2), SepConv(c4, c4))  # /4
@@ -60,12 +55,6 @@ class BerryNet(nn.Module):
         self.fuse8 = SepConv(width, width)
         self.fuse4 = SepConv(width, width)
         self.head = SepConv(width, width)
-        self.extra = nn.ModuleList(
-            nn.Sequential(ConvBN(width, width, 3, groups=width), ConvBN(width, width, 1, act=False))
-            for _ in range(head_blocks)
-        )
-        for block in self.extra:
-            nn.init.zeros_(block[1][1].weight)  # type: ignore[index]
         self.heatmap = nn.Conv2d(width, NUM_CLASSES, 1)
         self.size = nn.Conv2d(width, 2, 1)  # log(w / STRIDE), log(h / STRIDE)
         self.offset = nn.Conv2d(width, 2, 1)  # sub-cell centre offset, in cells
@@ -83,8 +72,6 @@ class BerryNet(nn.Module):
         p = self.fuse8(F.interpolate(p, size=c8.shape[-2:], mode="nearest") + self.lat8(c8))
         p = self.fuse4(F.interpolate(p, size=c4.shape[-2:], mode="nearest") + self.lat4(c4))
         f = self.head(p)
-        for block in self.extra:
-            f = f + block(f)
         return self.heatmap(f), self.size(f), self.offset(f)
 
 
@@ -104,13 +91,11 @@ def build_model(arch: str = "small") -> BerryNet:
     return BerryNet(**ARCHITECTURES[arch])
 
 
-def model_for(meta: dict, head_blocks: int = 0) -> BerryNet:
+def model_for(meta: dict) -> BerryNet:
     """The network a weights file was trained as: its stored sizes, else its architecture's name, else "small"
     (files from before sizes were stored)."""
     if "layers" in meta:
-        layers = meta["layers"]
-        n = max(head_blocks, int(layers.get("head_blocks", 0)))
-        return BerryNet(int(layers["width"]), tuple(int(c) for c in layers["channels"]), n)  # type: ignore[arg-type]
+        return BerryNet(int(meta["layers"]["width"]), tuple(int(c) for c in meta["layers"]["channels"]))  # type: ignore[arg-type]
     return build_model(meta.get("arch", "small"))
 
 

@@ -45,7 +45,6 @@ class TrainConfig:
     """Share of the other crops kept at the image's own scale (0.8-1.25x) instead of mostly shrunk (0.3-1.25x)."""
     arch: str = "small"
     """One of ``perception.model.ARCHITECTURES``; fine-tuning keeps the architecture of the ``init`` weights."""
-    head_blocks: int = 0
     max_minutes: float | None = None
     """Stop (after a finished epoch, with a checkpoint) once this much wall time has passed."""
 
@@ -127,7 +126,7 @@ def train(
     if init is not None:
         init_state, init_meta = load_weights(init)
         cfg = replace(cfg, arch=init_meta.get("arch", "small"))
-        model = model_for(init_meta, cfg.head_blocks)
+        model = model_for(init_meta)
     else:
         model = build_model(cfg.arch)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -145,9 +144,7 @@ def train(
         if progress:
             print(f"resuming from {ckpt_path} at epoch {start_epoch}")
     elif init_state is not None:
-        missing, unexpected = model.load_state_dict(init_state, strict=False)
-        if [k for k in missing if not k.startswith("extra.")] or unexpected:
-            raise ValueError(f"{init} does not fit this network: missing {missing}, unexpected {unexpected}")
+        model.load_state_dict(init_state)
     t_start = time.monotonic()
     for epoch in range(start_epoch, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])

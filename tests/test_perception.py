@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -325,41 +324,6 @@ def test_architecture_travels_with_the_weights(tmp_path: Path) -> None:
     tuned = tmp_path / "tuned.pt"
     train([data], tuned, TrainConfig(epochs=1, batch_size=2, input_size=(128, 96)), init=out, progress=False)
     assert load_weights(tuned)[1]["arch"] == "medium"
-
-
-def test_head_blocks_start_as_the_identity_and_travel_with_the_weights(tmp_path: Path) -> None:
-    """``--head-blocks`` on weights without them: the tuned net starts as the net it was given, stores the blocks in
-    its meta, keeps them when tuned again, and folds to the same answers."""
-    from perception.model import model_for
-    from perception.train import TrainConfig, load_weights, train
-
-    torch.manual_seed(0)
-    plain = BerryNet().eval()
-    deeper = model_for({"layers": plain.layers}, head_blocks=2).eval()
-    deeper.load_state_dict(plain.state_dict(), strict=False)
-    x = torch.rand(1, 3, 128, 160)
-    with torch.no_grad():
-        for a, b in zip(plain(x), deeper(x), strict=True):
-            torch.testing.assert_close(a, b)
-    assert "head_blocks" not in plain.layers and deeper.layers["head_blocks"] == 2
-    data = _yolo_folder(tmp_path / "data")
-    base = tmp_path / "base.pt"
-    cfg = TrainConfig(epochs=1, batch_size=2, input_size=(128, 96))
-    train([data], base, cfg, progress=False)
-    tuned = tmp_path / "tuned.pt"
-    train([data], tuned, replace(cfg, head_blocks=1), init=base, progress=False)
-    state, meta = load_weights(tuned)
-    assert meta["layers"]["head_blocks"] == 1 and state["extra.0.1.1.weight"].abs().max() > 0
-    again = tmp_path / "again.pt"
-    train([data], again, cfg, init=tuned, progress=False)
-    assert load_weights(again)[1]["layers"]["head_blocks"] == 1
-    net = model_for(meta).eval()
-    net.load_state_dict(state)
-    with torch.no_grad():
-        ref = net(x)
-        for a, b in zip(ref, fold_batchnorm(net)(x), strict=True):
-            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
-    LearnedDetector(tuned).detect(np.zeros((240, 320, 3), np.uint8))
 
 
 def test_augment_keeps_boxes_on_the_berry() -> None:
