@@ -62,11 +62,20 @@ def dataset(
             "without them, as the generator made them before it had distractors."
         ),
     ] = True,
+    berry_surfaces: Annotated[
+        bool,
+        typer.Option(
+            help="Shade berries as glossy spheres with mottling and highlights; --no-berry-surfaces: the same "
+            "images with the renderer's flat facets, as the generator made them before."
+        ),
+    ] = True,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
-    cfg = DatasetConfig(calyces=calyces, tip_fraction=tip_fraction, distractors=distractors)
+    cfg = DatasetConfig(
+        calyces=calyces, tip_fraction=tip_fraction, distractors=distractors, berry_surfaces=berry_surfaces
+    )
     if light is not None:
         cfg = replace(cfg, light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)

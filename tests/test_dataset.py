@@ -165,3 +165,49 @@ def test_distractors_leave_berries_and_the_robot_alone_and_land_on_leaves_and_gr
         changed |= np.any(out != rgb, axis=2)
     assert not changed[body == 2].any() and not changed[body == 1].any()
     assert changed[body == 5].mean() > 0.01 and changed[body == 9].mean() > 0.01
+
+
+def test_no_berry_surfaces_renders_the_same_views_and_labels_without_them(dataset: Path, tmp_path: Path) -> None:
+    """`--no-berry-surfaces`: the shading and highlights come from a side stream, so the same worlds, cameras,
+    light and labels; only the berries' pixels change."""
+    result = CliRunner().invoke(
+        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", "--no-berry-surfaces"]
+    )
+    assert result.exit_code == 0, result.output
+    plain = sorted((tmp_path / "images").glob("*.jpg"))
+    assert [p.name for p in plain] == [p.name for p in sorted((dataset / "images").glob("*.jpg"))[:3]]
+    for folder in ("labels", "ignore"):
+        for p in sorted((tmp_path / folder).glob("*.txt")):
+            assert p.read_text() == (dataset / folder / p.name).read_text()
+    differ = [
+        float(np.abs(cv2.imread(str(p)).astype(int) - cv2.imread(str(dataset / "images" / p.name)).astype(int)).mean())
+        for p in plain
+    ]
+    assert max(differ) > 0.0 and min(differ) < 20.0, differ
+
+
+def test_berry_surfaces_shade_only_the_berry_as_a_lit_sphere_with_highlights() -> None:
+    """A flat red disc comes out shaded (its pixels no longer one colour), brighter towards some side than the
+    other and, over a few draws, with highlights near white; nothing outside the berry's own pixels changes, not
+    even a second berry's that lies inside its disc."""
+    from sim.dataset import texture_berries
+
+    h, w = 120, 160
+    yy, xx = np.mgrid[:h, :w]
+    body = np.full((h, w), 4, np.int32)  # a leaf
+    disc = (xx - 80.5) ** 2 + (yy - 60.5) ** 2 < 40**2
+    body[disc] = 2
+    body[55:65, 75:85] = 3  # another berry in front of it
+    rgb = np.full((h, w, 3), 90, np.uint8)
+    rgb[disc] = (190, 30, 25)
+    rgb[body == 3] = (30, 160, 40)
+    brightest = 0
+    for seed in range(12):
+        out = texture_berries(rgb, body, [(2, 80.5, 60.5, 40.0)], np.random.default_rng(seed))
+        assert (out[body != 2] == rgb[body != 2]).all()
+        red = out[body == 2].astype(float)
+        assert red[:, 0].std() > 3.0  # shaded, not flat
+        brightest = max(brightest, int(red.min(axis=1).max()))  # a highlight raises all three channels
+    assert brightest > 150
+    small = texture_berries(rgb, body, [(2, 80.5, 60.5, 2.0)], np.random.default_rng(0))
+    assert (small == rgb).all()  # a berry a few pixels across is left as it is
