@@ -35,34 +35,20 @@ def test_default_weights_are_the_wide_net() -> None:
 
 def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detector: LearnedDetector) -> None:
     """The model card's recipe: the tenth session's wide net (kept beside it) fine-tuned with box targets around
-    each centre and native-scale crops, 14 epochs at a peak learning rate of 3e-3 on 4,800 renders."""
+    each centre, native-scale crops and centre errors weighed by box size, 14 epochs at a peak learning rate of
+    3e-3 on 4,800 renders (with distractors and glossy berry surfaces), on one thread."""
     config = detector.meta["config"]
     recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
-    assert recipe == (1, 0.5, 0.4, 14, 0.003) and config["seed"] == 6 and detector.meta["images"] == 4800
-    card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
-    assert "--epochs 14 --lr 0.003 --zoom 0.4 --native 0.5 --reg-radius 1 --seed 6" in card
-    base = DEFAULT_WEIGHTS.with_name("berrynet_wide_v1.pt")
-    assert base.name in DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
-    assert LearnedDetector(base).meta["layers"] == detector.meta["layers"]
-
-
-def test_the_distractor_candidate_is_the_documented_fine_tune() -> None:
-    """``berrynet_distractors.pt``: the default's recipe on renders with distractors, centre errors weighed by box
-    size, on one thread; small, documented with its command, the same network as the default."""
-    path = DEFAULT_WEIGHTS.with_name("berrynet_distractors.pt")
-    assert path.stat().st_size < 5 * 2**20
-    candidate = LearnedDetector(path)
-    config = candidate.meta["config"]
-    recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
-    assert recipe == (1, 0.5, 0.4, 14, 0.003) and config["seed"] == 6 and candidate.meta["images"] == 4800
+    assert recipe == (1, 0.5, 0.4, 14, 0.003) and config["seed"] == 7 and detector.meta["images"] == 4800
     assert config["offset_relative"] == 3.0 and config["threads"] == 1
     card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
     assert (
-        "--out perception/weights/berrynet_distractors.pt" in card
-        and "--offset-relative 3 --seed 6 --threads 1" in card
+        "--out perception/weights/berrynet.pt --epochs 14 --lr 0.003 --zoom 0.4 --native 0.5 --reg-radius 1 "
+        "--offset-relative 3 --seed 7 --threads 1" in card
     )
-    assert candidate.meta["layers"] == LearnedDetector().meta["layers"]
-    assert candidate.detect(np.zeros((240, 320, 3), np.uint8)) == []
+    base = DEFAULT_WEIGHTS.with_name("berrynet_wide_v1.pt")
+    assert base.name in card
+    assert LearnedDetector(base).meta["layers"] == detector.meta["layers"]
 
 
 def test_earlier_small_weights_load_are_small_and_documented() -> None:
