@@ -130,11 +130,14 @@ def test_recolouring_keeps_ripe_red_and_gives_some_unripe_berries_turning_colour
     assert np.all(turning | (unripe >= 54.5))  # the rest green to yellow-green
 
 
-def test_no_distractors_renders_the_same_views_and_labels_without_them(dataset: Path, tmp_path: Path) -> None:
-    """`--no-distractors`: the distractors come from a side stream, so the same worlds, cameras, light and labels;
-    only the painted flowers, clips, blotches and grit are missing."""
+@pytest.mark.parametrize("flag", ["--no-distractors", "--no-berry-surfaces"])
+def test_side_stream_passes_can_be_left_out_with_the_same_views_and_labels(
+    dataset: Path, tmp_path: Path, flag: str
+) -> None:
+    """`--no-distractors`, `--no-berry-surfaces`: the painted distractors and the berries' shading and highlights
+    come from side streams, so the same worlds, cameras, light and labels; only those pixels change."""
     result = CliRunner().invoke(
-        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", "--no-distractors"]
+        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", flag]
     )
     assert result.exit_code == 0, result.output
     plain = sorted((tmp_path / "images").glob("*.jpg"))
@@ -165,25 +168,6 @@ def test_distractors_leave_berries_and_the_robot_alone_and_land_on_leaves_and_gr
         changed |= np.any(out != rgb, axis=2)
     assert not changed[body == 2].any() and not changed[body == 1].any()
     assert changed[body == 5].mean() > 0.01 and changed[body == 9].mean() > 0.01
-
-
-def test_no_berry_surfaces_renders_the_same_views_and_labels_without_them(dataset: Path, tmp_path: Path) -> None:
-    """`--no-berry-surfaces`: the shading and highlights come from a side stream, so the same worlds, cameras,
-    light and labels; only the berries' pixels change."""
-    result = CliRunner().invoke(
-        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", "--no-berry-surfaces"]
-    )
-    assert result.exit_code == 0, result.output
-    plain = sorted((tmp_path / "images").glob("*.jpg"))
-    assert [p.name for p in plain] == [p.name for p in sorted((dataset / "images").glob("*.jpg"))[:3]]
-    for folder in ("labels", "ignore"):
-        for p in sorted((tmp_path / folder).glob("*.txt")):
-            assert p.read_text() == (dataset / folder / p.name).read_text()
-    differ = [
-        float(np.abs(cv2.imread(str(p)).astype(int) - cv2.imread(str(dataset / "images" / p.name)).astype(int)).mean())
-        for p in plain
-    ]
-    assert max(differ) > 0.0 and min(differ) < 20.0, differ
 
 
 def test_berry_surfaces_shade_only_the_berry_as_a_lit_sphere_with_highlights() -> None:
