@@ -148,6 +148,13 @@ def evaluate_cmd(
             "small to label, where a detection is neither right nor wrong."
         ),
     ] = None,
+    gallery: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write DIR/misses.png (missed ripe fruit, largest first) and DIR/false_positives.png "
+            "(ripe boxes at the operating threshold on no fruit, highest score first): 40 crops each."
+        ),
+    ] = None,
 ) -> None:
     """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency."""
     from perception.evaluate import evaluate
@@ -156,10 +163,13 @@ def evaluate_cmd(
     ripe = {int(c) for c in ripe_classes.split(",") if c.strip()}
     threshold = getattr(det, "threshold", 0.0)
     report = evaluate(
-        det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px, ignore_dir=ignore
-    )
+        det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px,
+        ignore_dir=ignore, gallery_dir=gallery,
+    )  # fmt: skip
     for line in report.lines():
         typer.echo(line)
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(report.as_dict(), indent=1))
+    if gallery is not None:
+        typer.echo(f"error gallery: {gallery / 'misses.png'}, {gallery / 'false_positives.png'}")

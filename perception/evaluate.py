@@ -85,9 +85,12 @@ def evaluate(
     progress: bool = True,
     min_box_px: float = 0.0,
     ignore_dir: Path | None = None,
+    gallery_dir: Path | None = None,
 ) -> EvalReport:
     """``ignore_dir``: YOLO files of ignore regions (fruit too hidden or small to label); a detection matching
-    one and no label is neither a true nor a false positive, for ripe AP the ripe ones only."""
+    one and no label is neither a true nor a false positive, for ripe AP the ripe ones only. ``gallery_dir``: also
+    write pictures of the missed ripe fruit and the confident ripe boxes on no fruit there
+    (``perception.gallery``)."""
     if ignore_dir is not None and not ignore_dir.is_dir():
         raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
     ripe_truth: dict[str, np.ndarray] = {}
@@ -138,6 +141,12 @@ def evaluate(
             {k: ripe_preds[k] for k in stems}, {k: ripe_truth[k] for k in stems}, ignore=ripe_ignore
         )
         by_image[size] = Breakdown(part.ap, part.n_ground_truth)
+    if gallery_dir is not None:
+        from perception.gallery import write_error_gallery
+
+        any_box = {k: np.concatenate([all_truth[k], all_ignore[k]]) for k in all_truth}
+        by_stem = {p.stem: p for p in paths}
+        write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
     assert first is not None
     med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
     return EvalReport(

@@ -467,6 +467,52 @@ def test_eval_says_what_localisation_and_ripeness_calls_cost(tmp_path: Path) -> 
     assert report.ripe_boxes == 3 and report.all_boxes == 4
 
 
+def test_eval_gallery_shows_the_missed_fruit_and_the_boxes_on_no_fruit(tmp_path: Path) -> None:
+    """A scripted detector boxes the first berry exactly, the second 13 px off (a miss at IoU 0.5) and the third
+    exactly. It adds a ripe box on an unripe-labelled fruit (not "on no fruit": that is a wrong ripeness call),
+    one on bare leaves (a false positive) and one there under the operating threshold (not shown)."""
+    from perception.evaluate import evaluate
+    from perception.gallery import TILE_PX, write_error_gallery
+
+    data = _yolo_folder(tmp_path / "data")
+    label = data / "labels" / "im0.txt"
+    label.write_text(label.read_text() + f"1 {260.5 / 320} {60.5 / 240} {31 / 320} {31 / 240}\n")
+
+    class Scripted:
+        name = "scripted"
+
+        def detect(self, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
+            xs = np.nonzero(image[:, :, 0] > 150)[1]
+            u = round((xs.mean() - 80) / 40)
+            cx = 80.5 + 40 * u + (13 if u == 1 else 0)
+            out = [Detection(cx - 15.5, 105, cx + 15.5, 136, 0.9, "ripe")]
+            if u == 0:
+                out.append(Detection(245, 45, 276, 76, 0.95, "ripe"))
+            if u == 2:
+                out += [Detection(20, 200, 40, 220, 0.8, "ripe"), Detection(280, 200, 300, 220, 0.1, "ripe")]
+            return out
+
+    gallery = tmp_path / "gallery"
+    evaluate(Scripted(), data / "images", data / "labels", progress=False, gallery_dir=gallery)
+    misses = cv2.imread(str(gallery / "misses.png"))
+    false = cv2.imread(str(gallery / "false_positives.png"))
+    assert misses.shape[0] == TILE_PX and false.shape[0] == TILE_PX  # one row each
+    assert misses[:, TILE_PX:].max() == 0 and misses[:, :TILE_PX].max() > 0  # one tile: the shifted berry
+    assert false[:, TILE_PX:].max() == 0 and false[:, :TILE_PX].max() > 0  # one tile: the box on leaves
+    truth = {"a": np.array([[10.0, 10, 30, 30]])}
+    counts = write_error_gallery(
+        tmp_path / "g2", {"a": data / "images" / "im0.jpg"}, truth, truth, {"a": []}, threshold=0.3
+    )
+    assert counts == {"misses": 1, "false_positives": 0}
+    from server.cli import app
+
+    args = ["detector", "eval", "--images", str(data / "images"), "--labels", str(data / "labels"),
+            "--detector", "color", "--gallery", str(tmp_path / "g3")]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "error gallery" in result.output and (tmp_path / "g3" / "false_positives.png").is_file()
+
+
 # ----------------------------------------------------------------------------- localisation
 
 K = Intrinsics.from_vertical_fov(640, 480, math.radians(42.5))

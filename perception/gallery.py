@@ -1,0 +1,104 @@
+"""Pictures of where a detector goes wrong on a labelled set: the ripe fruit it missed and its confident ripe
+boxes on no fruit, as tiled crops, for people who would rather look than read counts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.data import read_rgb
+from perception.metrics import iou_matrix
+
+TILE_PX = 160
+COLUMNS = 8
+MISS_IOU = 0.5
+"""A ripe label is missed when no ripe box at the operating threshold overlaps it this much (AP50's rule)."""
+NO_FRUIT_IOU = 0.1
+"""A ripe box is on no fruit when it overlaps no label and no ignore region (of any class) this much."""
+
+Boxes = NDArray[np.float64]
+Scored = list[tuple[float, NDArray[np.float64]]]
+
+
+def _best_iou(box: NDArray[np.float64], others: Boxes) -> float:
+    return float(iou_matrix(box[None], others).max(initial=0.0)) if len(others) else 0.0
+
+
+def _tile(image: NDArray[np.uint8], box: NDArray[np.float64], caption: str, truth: Boxes, preds: Scored) -> NDArray:
+    """A square crop around ``box``, 2.4 times its size (at least 48 px), labels in green, ripe boxes in magenta."""
+    x1, y1, x2, y2 = box
+    half = max(24.0, 1.2 * max(x2 - x1, y2 - y1))
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    x0, y0 = cx - half, cy - half
+    scale = TILE_PX / (2 * half)
+    m = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float32)
+    tile = cv2.warpAffine(image, m, (TILE_PX, TILE_PX), flags=cv2.INTER_AREA, borderValue=(0, 0, 0))
+
+    def draw(b: NDArray[np.float64], color: tuple[int, int, int], width: int) -> None:
+        p1 = (int((b[0] - x0) * scale), int((b[1] - y0) * scale))
+        p2 = (int((b[2] - x0) * scale), int((b[3] - y0) * scale))
+        cv2.rectangle(tile, p1, p2, color, width)
+
+    for t in truth:
+        draw(t, (0, 255, 0), 2)
+    for _, p in preds:
+        draw(p, (255, 0, 255), 1)
+    cv2.putText(tile, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
+    return tile
+
+
+def _mosaic(tiles: list[NDArray], path: Path) -> None:
+    rows = max(1, -(-len(tiles) // COLUMNS))
+    sheet = np.zeros((rows * TILE_PX, COLUMNS * TILE_PX, 3), np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, COLUMNS)
+        sheet[r * TILE_PX : (r + 1) * TILE_PX, c * TILE_PX : (c + 1) * TILE_PX] = t
+    cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+
+
+def write_error_gallery(
+    out_dir: Path, paths: dict[str, Path], ripe_truth: dict[str, Boxes], any_box: dict[str, Boxes],
+    ripe_preds: dict[str, Scored], threshold: float, limit: int = 40,
+) -> dict[str, int]:  # fmt: skip
+    """Write ``out_dir/misses.png`` (ripe labels without a ripe box at ``threshold``, largest first) and
+    ``out_dir/false_positives.png`` (ripe boxes at ``threshold`` on no label or ignore region in ``any_box``,
+    highest score first), ``limit`` crops each. Returns how many of each there were in all."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    misses: list[tuple[float, str, NDArray[np.float64], float]] = []
+    false: list[tuple[float, str, NDArray[np.float64]]] = []
+    for stem, truth in ripe_truth.items():
+        kept = [(s, b) for s, b in ripe_preds[stem] if s >= threshold]
+        pred_boxes = np.array([b for _, b in kept]).reshape(-1, 4)
+        for t in truth:
+            best = _best_iou(t, pred_boxes)
+            if best < MISS_IOU:
+                misses.append((float(np.sqrt((t[2] - t[0]) * (t[3] - t[1]))), stem, t, best))
+        for s, b in kept:
+            if _best_iou(b, any_box[stem]) < NO_FRUIT_IOU:
+                false.append((s, stem, b))
+    misses.sort(key=lambda m: -m[0])
+    false.sort(key=lambda f: -f[0])
+    images: dict[str, NDArray[np.uint8]] = {}
+
+    def image(stem: str) -> NDArray[np.uint8]:
+        if stem not in images:
+            images[stem] = read_rgb(paths[stem])
+        return images[stem]
+
+    def shown(stem: str) -> Scored:
+        return [(s, b) for s, b in ripe_preds[stem] if s >= threshold]
+
+    miss_tiles = [
+        _tile(image(st), t, f"{size:.0f}px iou {iou:.2f}", ripe_truth[st], shown(st))
+        for size, st, t, iou in misses[:limit]
+    ]
+    false_tiles = [
+        _tile(image(st), b, f"{s:.2f} {np.sqrt((b[2] - b[0]) * (b[3] - b[1])):.0f}px", ripe_truth[st], shown(st))
+        for s, st, b in false[:limit]
+    ]
+    _mosaic(miss_tiles, out_dir / "misses.png")
+    _mosaic(false_tiles, out_dir / "false_positives.png")
+    return {"misses": len(misses), "false_positives": len(false)}
