@@ -438,29 +438,41 @@ def test_eval_counts_a_detection_on_an_ignore_region_as_neither_right_nor_wrong(
     assert result.exit_code != 0 and "no ignore folder" in str(result.exception or result.output)
 
 
+def _with_unripe_fruit(root: Path) -> Path:
+    """``_yolo_folder`` with an unripe fruit labelled beside the first image's berry."""
+    data = _yolo_folder(root)
+    label = data / "labels" / "im0.txt"
+    label.write_text(label.read_text() + f"1 {260.5 / 320} {60.5 / 240} {31 / 320} {31 / 240}\n")
+    return data
+
+
+class _Scripted:
+    """Boxes each image's berry, the second image's 13 px off (IoU 0.41), and puts a ripe box on the unripe fruit;
+    ``extra``: more boxes on the third image."""
+
+    name = "scripted"
+
+    def __init__(self, extra: tuple[Detection, ...] = ()) -> None:
+        self.extra = list(extra)
+
+    def detect(self, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
+        xs = np.nonzero(image[:, :, 0] > 150)[1]
+        u = round((xs.mean() - 80) / 40)  # which image: its berry is at x = 80 + 40 i
+        cx = 80.5 + 40 * u + (13 if u == 1 else 0)
+        out = [Detection(cx - 15.5, 105, cx + 15.5, 136, 0.9 - 0.1 * u, "ripe")]
+        if u == 0:
+            out.append(Detection(245, 45, 276, 76, 0.95, "ripe"))
+        return out + (self.extra if u == 2 else [])
+
+
 def test_eval_says_what_localisation_and_ripeness_calls_cost(tmp_path: Path) -> None:
     """Three ripe berries, one unripe fruit labelled beside the first. A scripted detector puts its top box, ripe,
     on the unripe fruit, boxes the first and third berries exactly and the second 13 px off (IoU 0.41): AP50 1/3,
     at IoU 0.3 the shifted box counts (3/4), and with ripe boxes on unripe fruit left out, 1/3 + 1/3 * 2/3."""
     from perception.evaluate import evaluate
 
-    data = _yolo_folder(tmp_path / "data")
-    label = data / "labels" / "im0.txt"
-    label.write_text(label.read_text() + f"1 {260.5 / 320} {60.5 / 240} {31 / 320} {31 / 240}\n")
-
-    class Scripted:
-        name = "scripted"
-
-        def detect(self, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
-            xs = np.nonzero(image[:, :, 0] > 150)[1]
-            u = round((xs.mean() - 80) / 40)  # which image: its berry is at x = 80 + 40 i
-            cx = 80.5 + 40 * u + (13 if u == 1 else 0)
-            out = [Detection(cx - 15.5, 105, cx + 15.5, 136, 0.9 - 0.1 * u, "ripe")]
-            if u == 0:
-                out.append(Detection(245, 45, 276, 76, 0.95, "ripe"))
-            return out
-
-    report = evaluate(Scripted(), data / "images", data / "labels", progress=False)
+    data = _with_unripe_fruit(tmp_path / "data")
+    report = evaluate(_Scripted(), data / "images", data / "labels", progress=False)
     assert report.ripe_ap50 == pytest.approx(1 / 3)
     assert report.ripe_ap30 == pytest.approx(3 / 4)
     assert report.ripe_ap50_unripe_ignored == pytest.approx(1 / 3 + 2 / 9)
@@ -468,32 +480,16 @@ def test_eval_says_what_localisation_and_ripeness_calls_cost(tmp_path: Path) -> 
 
 
 def test_eval_gallery_shows_the_missed_fruit_and_the_boxes_on_no_fruit(tmp_path: Path) -> None:
-    """A scripted detector boxes the first berry exactly, the second 13 px off (a miss at IoU 0.5) and the third
-    exactly. It adds a ripe box on an unripe-labelled fruit (not "on no fruit": that is a wrong ripeness call),
-    one on bare leaves (a false positive) and one there under the operating threshold (not shown)."""
+    """The scripted detector misses the second berry at IoU 0.5. Its ripe box on the unripe fruit is a wrong
+    ripeness call, not a box "on no fruit"; one more on bare leaves is, and one there under the operating threshold
+    is not shown."""
     from perception.evaluate import evaluate
     from perception.gallery import TILE_PX, write_error_gallery
 
-    data = _yolo_folder(tmp_path / "data")
-    label = data / "labels" / "im0.txt"
-    label.write_text(label.read_text() + f"1 {260.5 / 320} {60.5 / 240} {31 / 320} {31 / 240}\n")
-
-    class Scripted:
-        name = "scripted"
-
-        def detect(self, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
-            xs = np.nonzero(image[:, :, 0] > 150)[1]
-            u = round((xs.mean() - 80) / 40)
-            cx = 80.5 + 40 * u + (13 if u == 1 else 0)
-            out = [Detection(cx - 15.5, 105, cx + 15.5, 136, 0.9, "ripe")]
-            if u == 0:
-                out.append(Detection(245, 45, 276, 76, 0.95, "ripe"))
-            if u == 2:
-                out += [Detection(20, 200, 40, 220, 0.8, "ripe"), Detection(280, 200, 300, 220, 0.1, "ripe")]
-            return out
-
+    data = _with_unripe_fruit(tmp_path / "data")
+    scripted = _Scripted((Detection(20, 200, 40, 220, 0.8, "ripe"), Detection(280, 200, 300, 220, 0.1, "ripe")))
     gallery = tmp_path / "gallery"
-    evaluate(Scripted(), data / "images", data / "labels", progress=False, gallery_dir=gallery)
+    evaluate(scripted, data / "images", data / "labels", progress=False, gallery_dir=gallery)
     misses = cv2.imread(str(gallery / "misses.png"))
     false = cv2.imread(str(gallery / "false_positives.png"))
     assert misses.shape[0] == TILE_PX and false.shape[0] == TILE_PX  # one row each
