@@ -69,8 +69,9 @@ def write_error_gallery(
     out_dir.mkdir(parents=True, exist_ok=True)
     misses: list[tuple[float, str, NDArray[np.float64], float]] = []
     false: list[tuple[float, str, NDArray[np.float64]]] = []
+    shown = {stem: [(s, b) for s, b in preds if s >= threshold] for stem, preds in ripe_preds.items()}
     for stem, truth in ripe_truth.items():
-        kept = [(s, b) for s, b in ripe_preds[stem] if s >= threshold]
+        kept = shown[stem]
         pred_boxes = np.array([b for _, b in kept]).reshape(-1, 4)
         for t in truth:
             best = _best_iou(t, pred_boxes)
@@ -88,15 +89,12 @@ def write_error_gallery(
             images[stem] = read_rgb(paths[stem])
         return images[stem]
 
-    def shown(stem: str) -> Scored:
-        return [(s, b) for s, b in ripe_preds[stem] if s >= threshold]
-
     miss_tiles = [
-        _tile(image(st), t, f"{size:.0f}px iou {iou:.2f}", ripe_truth[st], shown(st))
+        _tile(image(st), t, f"{size:.0f}px iou {iou:.2f}", ripe_truth[st], shown[st])
         for size, st, t, iou in misses[:limit]
     ]
     false_tiles = [
-        _tile(image(st), b, f"{s:.2f} {np.sqrt((b[2] - b[0]) * (b[3] - b[1])):.0f}px", ripe_truth[st], shown(st))
+        _tile(image(st), b, f"{s:.2f} {np.sqrt((b[2] - b[0]) * (b[3] - b[1])):.0f}px", ripe_truth[st], shown[st])
         for s, st, b in false[:limit]
     ]
     _mosaic(miss_tiles, out_dir / "misses.png")
