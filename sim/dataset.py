@@ -28,14 +28,15 @@ import numpy as np
 import pybullet as pb
 from numpy.typing import NDArray
 
-from perception.camera import Intrinsics, project
+from perception.camera import Intrinsics
 from perception.data import IGNORE_DIR
 from robot.kinematics import IKOptions
-from robot.transforms import FloatArray, invert, look_at, transform_points
+from robot.transforms import FloatArray, look_at
 from sim.config import CalibrationError, Lighting, SceneConfig, get_scene
 from sim.plants import hsv_color
 from sim.render import render
 from sim.sensors import auto_exposure
+from sim.surfaces import berry_discs, texture_berries
 from sim.truth import berry_views
 from sim.world import SimWorld
 
@@ -285,68 +286,6 @@ def add_distractors(
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
-def texture_berries(
-    rgb: NDArray[np.uint8], body: NDArray[np.integer], discs: list[tuple[int, float, float, float]],
-    rng: np.random.Generator,
-) -> NDArray[np.uint8]:  # fmt: skip
-    """Real fruit are glossy spheres: the renderer draws flat-lit facets. Over each berry's own pixels (``discs``:
-    body id, projected centre u, v and radius in pixels), smooth the facets away, shade the disc as a sphere
-    under a random light with a darker limb, mottle it a little and add one to three specular highlights, soft
-    spots or sharp window reflections. The mask, and so the label, is unchanged."""
-    out = rgb.astype(np.float32)
-    h, w = body.shape
-    for bid, cx, cy, r in discs:
-        if r < 2.5:
-            continue  # a few pixels across: nothing to see
-        x0, x1 = max(0, int(cx - r) - 2), min(w, int(cx + r) + 3)
-        y0, y1 = max(0, int(cy - r) - 2), min(h, int(cy + r) + 3)
-        if x1 - x0 < 2 or y1 - y0 < 2:
-            continue
-        m = body[y0:y1, x0:x1] == bid
-        if m.sum() < 6:
-            continue
-        patch = out[y0:y1, x0:x1]
-        yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
-        u, v = (xx + 0.5 - cx) / r, (yy + 0.5 - cy) / r
-        nz = np.sqrt(np.clip(1.0 - u * u - v * v, 0.0, 1.0))
-        sigma = max(0.6, r * float(rng.uniform(0.08, 0.2)))
-        mf = m.astype(np.float32)
-        num = cv2.GaussianBlur(patch * mf[..., None], (0, 0), sigma)
-        den = cv2.GaussianBlur(mf, (0, 0), sigma)[..., None]
-        k = float(rng.uniform(0.4, 1.0))
-        col = patch * (1 - k) + num / np.maximum(den, 1e-3) * k
-        lx, ly = rng.normal(0, 0.5, 2)
-        lz = float(rng.uniform(0.3, 1.0))
-        norm = math.sqrt(lx * lx + ly * ly + lz * lz)
-        lx, ly, lz = lx / norm, ly / norm, lz / norm
-        ndotl = np.clip(u * lx + v * ly + nz * lz, 0.0, 1.0)
-        gain = 1.0 + float(rng.uniform(0.1, 0.45)) * (ndotl - 0.6)
-        gain *= 1.0 - float(rng.uniform(0.0, 0.3)) * (1.0 - nz)
-        cells = int(rng.integers(2, 5))
-        field = cv2.resize(rng.standard_normal((cells, cells)).astype(np.float32), (x1 - x0, y1 - y0),
-                           interpolation=cv2.INTER_CUBIC)  # fmt: skip
-        gain *= 1.0 + float(rng.uniform(0.0, 0.08)) * field
-        col *= gain[..., None]
-        tint = np.asarray([1.0, rng.uniform(0.9, 1.0), rng.uniform(0.8, 1.0)], np.float32) * 255.0
-        for _ in range(int(rng.choice([0, 1, 1, 1, 2, 3]))):
-            # highlights sit about halfway between the disc's centre and the light's side
-            hx = cx + r * (0.5 * lx + rng.normal(0, 0.2))
-            hy = cy + r * (0.5 * ly + rng.normal(0, 0.2))
-            size = r * float(rng.uniform(0.05, 0.22))
-            aspect = float(rng.uniform(1.0, 2.5))
-            ang = float(rng.uniform(0, np.pi))
-            du, dv = xx + 0.5 - hx, yy + 0.5 - hy
-            a = (du * math.cos(ang) + dv * math.sin(ang)) / size
-            b = (-du * math.sin(ang) + dv * math.cos(ang)) / (size * aspect)
-            g = np.exp(-0.5 * (a * a + b * b))
-            if rng.random() < 0.3:  # a window or the film reflected: a sharper edge
-                g = np.clip((g - 0.3) * 3.0, 0.0, 1.0)
-            g = (g * float(rng.uniform(0.3, 1.0)))[..., None]
-            col = col * (1 - g) + tint * g
-        patch[m] = col[m]
-    return np.clip(out, 0, 255).astype(np.uint8)
-
-
 def degrade(rgb: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
     """Colour temperature, motion or focus blur, sensor noise."""
     img = rgb.astype(np.float32)
@@ -388,21 +327,6 @@ def _place_arm(world: SimWorld, T_base_tip: FloatArray) -> None:
         world.teleport(arm_q=result.q)
 
 
-def _berry_discs(world: SimWorld, T_base_camera: FloatArray, K: Intrinsics) -> list[tuple[int, float, float, float]]:
-    """Body id, projected centre (u, v) and radius in pixels of every berry in front of the camera."""
-    by_id = {b.id: b for b in world.truth.layout.berries}
-    T_camera_base = invert(T_base_camera)
-    discs = []
-    for body, berry_id in world.truth.berry_bodies.items():
-        berry = by_id[berry_id]
-        p = transform_points(T_camera_base, berry.center_m)
-        if p[2] <= berry.radius_m:
-            continue
-        uv = project(K, p)[0]
-        discs.append((body, float(uv[0]), float(uv[1]), float(K.fx_px * berry.radius_m / p[2])))
-    return discs
-
-
 YoloBox = tuple[int, float, float, float, float]
 """class, centre x, centre y, width, height; normalised to the image."""
 
@@ -432,7 +356,7 @@ def render_view(
     empty = result.body < 0
     rgb[empty] = random_background(rng, K.height_px, K.width_px)[empty]
     if cfg.berry_surfaces:
-        rgb = texture_berries(rgb, result.body, _berry_discs(world, T, K), _side_stream(rng, 11))
+        rgb = texture_berries(rgb, result.body, berry_discs(world, T, K), _side_stream(rng, 11))
     if cfg.distractors:
         berries = list(world.truth.berry_bodies)
         rgb = add_distractors(rgb, result.body, berries, world_foliage(world), world.robot, _side_stream(rng, 7))

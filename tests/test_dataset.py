@@ -174,7 +174,7 @@ def test_berry_surfaces_shade_only_the_berry_as_a_lit_sphere_with_highlights() -
     """A flat red disc comes out shaded (its pixels no longer one colour), brighter towards some side than the
     other and, over a few draws, with highlights near white; nothing outside the berry's own pixels changes, not
     even a second berry's that lies inside its disc."""
-    from sim.dataset import texture_berries
+    from sim.surfaces import texture_berries
 
     h, w = 120, 160
     yy, xx = np.mgrid[:h, :w]
