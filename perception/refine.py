@@ -8,7 +8,8 @@ local maximum, the centre of the inscribed disc of the fruit under the box. Neig
 it in the image have their own maxima, beyond a saddle, and are left alone. A closer neighbour that covers
 much of the fruit can hold the box's deepest point, and the climb then ends on the neighbour; a disc that does
 not cover the box's own centre is such a neighbour and is not taken. Where the colour mask finds no
-convincing disc, the detection is kept as is.
+convincing disc, the detection is kept as is. Holes in the colour mask are filled first: a glossy fruit's
+specular highlight is near white, and as a hole it would pull the inscribed disc off the fruit's centre.
 """
 
 from __future__ import annotations
@@ -19,6 +20,15 @@ from numpy.typing import NDArray
 
 from perception.color import DEFAULT_THRESHOLDS, ColorThresholds, color_masks
 from perception.detection import Detection
+
+
+def fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """``mask`` with every hole it encloses filled: a specular highlight is white, not the fruit's colour, and would
+    otherwise cut a hole into the fruit's disc."""
+    outside = np.pad(1 - mask, 1, constant_values=1)  # a background border joins every gap open to the edge
+    reached = np.zeros((outside.shape[0] + 2, outside.shape[1] + 2), np.uint8)
+    cv2.floodFill(outside, reached, (0, 0), 2)
+    return np.asarray(outside[1:-1, 1:-1] != 2, dtype=np.uint8)
 
 
 def refine_to_disc(
@@ -33,7 +43,7 @@ def refine_to_disc(
     h, w = image_rgb.shape[:2]
     bw, bh = det.size_px
     # The whole frame: a close fruit can be several times its box (~1 ms at 320x240).
-    mask = color_masks(image_rgb, thresholds)[det.label]
+    mask = fill_holes(color_masks(image_rgb, thresholds)[det.label])
     # Pad with background so the image border does not count as fruit (a disc cut by the border stays cut).
     dist = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
     bx0, by0 = max(int(det.x1_px), 0), max(int(det.y1_px), 0)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from perception.detection import Detection
-from perception.refine import refine_to_disc
+from perception.refine import fill_holes, refine_to_disc
 
 
 def image_with(*discs: tuple[int, int, int]) -> np.ndarray:
@@ -46,3 +46,20 @@ def test_no_colour_support_keeps_the_box() -> None:
     img = image_with()
     box = Detection(100, 100, 140, 140, 0.7, "ripe")
     assert refine_to_disc(img, box) == box
+
+
+def test_a_specular_highlight_does_not_shrink_the_disc() -> None:
+    """A glossy berry's highlight is near white, outside the fruit's colour: a hole in its colour mask that would
+    move the inscribed disc off it (seen on the simulator's glossy berries). Holes are filled first; a gap that
+    reaches the image's edge is not a hole and stays open."""
+    img = image_with((160, 120, 50))
+    cv2.ellipse(img, (148, 106), (12, 7), 30, 0, 360, (250, 245, 240), -1)
+    d = refine_to_disc(img, Detection(125, 85, 195, 155, 0.8, "ripe"))
+    assert abs(d.center_px[0] - 160) < 2 and abs(d.center_px[1] - 120) < 2
+    assert abs(d.size_px[0] - 100) < 4
+    mask = np.zeros((9, 9), np.uint8)
+    mask[1:8, 1:8] = 1
+    mask[3:5, 3:5] = 0  # a hole
+    mask[4:6, 6:9] = 0  # a notch open to the edge
+    filled = fill_holes(mask)
+    assert filled[3:5, 3:5].all() and not filled[4:6, 7:9].any() and not filled[0].any()
