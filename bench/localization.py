@@ -2,8 +2,9 @@
 
 Run: ``.venv/bin/python bench/localization.py [--worlds 8] [--boxes detector|truth] [--weights W] [--worst N]``.
 Default depth noise, calibration error off (the issue's condition), base camera at several pan/tilt angles. With
-``--boxes detector`` the learned detector's boxes are matched to true boxes (IoU >= 0.5) first. ``--worst N``
-lists the N largest errors, split into the part along the camera ray (depth, radius) and across it (box centre).
+``--boxes detector`` the learned detector's boxes are matched to true boxes (IoU >= 0.5) first. ``--flat-berries``
+renders the berries flat-lit, as the cameras did before 2026-12-18. ``--worst N`` lists the N largest errors, split
+into the part along the camera ray (depth, radius) and across it (box centre).
 """
 
 from __future__ import annotations
@@ -34,6 +35,11 @@ def main() -> None:
     parser.add_argument("--min-visible", type=float, default=0.5)
     parser.add_argument("--weights", type=Path, default=None, help="BerryNet weights (default: the shipped ones)")
     parser.add_argument("--worst", type=int, default=0, help="list this many of the largest errors")
+    parser.add_argument(
+        "--flat-berries",
+        action="store_true",
+        help="the renderer's flat-lit berries, without the cameras' glossy surfaces",
+    )
     args = parser.parse_args()
     detector = None
     if args.boxes == "detector":
@@ -41,7 +47,11 @@ def main() -> None:
 
         detector = LearnedDetector(args.weights or DEFAULT_WEIGHTS)
     base = get_scene("base")
-    scene = replace(base, base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)))
+    scene = replace(
+        base,
+        base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)),
+        berry_surfaces=not args.flat_berries,
+    )
     errors, failures, missed = [], {}, 0
     cases: list[tuple[float, str]] = []
     for seed in range(100, 100 + args.worlds):

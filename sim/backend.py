@@ -22,6 +22,7 @@ from sim.plants import PlantLayout
 from sim.render import RenderResult, render, render_scaled
 from sim.scorer import Score, plucked_berry, score
 from sim.sensors import add_color_noise, apply_depth_noise, auto_exposure, tip_camera_image
+from sim.surfaces import live_berry_surfaces
 from sim.world import SimWorld
 
 
@@ -149,7 +150,14 @@ class SimBaseCamera:
             t = self.world.time_s
             self._frames += 1
             rng = np.random.default_rng([self.world.seed, 1, self._frames])
-        color = add_color_noise(auto_exposure(result.rgb, self.world.scene.lighting), cfg.color_noise_std, rng)
+        rgb = result.rgb
+        if self.world.scene.berry_surfaces:
+            with self.lock:
+                rgb = live_berry_surfaces(
+                    rgb, result.body, self.world, self.world.T_base_camera_true(), K,
+                    self.world.scene.lighting.direction,
+                )  # fmt: skip
+        color = add_color_noise(auto_exposure(rgb, self.world.scene.lighting), cfg.color_noise_std, rng)
         empty = result.body < 0
         depth_true = np.where(empty, 0.0, result.depth_m).astype(np.float32)
         depth = apply_depth_noise(depth_true, cfg.depth, K.fx_px, rng)
@@ -185,8 +193,11 @@ class SimTipCamera:
             light = self.world.scene.lighting
             with self.world.leaves_outside_hidden(T, K, cfg.near_m, cfg.far_m):
                 result = render_scaled(self.world.client, T, K, cfg.near_m, cfg.far_m, light, cfg.render_scale)
+            rgb = result.rgb
+            if self.world.scene.berry_surfaces:
+                rgb = live_berry_surfaces(rgb, result.body, self.world, T, K, light.direction)
         rng = np.random.default_rng([self.world.seed, 2, index])
-        image = tip_camera_image(auto_exposure(result.rgb, self.world.scene.lighting), cfg, rng)
+        image = tip_camera_image(auto_exposure(rgb, self.world.scene.lighting), cfg, rng)
         self._cache = (TipFrame(image, index / cfg.rate_hz, index), result)
         return self._cache
 

@@ -138,6 +138,9 @@ class SceneConfig:
     physics_rate_hz: float = 240.0
     leaf_hold_force_n: float = 0.08
     """Force at which a leaf's attachment yields, letting it be pushed aside (and spring back)."""
+    berry_surfaces: bool = True
+    """Both cameras paint the berries as glossy spheres (``sim.surfaces``), as the detector's training renders
+    do; False shows the renderer's flat-lit facets, as before 2026-12-18 (twenty-first session)."""
 
 
 _BASE = SceneConfig()
