@@ -30,6 +30,9 @@ OVERVIEW_LOOK_AT = (0.05, 0.35, 0.5)
 """The initial view: from behind, beside and above the robot, looking at the row and the approach planes."""
 BERRY_MARKER_RADIUS_M = 0.016
 """A little larger than a berry, so the marker is easy to click and shows through the point cloud."""
+BERRY_LABEL_HEIGHT_M = 0.014
+"""Berry labels are this tall in the scene, so neighbours' labels do not run into each other at any zoom; the
+table beside the view gives each id's confidence."""
 
 
 def _joint_motion(kind: str, axis: FloatArray, value: float) -> FloatArray:
@@ -107,7 +110,7 @@ class ConsoleScene:
 
     # ----------------------------------------------------------------- berries and plans
     def show_berries(self, berries: list[dict[str, Any]]) -> None:
-        """One clickable sphere per berry, coloured by its state, labelled with its id and confidence."""
+        """One clickable sphere per berry, coloured by its state, labelled with its id."""
         seen = set()
         for b in berries:
             seen.add(b["id"])
@@ -119,11 +122,13 @@ class ConsoleScene:
                     position=tuple(b["p_base_m"]), opacity=0.85,
                 )  # fmt: skip
                 self._attach_click(handle, b["id"])
-                self.server.scene.add_label(
+                self.server.scene.add_label(  # the id only, sized in the scene: neighbours' labels stay apart
                     f"/berries/{b['id']}/label",
-                    f"{b['id']} {b['confidence']:.2f}",
-                    position=(0.0, 0.0, 0.022),
+                    b["id"],
+                    position=(0.0, 0.0, BERRY_MARKER_RADIUS_M),
                     anchor="bottom-center",
+                    font_size_mode="scene",
+                    font_scene_height=BERRY_LABEL_HEIGHT_M,
                 )
                 self._berry_handles[b["id"]] = handle
             else:
