@@ -15,7 +15,7 @@ app = typer.Typer(help="The berry detector: train, predict, evaluate.", no_args_
 DETECTORS = ("berrynet", "color")
 
 
-def make_detector(name: str, weights: Path | None, max_side_px: int = 640) -> Detector:
+def make_detector(name: str, weights: Path | None, max_side_px: int = 640, raw_scores: bool = False) -> Detector:
     if name == "color":
         from perception.color import ColorDetector
 
@@ -23,7 +23,7 @@ def make_detector(name: str, weights: Path | None, max_side_px: int = 640) -> De
     if name == "berrynet":
         from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
 
-        return LearnedDetector(weights or DEFAULT_WEIGHTS, max_side_px=max_side_px)
+        return LearnedDetector(weights or DEFAULT_WEIGHTS, max_side_px=max_side_px, calibrate=not raw_scores)
     raise typer.BadParameter(
         f"unknown detector {name!r}; choose one of: {', '.join(DETECTORS)}", param_hint="--detector"
     )
@@ -111,13 +111,17 @@ def predict(
     max_side: Annotated[
         int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
     ] = 640,
+    raw_scores: Annotated[
+        bool,
+        typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights."),
+    ] = False,
 ) -> None:
     """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels."""
     from tqdm import tqdm
 
     from perception.data import list_images, read_rgb
 
-    det = make_detector(detector, weights, max_side)
+    det = make_detector(detector, weights, max_side, raw_scores)
     paths = list_images(images)
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w") as f:
@@ -125,6 +129,37 @@ def predict(
             boxes = [d.as_list() for d in det.detect(read_rgb(path))]
             f.write(json.dumps({"image": path.name, "boxes": boxes}) + "\n")
     typer.echo(f"{len(paths)} images -> {out}")
+
+
+@app.command()
+def calibrate(
+    data: Annotated[
+        list[Path], typer.Option(help="YOLO dataset folder (images/, labels/, ignore/); repeat for several.")
+    ],
+    weights: Annotated[Path | None, typer.Option(help="BerryNet weights (default: the shipped ones).")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Where to write the calibration (default: beside the weights, NAME.calibration.json)."),
+    ] = None,
+    ripe_classes: Annotated[str, typer.Option(help="Dataset class ids that are ripe fruit.")] = "0",
+    unripe_classes: Annotated[str, typer.Option(help="Dataset class ids that are unripe fruit.")] = "1",
+) -> None:
+    """Fit the weights' score calibration on labelled images they were not trained on (perception/scores.py): each
+    box's score becomes the chance that it matches a fruit at IoU 0.5, given its peak and its size."""
+    from perception.learned import DEFAULT_WEIGHTS
+    from perception.scores import calibration_path, fit_calibration
+
+    weights = weights or DEFAULT_WEIGHTS
+    labels = {c: ("ripe" if k == 0 else "unripe") for c, k in _class_map(ripe_classes, unripe_classes).items()}
+    calibration = fit_calibration(weights, data, labels)
+    target = out or calibration_path(weights)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    calibration.save(target)
+    boxes: dict[str, dict[str, int]] = calibration.fitted_on["boxes"]  # type: ignore[assignment]
+    for label, counts in boxes.items():
+        fitted = "fitted" if label in calibration.coefficients else "too few boxes, raw scores kept"
+        typer.echo(f"{label}: {counts['boxes']} boxes, {counts['right']} right ({fitted})")
+    typer.echo(f"calibration: {target}")
 
 
 @app.command("eval")
@@ -141,6 +176,10 @@ def evaluate_cmd(
     max_side: Annotated[
         int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
     ] = 640,
+    raw_scores: Annotated[
+        bool,
+        typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights."),
+    ] = False,
     ignore: Annotated[
         Path | None,
         typer.Option(
@@ -159,7 +198,7 @@ def evaluate_cmd(
     """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency."""
     from perception.evaluate import evaluate
 
-    det = make_detector(detector, weights, max_side)
+    det = make_detector(detector, weights, max_side, raw_scores)
     ripe = {int(c) for c in ripe_classes.split(",") if c.strip()}
     threshold = getattr(det, "threshold", 0.0)
     report = evaluate(

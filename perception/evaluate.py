@@ -14,7 +14,9 @@ from perception.detection import Detection, Detector
 from perception.metrics import SizeRange, average_precision, by_label, latency_ms, precision_recall
 
 AP_SCORE_FLOOR = 0.05
-"""Detections down to this score are ranked for AP; precision and recall use the operating threshold."""
+"""Detections down to this score are ranked for AP; precision and recall use the operating threshold. A detector
+with its own floor for ranking (``ranking_floor``: BerryNet with a score calibration floors its heatmap's peaks
+instead, so the same boxes are ranked with or without the calibration) is asked for that."""
 SIZE_BINS_PX: dict[str, SizeRange] = {
     "under 8 px": (0.0, 8.0),
     "8-16 px": (8.0, 16.0),
@@ -104,6 +106,7 @@ def evaluate(
     paths = list_images(images_dir)
     if not paths:
         raise ValueError(f"no images in {images_dir}")
+    floor = float(getattr(detector, "ranking_floor", AP_SCORE_FLOOR))
     first = None
     for path in tqdm(paths, disable=not progress, unit="img", desc="evaluating"):
         image = read_rgb(path)
@@ -121,7 +124,7 @@ def evaluate(
             region_ripe = regions[np.isin(region_classes, list(ripe_classes))]
             ripe_ignore[path.stem] = np.concatenate([ripe_ignore[path.stem], region_ripe])
             all_ignore[path.stem] = np.concatenate([all_ignore[path.stem], regions])
-        preds[path.stem] = detector.detect(image, threshold=AP_SCORE_FLOOR)
+        preds[path.stem] = detector.detect(image, threshold=floor)
     ripe_preds = {k: by_label(v, "ripe") for k, v in preds.items()}
     all_preds = {k: by_label(v, None) for k, v in preds.items()}
     ripe_ap = average_precision(ripe_preds, ripe_truth, ignore=ripe_ignore)

@@ -11,7 +11,9 @@ import torch
 from numpy.typing import NDArray
 
 from perception.detection import LABELS, Detection, input_size_for, letterbox
+from perception.metrics import box_size_px
 from perception.model import decode, fold_batchnorm, model_for
+from perception.scores import ScoreCalibration, calibration_path
 from perception.train import load_weights
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "berrynet.pt"
@@ -36,7 +38,12 @@ against 5.2-5.8 at the servo's 160 px on one thread, 14.8-17.5 against 16.6-20.8
 same. Tracing and freezing take 0.3-1.4 s per size, once per process (``prepare`` does it ahead of a stream).
 TorchScript is deprecated in favour of ``torch.compile``, which here took 21 s to compile and gained nothing."""
 DEFAULT_THRESHOLD = 0.3
-"""Operating threshold on the heatmap score (the model card reports precision and recall there)."""
+"""Operating threshold on the score (the model card reports precision and recall there): the calibrated score where
+the weights have a calibration (``perception.scores``), else the heatmap's peak."""
+RAW_SCORE_FLOOR = 0.05
+"""With a calibration, the heatmap's peaks down to this are decoded and calibrated, then the threshold applies to
+the calibrated scores (calibration can raise a large box's score above its peak's). The evaluation ranks all of
+them (``ranking_floor``), as it ranks an uncalibrated detector's peaks down to the same 0.05."""
 
 
 class LearnedDetector:
@@ -47,9 +54,11 @@ class LearnedDetector:
         threads: int | None = None,
         max_side_px: int = DEFAULT_MAX_SIDE_PX,
         freeze: bool = True,
+        calibrate: bool = True,
     ) -> None:
         """``freeze``: run camera streams' sizes as frozen graphs (``FROZEN_SHAPES``); off, always the eager model
-        (the benchmark's baseline)."""
+        (the benchmark's baseline). ``calibrate``: score boxes with the weights' calibration when there is one
+        (``perception.scores.calibration_path``); off, the heatmap's peaks."""
         self.max_side_px = max_side_px
         self.freeze = freeze
         self.name = Path(weights).name
@@ -60,6 +69,8 @@ class LearnedDetector:
         # Folded batch norm and channels-last memory: about 4x faster than the plain model on this CPU.
         self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.threshold = threshold
+        path = calibration_path(weights)
+        self.calibration = ScoreCalibration.load(path) if calibrate and path.is_file() else None
         self._frozen: dict[tuple[int, int], Callable[[torch.Tensor], tuple[torch.Tensor, ...]]] = {}
         self._seen: set[tuple[int, int]] = set()
         if threads is not None:
@@ -68,8 +79,10 @@ class LearnedDetector:
     @classmethod
     def for_tip_camera(cls, weights: Path = DEFAULT_WEIGHTS) -> LearnedDetector:
         """The same weights at the servo's input size (``TIP_MAX_SIDE_PX``); sets torch's process-wide thread
-        count to ``LOOP_THREADS``, for the control loop's sake."""
-        return cls(weights, max_side_px=TIP_MAX_SIDE_PX, threads=LOOP_THREADS)
+        count to ``LOOP_THREADS``, for the control loop's sake. Scored by the heatmap's peaks: the calibration was
+        fitted on frames at their own size, and at 160 px a berry has half the pixels (with it, `base` seed 1's
+        trial 3 took 219 servo frames instead of 142)."""
+        return cls(weights, max_side_px=TIP_MAX_SIDE_PX, threads=LOOP_THREADS, calibrate=False)
 
     def prepare(self, width_px: int, height_px: int) -> None:
         """Trace and freeze the graph for images of this size now, not at the stream's second frame."""
@@ -110,15 +123,32 @@ class LearnedDetector:
         inp, box = letterbox(image_rgb, input_size_for(w, h, self.max_side_px))
         x = torch.from_numpy(inp).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
         x = x.contiguous(memory_format=torch.channels_last)
+        floor = self.threshold if threshold is None else threshold
         with torch.inference_mode():
             heat, size, offset = self._forward(x)
-            out = decode(heat, size, offset, self.threshold if threshold is None else threshold)[0].numpy()
+            raw_floor = floor if self.calibration is None else RAW_SCORE_FLOOR
+            out = decode(heat, size, offset, raw_floor)[0].numpy()
         if len(out) == 0:
             return []
         boxes = box.to_image(out[:, :4])
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
+        labels = [LABELS[int(c)] for c in out[:, 5]]
+        scores = out[:, 4].astype(float)
+        if self.calibration is not None:  # sizes as the network saw them
+            scores = self.calibration.apply(scores, box_size_px(boxes) * box.scale, labels)
         return [
-            Detection(float(b[0]), float(b[1]), float(b[2]), float(b[3]), float(s), LABELS[int(c)])
-            for b, s, c in zip(boxes, out[:, 4], out[:, 5], strict=True)
+            Detection(float(b[0]), float(b[1]), float(b[2]), float(b[3]), float(s), label)
+            for b, s, label in zip(boxes, scores, labels, strict=True)
+            if s >= floor
         ]
+
+    @property
+    def ranking_floor(self) -> float:
+        """The threshold the evaluation asks for to rank every box down to a peak of 0.05 (``RAW_SCORE_FLOOR``)."""
+        return 0.0 if self.calibration is not None else RAW_SCORE_FLOOR
+
+    def input_scale(self, width_px: int, height_px: int) -> float:
+        """Network input pixels per image pixel for an image of this size."""
+        W, H = input_size_for(width_px, height_px, self.max_side_px)
+        return min(W / width_px, H / height_px)

@@ -49,14 +49,15 @@ def _in_range(boxes: NDArray[np.floating], size_range: SizeRange) -> NDArray[np.
     return (size >= size_range[0]) & (size < size_range[1])
 
 
-def match(
+def match_flags(
     predictions: Sequence[tuple[float, NDArray[np.float64]]],
     truth: NDArray[np.floating],
     iou: float,
     ignore: NDArray[np.floating] | None = None,
     size_range: SizeRange | None = None,
-) -> list[tuple[float, bool]]:
-    """Greedy matching in score order for one image: (score, is_true_positive) per prediction.
+) -> list[bool | None]:
+    """Greedy matching in score order for one image: per prediction, in the order given, True (a true positive),
+    False (a false positive) or None (left out).
 
     A prediction that matches no true box but does match an ``ignore`` box (too small or too hidden to
     demand) is left out rather than counted as a false positive, as KITTI and COCO do. With ``size_range``
@@ -75,22 +76,34 @@ def match(
     ious = iou_matrix(pred_boxes, truth)
     ignore_iou = iou_matrix(pred_boxes, ignore) if ignore is not None and len(ignore) else None
     countable = np.ones(len(pred_boxes), bool) if size_range is None else _in_range(pred_boxes, size_range)
-    out = []
+    flags: list[bool | None] = [None] * len(predictions)
     for i in order:
-        score = predictions[i][0]
         if len(truth):
             cand = np.where(~used, ious[i], -1.0)
             j = int(np.argmax(cand))
             if cand[j] >= iou:
                 used[j] = True
-                out.append((score, True))
+                flags[i] = True
                 continue
         if ignore_iou is not None and ignore_iou[i].max() >= iou:
             continue
         if not countable[i]:  # a false positive only inside the size range
             continue
-        out.append((score, False))
-    return out
+        flags[i] = False
+    return flags
+
+
+def match(
+    predictions: Sequence[tuple[float, NDArray[np.float64]]],
+    truth: NDArray[np.floating],
+    iou: float,
+    ignore: NDArray[np.floating] | None = None,
+    size_range: SizeRange | None = None,
+) -> list[tuple[float, bool]]:
+    """(score, is_true_positive) per counted prediction, in score order (``match_flags``)."""
+    flags = match_flags(predictions, truth, iou, ignore, size_range)
+    order = sorted(range(len(predictions)), key=lambda i: -predictions[i][0])
+    return [(predictions[i][0], flag) for i in order if (flag := flags[i]) is not None]
 
 
 def average_precision(
