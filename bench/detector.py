@@ -1,8 +1,9 @@
 """Benchmark the detectors: per-frame latency at the tip camera's 320x240 and the base camera's 640x480.
 
 Run: ``.venv/bin/python bench/detector.py [--repeats 5] [--frames 40]``. The learned detector (as shipped:
-camera sizes run as frozen graphs), the same weights run eagerly (its baseline) and the colour baseline run side by
-side on the same simulator frames; medians over repeats of each statistic. The tip
+camera sizes run as frozen graphs, boxes scored by the calibration beside the weights), the same scored by the
+heatmap's peaks ("peaks": what the calibration costs), the same weights run eagerly (the frozen graphs' baseline) and
+the colour baseline run side by side on the same simulator frames; medians over repeats of each statistic. The tip
 frame is also timed as the servo runs it: at its input size (``TIP_MAX_SIDE_PX``) on ``LOOP_THREADS`` threads.
 """
 
@@ -47,12 +48,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     learned, color = LearnedDetector(args.weights), ColorDetector()
+    peaks = LearnedDetector(args.weights, calibrate=False)  # perception.scores' cost
     eager = LearnedDetector(args.weights, freeze=False)  # the baseline of the frozen graphs (FROZEN_SHAPES)
     servo = LearnedDetector.for_tip_camera(args.weights)  # its threads are set per row below
-    servo_eager = LearnedDetector(args.weights, max_side_px=TIP_MAX_SIDE_PX, freeze=False)
+    servo_eager = LearnedDetector(args.weights, max_side_px=TIP_MAX_SIDE_PX, freeze=False, calibrate=False)
     images = frames()
     servo_row = f"320x240 at {TIP_MAX_SIDE_PX}"  # what the servo runs (perception.learned)
-    named = [("berrynet", learned), ("eager", eager), ("color", color)]
+    named = [("berrynet", learned), ("peaks", peaks), ("eager", eager), ("color", color)]
     rows = [
         ("320x240 (tip)", named),
         (servo_row, [("berrynet", servo), ("eager", servo_eager)]),
