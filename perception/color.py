@@ -54,6 +54,7 @@ def color_masks(
 
 class ColorDetector:
     name = "color"
+    score_kind = "colour blobs' fill of their boxes"
 
     def __init__(self, thresholds: ColorThresholds = ColorThresholds(), max_side_px: int = 1280) -> None:
         self.t = thresholds

@@ -38,6 +38,8 @@ class Breakdown:
 @dataclass(frozen=True)
 class EvalReport:
     detector: str
+    scores: str
+    """What the scores are: BerryNet's calibrated chances (naming the calibration file) or its heatmap's peaks."""
     images: int
     ripe_ap50: float
     all_ap50: float
@@ -152,8 +154,9 @@ def evaluate(
         write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
     assert first is not None
     med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
+    scores = str(getattr(detector, "score_kind", "the detector's own"))
     return EvalReport(
-        detector=detector.name, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
+        detector=detector.name, scores=scores, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
         ripe_ap30=ripe_ap30.ap, ripe_ap50_unripe_ignored=ripe_ap_unripe_ignored.ap,
         ripe_precision=precision, ripe_recall=recall, operating_threshold=operating_threshold, min_box_px=min_box_px,
         ignore_regions=n_ignore,

@@ -144,6 +144,13 @@ class LearnedDetector:
         ]
 
     @property
+    def score_kind(self) -> str:
+        """What ``Detection.score`` is, in words (``detector eval`` reports it)."""
+        if self.calibration is None:
+            return "heatmap peaks"
+        return f"calibrated ({calibration_path(Path(self.name)).name})"
+
+    @property
     def ranking_floor(self) -> float:
         """The threshold the evaluation asks for to rank every box down to a peak of 0.05 (``RAW_SCORE_FLOOR``)."""
         return 0.0 if self.calibration is not None else RAW_SCORE_FLOOR

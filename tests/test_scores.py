@@ -87,8 +87,23 @@ def test_calibrate_command_fits_on_rendered_images(tmp_path: Path) -> None:
     assert large > small
 
 
-def test_predict_and_eval_can_ask_for_the_peaks() -> None:
+def test_predict_and_eval_can_ask_for_the_peaks(tmp_path: Path) -> None:
+    from PIL import Image
+
     from perception.cli import make_detector
+    from server.cli import app
+    from sim.snapshot import take_snapshot
 
     calibrated, raw = make_detector("berrynet", None), make_detector("berrynet", None, raw_scores=True)
     assert getattr(calibrated, "calibration", None) is not None and getattr(raw, "calibration", "x") is None
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labels").mkdir()
+    Image.fromarray(take_snapshot("base", seed=21).base_rgb).save(tmp_path / "images" / "a.png")
+    (tmp_path / "labels" / "a.txt").write_text("")
+    reports = []
+    for extra in ([], ["--raw-scores"]):
+        args = ["detector", "eval", "--images", str(tmp_path / "images"), "--labels", str(tmp_path / "labels")]
+        done = CliRunner().invoke(app, [*args, "--json", str(tmp_path / "r.json"), *extra])
+        assert done.exit_code == 0, done.output
+        reports.append(json.loads((tmp_path / "r.json").read_text()))
+    assert [r["scores"] for r in reports] == ["calibrated (berrynet.calibration.json)", "heatmap peaks"]
