@@ -100,6 +100,11 @@ def train(
     )
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")
+    from perception.scores import ScoreCalibration, calibration_path
+
+    stale = calibration_path(path)
+    if stale.is_file() and not ScoreCalibration.load(stale).fits(path):
+        typer.echo(f"{stale} was fitted on the earlier weights and is not applied: refit with `detector calibrate`")
 
 
 @app.command()

@@ -58,7 +58,7 @@ class LearnedDetector:
     ) -> None:
         """``freeze``: run camera streams' sizes as frozen graphs (``FROZEN_SHAPES``); off, always the eager model
         (the benchmark's baseline). ``calibrate``: score boxes with the weights' calibration when there is one
-        (``perception.scores.calibration_path``); off, the heatmap's peaks."""
+        (``perception.scores.calibration_path``) and it was fitted on these weights; off, the heatmap's peaks."""
         self.max_side_px = max_side_px
         self.freeze = freeze
         self.name = Path(weights).name
@@ -71,6 +71,13 @@ class LearnedDetector:
         self.threshold = threshold
         path = calibration_path(weights)
         self.calibration = ScoreCalibration.load(path) if calibrate and path.is_file() else None
+        if self.calibration is not None and not self.calibration.fits(weights):
+            warnings.warn(
+                f"{path.name} was fitted on other weights than {self.name} (their SHA-256 differs): scoring by the "
+                "heatmap's peaks; fit it again with `detect2grasp detector calibrate`",
+                stacklevel=2,
+            )
+            self.calibration = None
         self._frozen: dict[tuple[int, int], Callable[[torch.Tensor], tuple[torch.Tensor, ...]]] = {}
         self._seen: set[tuple[int, int]] = set()
         if threads is not None:

@@ -12,6 +12,7 @@ calibrate``; ``LearnedDetector`` applies it when the file is there.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -67,6 +68,11 @@ class ScoreCalibration:
                 out[rows] = 1.0 / (1.0 + np.exp(-np.clip(x[rows] @ np.asarray(w), -30, 30)))
         return out
 
+    def fits(self, weights: Path) -> bool:
+        """Whether this calibration was fitted on these weights (same bytes); one that names none fits any."""
+        digest = self.fitted_on.get("weights_sha256")
+        return digest is None or digest == weights_digest(weights)
+
     def save(self, path: Path) -> None:
         body = {"format": FORMAT, "features": list(FEATURES), "coefficients": self.coefficients}
         path.write_text(json.dumps(body | {"fitted_on": self.fitted_on}, indent=1) + "\n")
@@ -80,6 +86,11 @@ class ScoreCalibration:
         if any(len(v) != len(FEATURES) for v in coefficients.values()):
             raise ValueError(f"{path}: each label needs {len(FEATURES)} coefficients")
         return cls(coefficients, body.get("fitted_on", {}))
+
+
+def weights_digest(weights: Path) -> str:
+    """SHA-256 of the weights file's bytes: a calibration names the weights it was fitted on by it."""
+    return hashlib.sha256(Path(weights).read_bytes()).hexdigest()
 
 
 def calibration_path(weights: Path) -> Path:
@@ -136,7 +147,11 @@ def fit_calibration(
         coefficients[label] = [
             float(c) for c in fit_logistic(features(arr[:, 0], arr[:, 1]), np.array([f for *_, f in r]))
         ]
-    fitted_on = {"weights": Path(weights).name, "data": [Path(d).name for d in data_dirs], "images": len(paths)} | {
-        "boxes": counts
+    fitted_on = {
+        "weights": Path(weights).name,
+        "weights_sha256": weights_digest(weights),
+        "data": [Path(d).name for d in data_dirs],
+        "images": len(paths),
+        "boxes": counts,
     }
     return ScoreCalibration(coefficients, fitted_on)

@@ -12,7 +12,14 @@ import pytest
 from typer.testing import CliRunner
 
 from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
-from perception.scores import FEATURES, ScoreCalibration, calibration_path, features, fit_logistic
+from perception.scores import (
+    FEATURES,
+    ScoreCalibration,
+    calibration_path,
+    features,
+    fit_logistic,
+    weights_digest,
+)
 
 
 def test_the_fit_recovers_the_coefficients_that_drew_the_outcomes() -> None:
@@ -58,12 +65,19 @@ def test_the_detector_scores_with_the_calibration_beside_its_weights(tmp_path: P
     assert ripe and all(d.score == pytest.approx(0.9) for d in ripe)
     assert [d for d in calibrated if d.label == "unripe"] == [d for d in raw if d.label == "unripe"]
     assert LearnedDetector(weights, calibrate=False).detect(image, threshold=0.05) == raw
+    # A calibration fitted on other weights (their bytes' digest differs) is not applied, and says so.
+    ScoreCalibration({"ripe": constant}, {"weights_sha256": "0" * 64}).save(calibration_path(weights))
+    with pytest.warns(UserWarning, match="fitted on other weights"):
+        stale = LearnedDetector(weights)
+    assert stale.calibration is None and stale.detect(image, threshold=0.05) == raw
+    ScoreCalibration({"ripe": constant}, {"weights_sha256": weights_digest(weights)}).save(calibration_path(weights))
+    assert LearnedDetector(weights).calibration is not None
 
 
 def test_the_shipped_weights_have_their_calibration() -> None:
     cal = ScoreCalibration.load(calibration_path(DEFAULT_WEIGHTS))
     assert set(cal.coefficients) == {"ripe", "unripe"} and cal.fitted_on["weights"] == DEFAULT_WEIGHTS.name
-    assert LearnedDetector().calibration == cal
+    assert LearnedDetector().calibration == cal and cal.fits(DEFAULT_WEIGHTS)
     card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
     assert "detect2grasp detector calibrate" in card
 
