@@ -199,6 +199,13 @@ def evaluate_cmd(
             "(ripe boxes at the operating threshold on no fruit, highest score first): 40 crops each."
         ),
     ] = None,
+    reliability: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also draw the ripe boxes' reliability diagram to this PNG: per score bin, the share that match "
+            "a ripe label at IoU 0.5 (a calibrated score sits on the diagonal)."
+        ),
+    ] = None,
 ) -> None:
     """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency."""
     from perception.evaluate import evaluate
@@ -208,7 +215,7 @@ def evaluate_cmd(
     threshold = getattr(det, "threshold", 0.0)
     report = evaluate(
         det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px,
-        ignore_dir=ignore, gallery_dir=gallery,
+        ignore_dir=ignore, gallery_dir=gallery, reliability_png=reliability,
     )  # fmt: skip
     for line in report.lines():
         typer.echo(line)

@@ -90,11 +90,13 @@ def evaluate(
     min_box_px: float = 0.0,
     ignore_dir: Path | None = None,
     gallery_dir: Path | None = None,
+    reliability_png: Path | None = None,
 ) -> EvalReport:
     """``ignore_dir``: YOLO files of ignore regions (fruit too hidden or small to label); a detection matching
     one and no label is neither a true nor a false positive, for ripe AP the ripe ones only. ``gallery_dir``: also
     write pictures of the missed ripe fruit and the confident ripe boxes on no fruit there
-    (``perception.gallery``)."""
+    (``perception.gallery``). ``reliability_png``: also draw the ripe boxes' reliability diagram there (score bins
+    against the share of boxes that match a ripe label, ``perception.gallery.write_reliability_diagram``)."""
     if ignore_dir is not None and not ignore_dir.is_dir():
         raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
     ripe_truth: dict[str, np.ndarray] = {}
@@ -152,6 +154,12 @@ def evaluate(
         any_box = {k: np.concatenate([all_truth[k], all_ignore[k]]) for k in all_truth}
         by_stem = {p.stem: p for p in paths}
         write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
+    if reliability_png is not None:
+        from perception.gallery import reliability_bins, write_reliability_diagram
+
+        bins = reliability_bins(ripe_preds, ripe_truth, ripe_ignore)
+        kind = str(getattr(detector, "score_kind", detector.name))
+        write_reliability_diagram(reliability_png, bins, f"{images_dir.parent.name}: ripe boxes, {kind}")
     assert first is not None
     med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
     scores = str(getattr(detector, "score_kind", "the detector's own"))

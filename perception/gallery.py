@@ -100,3 +100,68 @@ def write_error_gallery(
     _mosaic(miss_tiles, out_dir / "misses.png")
     _mosaic(false_tiles, out_dir / "false_positives.png")
     return {"misses": len(misses), "false_positives": len(false)}
+
+
+RELIABILITY_BINS = 10
+RELIABILITY_PX = 480
+
+
+def reliability_bins(
+    ripe_preds: dict[str, Scored], ripe_truth: dict[str, Boxes], ripe_ignore: dict[str, Boxes], bins: int = 10
+) -> list[tuple[int, float, float]]:
+    """Per score bin (``bins`` equal bins of [0, 1]): how many ripe boxes, their mean score, and the share of them
+    that match a ripe label at IoU 0.5, matched greedily in score order as AP matches them (boxes on ignore regions
+    only are left out)."""
+    from perception.metrics import match_flags
+
+    scores: list[float] = []
+    right: list[bool] = []
+    for stem, preds in ripe_preds.items():
+        flags = match_flags(preds, ripe_truth.get(stem, np.zeros((0, 4))), 0.5, ripe_ignore.get(stem))
+        for (score, _), flag in zip(preds, flags, strict=True):
+            if flag is not None:
+                scores.append(score)
+                right.append(flag)
+    s, r = np.array(scores), np.array(right, bool)
+    index = np.minimum((s * bins).astype(int), bins - 1)
+    out = []
+    for b in range(bins):
+        mine = index == b
+        n = int(mine.sum())
+        out.append((n, float(s[mine].mean()) if n else float("nan"), float(r[mine].mean()) if n else float("nan")))
+    return out
+
+
+def write_reliability_diagram(path: Path, bins: list[tuple[int, float, float]], title: str) -> None:
+    """A reliability diagram: per score bin a bar up to the share of boxes that were right, a dot at the bins'
+    mean score, the diagonal where the two agree, and each bin's number of boxes under its bar."""
+    size, margin = RELIABILITY_PX, 56
+    plot = size - 2 * margin
+    canvas = np.full((size, size, 3), 255, np.uint8)
+
+    def xy(score: float, share: float) -> tuple[int, int]:
+        return int(margin + score * plot), int(size - margin - share * plot)
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for tick in np.linspace(0, 1, 6):
+        cv2.line(canvas, xy(0, tick), xy(1, tick), (225, 225, 225), 1)
+        cv2.putText(canvas, f"{tick:.1f}", (8, xy(0, tick)[1] + 4), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+        cv2.putText(canvas, f"{tick:.1f}", (xy(tick, 0)[0] - 10, size - margin + 16), font, 0.4, (60, 60, 60), 1)
+    width = 1.0 / len(bins)
+    for i, (n, mean_score, share) in enumerate(bins):
+        if not n:
+            continue
+        cv2.rectangle(canvas, xy(i * width + 0.1 * width, share), xy((i + 0.9) * width, 0), (90, 150, 230), -1)
+        cv2.circle(canvas, xy(mean_score, share), 4, (20, 20, 20), -1)
+        label = f"{n}" if n < 10_000 else f"{n // 1000}k"
+        cv2.putText(canvas, label, (xy(i * width, 0)[0] + 2, size - margin + 32), font, 0.33, (60, 60, 60), 1)
+    cv2.line(canvas, xy(0, 0), xy(1, 1), (200, 60, 60), 1, cv2.LINE_AA)
+    cv2.rectangle(canvas, xy(0, 1), xy(1, 0), (0, 0, 0), 1)
+    scale = 0.5
+    while scale > 0.3 and cv2.getTextSize(title, font, scale, 1)[0][0] > size - margin - 8:
+        scale -= 0.02
+    cv2.putText(canvas, title, (margin, 30), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, "score", (size // 2 - 20, size - 6), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, "share right", (4, margin - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))

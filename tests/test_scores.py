@@ -115,9 +115,33 @@ def test_predict_and_eval_can_ask_for_the_peaks(tmp_path: Path) -> None:
     Image.fromarray(take_snapshot("base", seed=21).base_rgb).save(tmp_path / "images" / "a.png")
     (tmp_path / "labels" / "a.txt").write_text("")
     reports = []
-    for extra in ([], ["--raw-scores"]):
+    for extra in (["--reliability", str(tmp_path / "rel.png")], ["--raw-scores"]):
         args = ["detector", "eval", "--images", str(tmp_path / "images"), "--labels", str(tmp_path / "labels")]
         done = CliRunner().invoke(app, [*args, "--json", str(tmp_path / "r.json"), *extra])
         assert done.exit_code == 0, done.output
         reports.append(json.loads((tmp_path / "r.json").read_text()))
     assert [r["scores"] for r in reports] == ["calibrated (berrynet.calibration.json)", "heatmap peaks"]
+    assert (tmp_path / "rel.png").is_file()
+
+
+def test_reliability_bins_count_right_boxes_as_ap_matches_them(tmp_path: Path) -> None:
+    from perception.gallery import reliability_bins, write_reliability_diagram
+
+    truth = {"a": np.array([[0.0, 0, 10, 10], [20, 20, 30, 30]])}
+    ignore = {"a": np.array([[40.0, 40, 50, 50]])}
+    preds = {
+        "a": [
+            (0.95, np.array([0.0, 0, 10, 10])),  # right
+            (0.91, np.array([0.0, 0, 10, 9])),  # the same fruit again: wrong
+            (0.15, np.array([20.0, 20, 30, 30])),  # right
+            (0.12, np.array([60.0, 60, 70, 70])),  # on nothing: wrong
+            (0.5, np.array([40.0, 40, 50, 50])),  # on an ignore region only: left out
+        ]
+    }
+    bins = reliability_bins(preds, truth, ignore)
+    assert [n for n, _, _ in bins] == [0, 2, 0, 0, 0, 0, 0, 0, 0, 2]
+    assert bins[1][2] == pytest.approx(0.5) and bins[9][2] == pytest.approx(0.5)
+    assert bins[9][1] == pytest.approx(0.93)
+    out = tmp_path / "r.png"
+    write_reliability_diagram(out, bins, "hand-made")
+    assert out.is_file() and out.stat().st_size > 1000
