@@ -154,15 +154,14 @@ def evaluate(
         any_box = {k: np.concatenate([all_truth[k], all_ignore[k]]) for k in all_truth}
         by_stem = {p.stem: p for p in paths}
         write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
+    scores = str(getattr(detector, "score_kind", "the detector's own"))
     if reliability_png is not None:
         from perception.gallery import reliability_bins, write_reliability_diagram
 
         bins = reliability_bins(ripe_preds, ripe_truth, ripe_ignore)
-        kind = str(getattr(detector, "score_kind", detector.name))
-        write_reliability_diagram(reliability_png, bins, f"{images_dir.parent.name}: ripe boxes, {kind}")
+        write_reliability_diagram(reliability_png, bins, f"{images_dir.parent.name}: ripe boxes, {scores}")
     assert first is not None
     med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
-    scores = str(getattr(detector, "score_kind", "the detector's own"))
     return EvalReport(
         detector=detector.name, scores=scores, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
         ripe_ap30=ripe_ap30.ap, ripe_ap50_unripe_ignored=ripe_ap_unripe_ignored.ap,

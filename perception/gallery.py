@@ -107,7 +107,10 @@ RELIABILITY_PX = 480
 
 
 def reliability_bins(
-    ripe_preds: dict[str, Scored], ripe_truth: dict[str, Boxes], ripe_ignore: dict[str, Boxes], bins: int = 10
+    ripe_preds: dict[str, Scored],
+    ripe_truth: dict[str, Boxes],
+    ripe_ignore: dict[str, Boxes],
+    bins: int = RELIABILITY_BINS,
 ) -> list[tuple[int, float, float]]:
     """Per score bin (``bins`` equal bins of [0, 1]): how many ripe boxes, their mean score, and the share of them
     that match a ripe label at IoU 0.5, matched greedily in score order as AP matches them (boxes on ignore regions

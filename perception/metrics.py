@@ -49,6 +49,11 @@ def _in_range(boxes: NDArray[np.floating], size_range: SizeRange) -> NDArray[np.
     return (size >= size_range[0]) & (size < size_range[1])
 
 
+def _score_order(predictions: Sequence[tuple[float, NDArray[np.float64]]]) -> list[int]:
+    """Indices of the predictions, highest score first (ties in the order given)."""
+    return sorted(range(len(predictions)), key=lambda i: -predictions[i][0])
+
+
 def match_flags(
     predictions: Sequence[tuple[float, NDArray[np.float64]]],
     truth: NDArray[np.floating],
@@ -70,7 +75,7 @@ def match_flags(
         extra = truth[~inside]
         ignore = extra if ignore is None else np.concatenate([np.asarray(ignore, float).reshape(-1, 4), extra])
         truth = truth[inside]
-    order = sorted(range(len(predictions)), key=lambda i: -predictions[i][0])
+    order = _score_order(predictions)
     pred_boxes = np.array([p[1] for p in predictions]).reshape(-1, 4)
     used = np.zeros(len(truth), bool)
     ious = iou_matrix(pred_boxes, truth)
@@ -102,7 +107,7 @@ def match(
 ) -> list[tuple[float, bool]]:
     """(score, is_true_positive) per counted prediction, in score order (``match_flags``)."""
     flags = match_flags(predictions, truth, iou, ignore, size_range)
-    order = sorted(range(len(predictions)), key=lambda i: -predictions[i][0])
+    order = _score_order(predictions)
     return [(predictions[i][0], flag) for i in order if (flag := flags[i]) is not None]
 
 
