@@ -192,6 +192,13 @@ def evaluate_cmd(
             "small to label, where a detection is neither right nor wrong."
         ),
     ] = None,
+    visibility: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of the labels' visible shares (our synthetic sets have DIR/visibility): adds ripe AP50 "
+            "on the fruit at least half visible and a breakdown by occlusion."
+        ),
+    ] = None,
     gallery: Annotated[
         Path | None,
         typer.Option(
@@ -215,7 +222,7 @@ def evaluate_cmd(
     threshold = getattr(det, "threshold", 0.0)
     report = evaluate(
         det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px,
-        ignore_dir=ignore, gallery_dir=gallery, reliability_png=reliability,
+        ignore_dir=ignore, gallery_dir=gallery, reliability_png=reliability, visibility_dir=visibility,
     )  # fmt: skip
     for line in report.lines():
         typer.echo(line)

@@ -16,6 +16,9 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 IGNORE_DIR = "ignore"
 """Beside ``labels/``: optional YOLO files of ignore regions (fruit too hidden or small to label), where a
 detection is neither right nor wrong. Our synthetic datasets write them; other datasets simply lack them."""
+VISIBILITY_DIR = "visibility"
+"""Beside ``labels/``: optional files of one number per label line, the share of that fruit that is visible (our
+synthetic datasets write them, for the evaluation's breakdown by occlusion)."""
 KEEP_CROPPED_SHARE = 0.45
 """A box cut by a training crop stays a label when this share of it is inside; less, and it becomes an ignore
 region (a detector that finds a half-cut berry is not wrong)."""
@@ -64,6 +67,27 @@ def read_yolo_labels(path: Path, width_px: int, height_px: int) -> tuple[NDArray
             )
             classes.append(c)
     return np.array(boxes, np.float32).reshape(-1, 4), np.array(classes, np.int64)
+
+
+def read_visibility(path: Path, n_labels: int) -> NDArray[np.float64]:
+    """The visible share of each of a label file's ``n_labels`` boxes, from its visibility file (see
+    ``VISIBILITY_DIR``); a missing file, or one whose line count differs from the labels', is an error."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no visibility file at {path}")
+    values = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            v = float(line)
+        except ValueError:
+            raise ValueError(f"{path}:{n}: expected a visible share between 0 and 1, got {line!r}") from None
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{path}:{n}: a visible share must lie between 0 and 1, got {v}")
+        values.append(v)
+    if len(values) != n_labels:
+        raise ValueError(f"{path}: {len(values)} visible shares for {n_labels} labelled boxes")
+    return np.array(values, float)
 
 
 def load_dataset(root: Path, max_side_px: int = 640, class_map: dict[int, int] | None = None) -> list[Sample]:

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from perception.data import list_images, read_rgb, read_yolo_labels
+from perception.data import list_images, read_rgb, read_visibility, read_yolo_labels
 from perception.detection import Detection, Detector
-from perception.metrics import SizeRange, average_precision, by_label, latency_ms, precision_recall
+from perception.metrics import SizeRange, average_precision, by_label, latency_ms, match, precision_recall
 
 AP_SCORE_FLOOR = 0.05
 """Detections down to this score are ranked for AP; precision and recall use the operating threshold. A detector
@@ -25,6 +25,16 @@ SIZE_BINS_PX: dict[str, SizeRange] = {
 }
 """Fruit sizes (square root of the box's area) for the ripe AP by size: a far berry in the tip camera's wide view
 is a few pixels, one between the fingers fills the frame."""
+VISIBILITY_BINS: dict[str, tuple[float, float]] = {
+    "under half visible": (0.0, 0.5),
+    "half to 80% visible": (0.5, 0.8),
+    "80% visible and more": (0.8, float("inf")),
+}
+"""Shares of a fruit's disc in view, for the ripe AP by occlusion (datasets with a visibility folder). Half is the
+line the harvest experiments draw between the berries they count as visible targets and the rest
+(``sim.harvest.HarvestConfig.min_visible_fraction``)."""
+HARVESTABLE_VISIBILITY = 0.5
+"""``ripe_ap50_half_visible`` demands the ripe fruit at least this visible; the others are ignore boxes."""
 
 
 @dataclass(frozen=True)
@@ -33,6 +43,23 @@ class Breakdown:
 
     ripe_ap50: float
     ripe_boxes: int
+    ripe_found: float
+    """Share of these fruit that a ripe box matches at IoU 0.5, every ranked box counted: the most ``ripe_ap50``
+    could be, however the boxes were scored."""
+
+
+def _breakdown(
+    predictions: dict[str, list[tuple[float, np.ndarray]]],
+    truth: dict[str, np.ndarray],
+    ignore: dict[str, np.ndarray],
+    size_range: SizeRange | None = None,
+) -> Breakdown:
+    part = average_precision(predictions, truth, ignore=ignore, size_range=size_range)
+    found = sum(
+        sum(ok for _, ok in match(predictions.get(k, []), gt, 0.5, ignore.get(k), size_range))
+        for k, gt in truth.items()
+    )
+    return Breakdown(part.ap, part.n_ground_truth, found / part.n_ground_truth if part.n_ground_truth else float("nan"))
 
 
 @dataclass(frozen=True)
@@ -50,6 +77,12 @@ class EvalReport:
     what calling unripe fruit ripe costs."""
     ripe_precision: float
     ripe_recall: float
+    ripe_recall_ceiling: float
+    """Ripe recall at IoU 0.5 counting every ranked box (down to the ranking floor): ``ripe_ap50`` can never be above
+    it, however the boxes were scored. Under it by the fruit that no ripe box covers well enough."""
+    ripe_ap50_half_visible: float | None
+    """Ripe AP50 with the labelled fruit less than ``HARVESTABLE_VISIBILITY`` visible as ignore boxes; None without
+    visibility files."""
     operating_threshold: float
     min_box_px: float
     """Labelled boxes with a side shorter than this are ignored (neither missed nor false positives)."""
@@ -63,6 +96,10 @@ class EvalReport:
     """Ripe AP50 of the fruit in each of ``SIZE_BINS_PX``: the others are ignore boxes (COCO's rule for AP by area)."""
     by_image_size: dict[str, Breakdown]
     """Ripe AP50 over the images of each size, "WxH" (in our synthetic sets: 320x240 tip, 640x480 base camera)."""
+    by_visibility: dict[str, Breakdown]
+    """Ripe AP50 of the fruit in each of ``VISIBILITY_BINS``, the others ignore boxes; every box that matches no
+    fruit still counts against each part (a box has no visibility), so a part with few fruit has a low AP: its
+    ``ripe_found`` says more. Empty without visibility files."""
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -74,9 +111,11 @@ class EvalReport:
             if isinstance(value, dict):
                 out.append(f"{key}:")
                 for part, v in value.items():
-                    out.append(f"  {part:20s} {v['ripe_ap50']:.4f} ({v['ripe_boxes']} ripe boxes)")
+                    out.append(
+                        f"  {part:22s} {v['ripe_ap50']:.4f} ({v['ripe_boxes']} ripe boxes, {v['ripe_found']:.3f} found)"
+                    )
             else:
-                out.append(f"{key:22s} {value:.4f}" if isinstance(value, float) else f"{key:22s} {value}")
+                out.append(f"{key:24s} {value:.4f}" if isinstance(value, float) else f"{key:24s} {value}")
         return out
 
 
@@ -91,19 +130,24 @@ def evaluate(
     ignore_dir: Path | None = None,
     gallery_dir: Path | None = None,
     reliability_png: Path | None = None,
+    visibility_dir: Path | None = None,
 ) -> EvalReport:
     """``ignore_dir``: YOLO files of ignore regions (fruit too hidden or small to label); a detection matching
     one and no label is neither a true nor a false positive, for ripe AP the ripe ones only. ``gallery_dir``: also
     write pictures of the missed ripe fruit and the confident ripe boxes on no fruit there
     (``perception.gallery``). ``reliability_png``: also draw the ripe boxes' reliability diagram there (score bins
-    against the share of boxes that match a ripe label, ``perception.gallery.write_reliability_diagram``)."""
-    if ignore_dir is not None and not ignore_dir.is_dir():
-        raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
+    against the share of boxes that match a ripe label, ``perception.gallery.write_reliability_diagram``).
+    ``visibility_dir``: the visible share of each label (``perception.data.VISIBILITY_DIR``), for the breakdown by
+    occlusion."""
+    for folder, what in ((ignore_dir, "ignore"), (visibility_dir, "visibility")):
+        if folder is not None and not folder.is_dir():
+            raise FileNotFoundError(f"no {what} folder at {folder}")
     ripe_truth: dict[str, np.ndarray] = {}
     all_truth: dict[str, np.ndarray] = {}
     unripe_truth: dict[str, np.ndarray] = {}
     ripe_ignore: dict[str, np.ndarray] = {}
     all_ignore: dict[str, np.ndarray] = {}
+    ripe_visible: dict[str, np.ndarray] = {}
     preds: dict[str, list[Detection]] = {}
     image_size: dict[str, str] = {}
     n_ignore = 0
@@ -120,6 +164,9 @@ def evaluate(
         small = np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) < min_box_px
         ripe = np.isin(classes, list(ripe_classes))
         ripe_truth[path.stem], ripe_ignore[path.stem] = boxes[ripe & ~small], boxes[ripe & small]
+        if visibility_dir is not None:
+            visible = read_visibility(visibility_dir / f"{path.stem}.txt", len(boxes))
+            ripe_visible[path.stem] = visible[ripe & ~small]
         all_truth[path.stem], all_ignore[path.stem] = boxes[~small], boxes[small]
         unripe_truth[path.stem] = boxes[~ripe]
         if ignore_dir is not None:
@@ -137,17 +184,26 @@ def evaluate(
     unripe_as_ignore = {k: np.concatenate([v, unripe_truth[k]]) for k, v in ripe_ignore.items()}
     ripe_ap_unripe_ignored = average_precision(ripe_preds, ripe_truth, ignore=unripe_as_ignore)
     precision, recall = precision_recall(ripe_preds, ripe_truth, operating_threshold, ignore=ripe_ignore)
+    _, recall_ceiling = precision_recall(ripe_preds, ripe_truth, -np.inf, ignore=ripe_ignore)
+    by_visibility = {}
+    half_visible = None
+    if visibility_dir is not None:
+        for name, (lo, hi) in {**VISIBILITY_BINS, "half": (HARVESTABLE_VISIBILITY, np.inf)}.items():
+            inside = {k: (v >= lo) & (v < hi) for k, v in ripe_visible.items()}
+            truth_in = {k: v[inside[k]] for k, v in ripe_truth.items()}
+            ignore_in = {k: np.concatenate([v, ripe_truth[k][~inside[k]]]) for k, v in ripe_ignore.items()}
+            part = _breakdown(ripe_preds, truth_in, ignore_in)
+            if name == "half":
+                half_visible = part.ripe_ap50
+            else:
+                by_visibility[name] = part
     by_fruit = {}
     for name, size_range in SIZE_BINS_PX.items():
-        part = average_precision(ripe_preds, ripe_truth, ignore=ripe_ignore, size_range=size_range)
-        by_fruit[name] = Breakdown(part.ap, part.n_ground_truth)
+        by_fruit[name] = _breakdown(ripe_preds, ripe_truth, ripe_ignore, size_range)
     by_image = {}
     for size in sorted(set(image_size.values()), key=lambda s: [int(v) for v in s.split("x")]):
         stems = [k for k, v in image_size.items() if v == size]
-        part = average_precision(
-            {k: ripe_preds[k] for k in stems}, {k: ripe_truth[k] for k in stems}, ignore=ripe_ignore
-        )
-        by_image[size] = Breakdown(part.ap, part.n_ground_truth)
+        by_image[size] = _breakdown({k: ripe_preds[k] for k in stems}, {k: ripe_truth[k] for k in stems}, ripe_ignore)
     if gallery_dir is not None:
         from perception.gallery import write_error_gallery
 
@@ -165,8 +221,10 @@ def evaluate(
     return EvalReport(
         detector=detector.name, scores=scores, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
         ripe_ap30=ripe_ap30.ap, ripe_ap50_unripe_ignored=ripe_ap_unripe_ignored.ap,
-        ripe_precision=precision, ripe_recall=recall, operating_threshold=operating_threshold, min_box_px=min_box_px,
+        ripe_precision=precision, ripe_recall=recall, ripe_recall_ceiling=recall_ceiling,
+        ripe_ap50_half_visible=half_visible, operating_threshold=operating_threshold, min_box_px=min_box_px,
         ignore_regions=n_ignore,
         ripe_boxes=ripe_ap.n_ground_truth, all_boxes=all_ap.n_ground_truth,
         latency_median_ms=med, latency_p95_ms=p95, by_fruit_size=by_fruit, by_image_size=by_image,
+        by_visibility=by_visibility,
     )  # fmt: skip

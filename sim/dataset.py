@@ -13,7 +13,9 @@ Layout written: ``DIR/images/NAME.jpg``, ``DIR/labels/NAME.txt`` (``class cx cy 
 ripe, 1 unripe), ``DIR/classes.txt`` and ``DIR/data.yaml`` for tools that read the YOLO format. Berries in
 view but too hidden or too small to label go to ``DIR/ignore/NAME.txt`` in the same format: ignore regions,
 where a detection is neither right nor wrong (training does not punish it, evaluation does not count it).
-Tools that know only the YOLO layout skip that folder.
+``DIR/visibility/NAME.txt`` holds, line for line beside the labels, the share of each labelled berry's disc that is
+visible (0.3 to 1), for the evaluation's breakdown by occlusion (``detector eval --visibility``). Tools that know
+only the YOLO layout skip both folders.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import pybullet as pb
 from numpy.typing import NDArray
 
 from perception.camera import Intrinsics
-from perception.data import IGNORE_DIR
+from perception.data import IGNORE_DIR, VISIBILITY_DIR
 from robot.kinematics import IKOptions
 from robot.transforms import FloatArray, look_at
 from sim.config import CalibrationError, Lighting, SceneConfig, get_scene
@@ -333,8 +335,9 @@ YoloBox = tuple[int, float, float, float, float]
 
 def render_view(
     world: SimWorld, rng: np.random.Generator, cfg: DatasetConfig
-) -> tuple[NDArray[np.uint8], list[YoloBox], list[YoloBox], str]:
-    """One randomised image, its YOLO labels and its ignore regions."""
+) -> tuple[NDArray[np.uint8], list[YoloBox], list[YoloBox], str, list[float]]:
+    """One randomised image, its YOLO labels, its ignore regions, the camera ("tip" or "base") and the visible
+    share of each labelled berry."""
     lighting = random_lighting(rng, cfg.light_range)
     if rng.random() < cfg.tip_fraction:
         camera = "tip"
@@ -363,6 +366,7 @@ def render_view(
     rgb = degrade(auto_exposure(rgb, lighting), rng)
     labels: list[YoloBox] = []
     ignore: list[YoloBox] = []
+    visibility: list[float] = []
     w, h = K.width_px, K.height_px
     for view in berry_views(world, result, T, K):
         if view.box_px is None:
@@ -371,12 +375,14 @@ def render_view(
         box = (0 if view.ripe else 1, (x1 + x2) / 2 / w, (y1 + y2) / 2 / h, (x2 - x1) / w, (y2 - y1) / h)
         labelled = view.visible_fraction >= MIN_VISIBLE_FRACTION and min(x2 - x1, y2 - y1) >= MIN_BOX_PX
         (labels if labelled else ignore).append(box)
-    return rgb, labels, ignore, camera
+        if labelled:
+            visibility.append(float(view.visible_fraction))
+    return rgb, labels, ignore, camera, visibility
 
 
 def iter_views(
     n_images: int, seed: int, cfg: DatasetConfig = DatasetConfig()
-) -> Iterator[tuple[str, NDArray[np.uint8], list[YoloBox], list[YoloBox]]]:
+) -> Iterator[tuple[str, NDArray[np.uint8], list[YoloBox], list[YoloBox], list[float]]]:
     rng = np.random.default_rng(seed)
     made = 0
     world_index = 0
@@ -386,8 +392,8 @@ def iter_views(
         try:
             randomize_colors(world, rng)
             for _ in range(min(cfg.views_per_world, n_images - made)):
-                rgb, labels, ignore, camera = render_view(world, rng, cfg)
-                yield f"s{seed}_w{world_index:04d}_{made:06d}_{camera}", rgb, labels, ignore
+                rgb, labels, ignore, camera, visibility = render_view(world, rng, cfg)
+                yield f"s{seed}_w{world_index:04d}_{made:06d}_{camera}", rgb, labels, ignore, visibility
                 made += 1
         finally:
             world.close()
@@ -403,6 +409,7 @@ def write_dataset(
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     (out / IGNORE_DIR).mkdir(parents=True, exist_ok=True)
+    (out / VISIBILITY_DIR).mkdir(parents=True, exist_ok=True)
     (out / "classes.txt").write_text("\n".join(CLASSES) + "\n")
     (out / "data.yaml").write_text(
         f"path: {out.resolve()}\ntrain: images\nval: images\nnames:\n  0: ripe\n  1: unripe\n"
@@ -411,12 +418,13 @@ def write_dataset(
     rng = np.random.default_rng([seed, 99])
     boxes = 0
     views = iter_views(n_images, seed, cfg)
-    for name, rgb, labels, ignore in tqdm(views, total=n_images, disable=not progress, unit="img"):
+    for name, rgb, labels, ignore, visibility in tqdm(views, total=n_images, disable=not progress, unit="img"):
         quality = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
         cv2.imwrite(str(out / "images" / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                     [cv2.IMWRITE_JPEG_QUALITY, quality])  # fmt: skip
         (out / "labels" / f"{name}.txt").write_text(_yolo_lines(labels))
         (out / IGNORE_DIR / f"{name}.txt").write_text(_yolo_lines(ignore))
+        (out / VISIBILITY_DIR / f"{name}.txt").write_text("".join(f"{v:.4f}\n" for v in visibility))
         boxes += len(labels)
     return boxes
 

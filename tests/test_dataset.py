@@ -43,6 +43,20 @@ def test_labels_are_valid(dataset: Path) -> None:
     assert n_boxes >= 6
 
 
+def test_each_label_has_its_visible_share_line_for_line(dataset: Path) -> None:
+    """visibility/NAME.txt has one share per label line, each at least the labelling floor; over six dense views some
+    labelled berries are partly hidden."""
+    from perception.data import read_visibility
+    from sim.dataset import MIN_VISIBLE_FRACTION
+
+    shares = []
+    for label in sorted((dataset / "labels").glob("*.txt")):
+        n = len(label.read_text().splitlines())
+        shares += read_visibility(dataset / "visibility" / label.name, n).tolist()
+    assert len(shares) >= 6 and min(shares) >= MIN_VISIBLE_FRACTION and max(shares) <= 1.0
+    assert min(shares) < 0.9 < max(shares)
+
+
 def test_berries_too_hidden_to_label_are_written_as_ignore_regions(dataset: Path) -> None:
     """Every image has an ignore file (YOLO lines, valid boxes); over six dense views some berries are too
     hidden or too small to label, and none of them repeats a label."""
@@ -142,7 +156,7 @@ def test_side_stream_passes_can_be_left_out_with_the_same_views_and_labels(
     assert result.exit_code == 0, result.output
     plain = sorted((tmp_path / "images").glob("*.jpg"))
     assert [p.name for p in plain] == [p.name for p in sorted((dataset / "images").glob("*.jpg"))[:3]]
-    for folder in ("labels", "ignore"):
+    for folder in ("labels", "ignore", "visibility"):
         for p in sorted((tmp_path / folder).glob("*.txt")):
             assert p.read_text() == (dataset / folder / p.name).read_text()
     differ = [

@@ -479,6 +479,35 @@ def test_eval_says_what_localisation_and_ripeness_calls_cost(tmp_path: Path) -> 
     assert report.ripe_boxes == 3 and report.all_boxes == 4
 
 
+def test_eval_breaks_ripe_ap_down_by_how_visible_the_fruit_are(tmp_path: Path) -> None:
+    """The scripted detector again (its top ripe box on the unripe fruit, the second berry 13 px off). With the
+    second berry 40% visible and the others whole, the fruit at least half visible are the first and the third, both
+    found (as are 2/3 of all the fruit, by image size too). The box on the unripe fruit still ranks first and the
+    shifted box, matching nothing at IoU 0.5, is still a false positive: AP 1/2. Every ripe box counted, recall is
+    2/3: the ceiling of AP50 1/3. A visibility file with the wrong number of lines is an error."""
+    from perception.evaluate import evaluate
+
+    data = _with_unripe_fruit(tmp_path / "data")
+    (data / "visibility").mkdir()
+    for stem, lines in (("im0", "1.0\n0.7\n"), ("im1", "0.4\n"), ("im2", "0.95\n")):
+        (data / "visibility" / f"{stem}.txt").write_text(lines)
+    plain = evaluate(_Scripted(), data / "images", data / "labels", progress=False)
+    assert plain.ripe_ap50_half_visible is None and plain.by_visibility == {}
+    assert plain.ripe_recall_ceiling == pytest.approx(2 / 3)
+    report = evaluate(_Scripted(), data / "images", data / "labels", progress=False, visibility_dir=data / "visibility")
+    assert report.ripe_ap50 == pytest.approx(1 / 3)
+    assert report.ripe_ap50_half_visible == pytest.approx(1 / 2)
+    parts = {k: (v.ripe_ap50, v.ripe_boxes, v.ripe_found) for k, v in report.by_visibility.items()}
+    assert parts["under half visible"] == (0.0, 1, 0.0)
+    assert parts["half to 80% visible"][1] == 0
+    assert parts["80% visible and more"] == (pytest.approx(1 / 2), 2, 1.0)
+    assert report.by_image_size["320x240"].ripe_found == pytest.approx(2 / 3)
+    assert any("ripe_ap50_half_visible" in line for line in report.lines())
+    (data / "visibility" / "im1.txt").write_text("0.4\n0.5\n")
+    with pytest.raises(ValueError, match="2 visible shares for 1 labelled boxes"):
+        evaluate(_Scripted(), data / "images", data / "labels", progress=False, visibility_dir=data / "visibility")
+
+
 def test_eval_gallery_shows_the_missed_fruit_and_the_boxes_on_no_fruit(tmp_path: Path) -> None:
     """The scripted detector misses the second berry at IoU 0.5. Its ripe box on the unripe fruit is a wrong
     ripeness call, not a box "on no fruit"; one more on bare leaves is, and one there under the operating threshold
