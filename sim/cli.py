@@ -49,6 +49,10 @@ def dataset(
     light: Annotated[
         float | None, typer.Option(help="Fix the light intensity (e.g. 1, 13, 20) instead of randomising 0.3-25x.")
     ] = None,
+    light_range: Annotated[
+        tuple[float, float] | None,
+        typer.Option(help="Randomise the light intensity between these two (log-uniform), e.g. 10 25 for bright sets."),
+    ] = None,
     calyces: Annotated[
         bool, typer.Option(help="Draw calyces (sepals) on the berries; --no-calyces: the same images without them.")
     ] = True,
@@ -76,6 +80,13 @@ def dataset(
     cfg = DatasetConfig(
         calyces=calyces, tip_fraction=tip_fraction, distractors=distractors, berry_surfaces=berry_surfaces
     )
+    if light is not None and light_range is not None:
+        raise typer.BadParameter("give --light or --light-range, not both")
+    if light_range is not None:
+        lo, hi = light_range
+        if not 0 < lo <= hi:
+            raise typer.BadParameter(f"--light-range needs 0 < LO <= HI, got {lo} {hi}")
+        cfg = replace(cfg, light_range=(lo, hi))
     if light is not None:
         cfg = replace(cfg, light_range=(light, light))
     boxes = write_dataset(out, images, seed, cfg=cfg)

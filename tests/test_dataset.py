@@ -209,3 +209,21 @@ def test_berry_surfaces_shade_only_the_berry_as_a_lit_sphere_with_highlights() -
     assert brightest > 150
     small = texture_berries(rgb, body, [(2, 80.5, 60.5, 2.0)], np.random.default_rng(0))
     assert (small == rgb).all()  # a berry a few pixels across is left as it is
+
+
+def test_light_range_randomises_between_its_bounds_and_rejects_bad_ones(tmp_path: Path) -> None:
+    """`--light-range 20 20` renders what `--light 20` does, byte for byte; reversed bounds, or both options, are
+    refused before anything is written."""
+    runner = CliRunner()
+    for name, extra in (("fixed", ["--light", "20"]), ("range", ["--light-range", "20", "20"])):
+        args = ["detector", "dataset", "--out", str(tmp_path / name), "--images", "2", "--seed", "5", *extra]
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+    fixed = sorted((tmp_path / "fixed" / "images").glob("*.jpg"))
+    assert len(fixed) == 2
+    for p in fixed:
+        assert p.read_bytes() == (tmp_path / "range" / "images" / p.name).read_bytes()
+    for bad in (["--light-range", "25", "10"], ["--light", "3", "--light-range", "1", "2"]):
+        result = runner.invoke(app, ["detector", "dataset", "--out", str(tmp_path / "bad"), "--images", "1", *bad])
+        assert result.exit_code != 0
+        assert not (tmp_path / "bad").exists()
