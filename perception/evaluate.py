@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from perception.data import list_images, read_rgb, read_visibility, read_yolo_labels
 from perception.detection import Detection, Detector
-from perception.metrics import SizeRange, average_precision, by_label, latency_ms, match, precision_recall
+from perception.metrics import APResult, SizeRange, average_precision, by_label, latency_ms, precision_recall
 
 AP_SCORE_FLOOR = 0.05
 """Detections down to this score are ranked for AP; precision and recall use the operating threshold. A detector
@@ -48,6 +48,10 @@ class Breakdown:
     could be, however the boxes were scored."""
 
 
+def _found(part: APResult) -> float:
+    return part.n_true_positives / part.n_ground_truth if part.n_ground_truth else float("nan")
+
+
 def _breakdown(
     predictions: dict[str, list[tuple[float, np.ndarray]]],
     truth: dict[str, np.ndarray],
@@ -55,11 +59,7 @@ def _breakdown(
     size_range: SizeRange | None = None,
 ) -> Breakdown:
     part = average_precision(predictions, truth, ignore=ignore, size_range=size_range)
-    found = sum(
-        sum(ok for _, ok in match(predictions.get(k, []), gt, 0.5, ignore.get(k), size_range))
-        for k, gt in truth.items()
-    )
-    return Breakdown(part.ap, part.n_ground_truth, found / part.n_ground_truth if part.n_ground_truth else float("nan"))
+    return Breakdown(part.ap, part.n_ground_truth, _found(part))
 
 
 @dataclass(frozen=True)
@@ -184,19 +184,19 @@ def evaluate(
     unripe_as_ignore = {k: np.concatenate([v, unripe_truth[k]]) for k, v in ripe_ignore.items()}
     ripe_ap_unripe_ignored = average_precision(ripe_preds, ripe_truth, ignore=unripe_as_ignore)
     precision, recall = precision_recall(ripe_preds, ripe_truth, operating_threshold, ignore=ripe_ignore)
-    _, recall_ceiling = precision_recall(ripe_preds, ripe_truth, -np.inf, ignore=ripe_ignore)
+
+    def visible_between(lo: float, hi: float) -> Breakdown:
+        """The ripe fruit this visible demanded, the others ignore boxes."""
+        inside = {k: (v >= lo) & (v < hi) for k, v in ripe_visible.items()}
+        truth_in = {k: v[inside[k]] for k, v in ripe_truth.items()}
+        ignore_in = {k: np.concatenate([v, ripe_truth[k][~inside[k]]]) for k, v in ripe_ignore.items()}
+        return _breakdown(ripe_preds, truth_in, ignore_in)
+
     by_visibility = {}
     half_visible = None
     if visibility_dir is not None:
-        for name, (lo, hi) in {**VISIBILITY_BINS, "half": (HARVESTABLE_VISIBILITY, np.inf)}.items():
-            inside = {k: (v >= lo) & (v < hi) for k, v in ripe_visible.items()}
-            truth_in = {k: v[inside[k]] for k, v in ripe_truth.items()}
-            ignore_in = {k: np.concatenate([v, ripe_truth[k][~inside[k]]]) for k, v in ripe_ignore.items()}
-            part = _breakdown(ripe_preds, truth_in, ignore_in)
-            if name == "half":
-                half_visible = part.ripe_ap50
-            else:
-                by_visibility[name] = part
+        by_visibility = {name: visible_between(lo, hi) for name, (lo, hi) in VISIBILITY_BINS.items()}
+        half_visible = visible_between(HARVESTABLE_VISIBILITY, np.inf).ripe_ap50
     by_fruit = {}
     for name, size_range in SIZE_BINS_PX.items():
         by_fruit[name] = _breakdown(ripe_preds, ripe_truth, ripe_ignore, size_range)
@@ -221,7 +221,7 @@ def evaluate(
     return EvalReport(
         detector=detector.name, scores=scores, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
         ripe_ap30=ripe_ap30.ap, ripe_ap50_unripe_ignored=ripe_ap_unripe_ignored.ap,
-        ripe_precision=precision, ripe_recall=recall, ripe_recall_ceiling=recall_ceiling,
+        ripe_precision=precision, ripe_recall=recall, ripe_recall_ceiling=_found(ripe_ap),
         ripe_ap50_half_visible=half_visible, operating_threshold=operating_threshold, min_box_px=min_box_px,
         ignore_regions=n_ignore,
         ripe_boxes=ripe_ap.n_ground_truth, all_boxes=all_ap.n_ground_truth,

@@ -32,6 +32,9 @@ class APResult:
     ap: float
     n_ground_truth: int
     n_predictions: int
+    n_true_positives: int
+    """Ranked predictions that matched a true box: over ``n_ground_truth``, the recall at the lowest score ranked,
+    which ``ap`` can never exceed."""
 
 
 SizeRange = tuple[float, float]
@@ -129,9 +132,9 @@ def average_precision(
     else:
         n_gt = int(sum(_in_range(g, size_range).sum() for g in truth.values()))
     if n_gt == 0:
-        return APResult(float("nan"), 0, len(scored))
+        return APResult(float("nan"), 0, len(scored), 0)
     if not scored:
-        return APResult(0.0, n_gt, 0)
+        return APResult(0.0, n_gt, 0, 0)
     scored.sort(key=lambda s: -s[0])
     tp = np.cumsum([s[1] for s in scored])
     fp = np.cumsum([not s[1] for s in scored])
@@ -141,7 +144,7 @@ def average_precision(
     p = np.concatenate([[1.0], precision, [0.0]])
     p = np.maximum.accumulate(p[::-1])[::-1]
     ap = float(np.sum((r[1:] - r[:-1]) * p[1:]))
-    return APResult(ap, n_gt, len(scored))
+    return APResult(ap, n_gt, len(scored), int(tp[-1]))
 
 
 def precision_recall(

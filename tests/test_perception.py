@@ -85,7 +85,7 @@ def test_ap_hand_made_cases() -> None:
     # A duplicate of a matched box is a false positive.
     dup = {"a": [(0.9, _boxes((0, 0, 10, 10))[0]), (0.85, _boxes((0, 0, 10, 10))[0])]}
     r = average_precision(dup, truth)
-    assert r.ap == pytest.approx(0.5) and r.n_predictions == 2
+    assert r.ap == pytest.approx(0.5) and r.n_predictions == 2 and r.n_true_positives == 1
     p, rec = precision_recall(fp_first, truth, threshold=0.85)
     assert (p, rec) == (pytest.approx(0.5), pytest.approx(0.5))
 
