@@ -214,7 +214,8 @@ def evaluate_cmd(
         ),
     ] = None,
 ) -> None:
-    """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency."""
+    """Report ripe AP50, all-fruit AP50, precision and recall at the operating threshold, and latency (per image
+    size, on the first image of each; the headline figure is the largest size's)."""
     from perception.evaluate import evaluate
 
     det = make_detector(detector, weights, max_side, raw_scores)

@@ -48,8 +48,20 @@ class Breakdown:
     could be, however the boxes were scored."""
 
 
+@dataclass(frozen=True)
+class Latency:
+    """Wall time of one ``detect`` call on the first image of one size (``bench/detector.py`` is the benchmark)."""
+
+    median_ms: float
+    p95_ms: float
+
+
 def _found(part: APResult) -> float:
     return part.n_true_positives / part.n_ground_truth if part.n_ground_truth else float("nan")
+
+
+def _latency(detector: Detector, image: np.ndarray) -> Latency:
+    return Latency(*latency_ms(lambda: detector.detect(image), repeats=20))
 
 
 def _breakdown(
@@ -92,6 +104,11 @@ class EvalReport:
     all_boxes: int
     latency_median_ms: float
     latency_p95_ms: float
+    """Wall time of one ``detect`` call at ``latency_image_size``, on the first image of that size."""
+    latency_image_size: str
+    """"WxH": the largest image size in the folder (a mixed folder's slowest frames), where the figures above are
+    timed; ``latency_by_image_size`` has every size."""
+    latency_by_image_size: dict[str, Latency]
     by_fruit_size: dict[str, Breakdown]
     """Ripe AP50 of the fruit in each of ``SIZE_BINS_PX``: the others are ignore boxes (COCO's rule for AP by area)."""
     by_image_size: dict[str, Breakdown]
@@ -111,9 +128,11 @@ class EvalReport:
             if isinstance(value, dict):
                 out.append(f"{key}:")
                 for part, v in value.items():
-                    out.append(
-                        f"  {part:22s} {v['ripe_ap50']:.4f} ({v['ripe_boxes']} ripe boxes, {v['ripe_found']:.3f} found)"
-                    )
+                    if "median_ms" in v:
+                        out.append(f"  {part:22s} median {v['median_ms']:.1f} ms, 95th percentile {v['p95_ms']:.1f} ms")
+                    else:
+                        found = f"{v['ripe_found']:.3f} found"
+                        out.append(f"  {part:22s} {v['ripe_ap50']:.4f} ({v['ripe_boxes']} ripe boxes, {found})")
             else:
                 out.append(f"{key:24s} {value:.4f}" if isinstance(value, float) else f"{key:24s} {value}")
         return out
@@ -155,11 +174,11 @@ def evaluate(
     if not paths:
         raise ValueError(f"no images in {images_dir}")
     floor = float(getattr(detector, "ranking_floor", AP_SCORE_FLOOR))
-    first = None
+    first_of_size: dict[str, np.ndarray] = {}
     for path in tqdm(paths, disable=not progress, unit="img", desc="evaluating"):
         image = read_rgb(path)
-        first = image if first is None else first
         image_size[path.stem] = f"{image.shape[1]}x{image.shape[0]}"
+        first_of_size.setdefault(image_size[path.stem], image)
         boxes, classes = read_yolo_labels(labels_dir / f"{path.stem}.txt", image.shape[1], image.shape[0])
         small = np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) < min_box_px
         ripe = np.isin(classes, list(ripe_classes))
@@ -201,7 +220,8 @@ def evaluate(
     for name, size_range in SIZE_BINS_PX.items():
         by_fruit[name] = _breakdown(ripe_preds, ripe_truth, ripe_ignore, size_range)
     by_image = {}
-    for size in sorted(set(image_size.values()), key=lambda s: [int(v) for v in s.split("x")]):
+    sizes = sorted(first_of_size, key=lambda size: [int(v) for v in size.split("x")])
+    for size in sizes:
         stems = [k for k, v in image_size.items() if v == size]
         by_image[size] = _breakdown({k: ripe_preds[k] for k in stems}, {k: ripe_truth[k] for k in stems}, ripe_ignore)
     if gallery_dir is not None:
@@ -216,8 +236,8 @@ def evaluate(
 
         bins = reliability_bins(ripe_preds, ripe_truth, ripe_ignore)
         write_reliability_diagram(reliability_png, bins, f"{images_dir.parent.name}: ripe boxes, {scores}")
-    assert first is not None
-    med, p95 = latency_ms(lambda: detector.detect(first), repeats=20)
+    latency = {size: _latency(detector, first_of_size[size]) for size in sizes}
+    largest = max(sizes, key=lambda size: first_of_size[size].shape[0] * first_of_size[size].shape[1])
     return EvalReport(
         detector=detector.name, scores=scores, images=len(paths), ripe_ap50=ripe_ap.ap, all_ap50=all_ap.ap,
         ripe_ap30=ripe_ap30.ap, ripe_ap50_unripe_ignored=ripe_ap_unripe_ignored.ap,
@@ -225,6 +245,7 @@ def evaluate(
         ripe_ap50_half_visible=half_visible, operating_threshold=operating_threshold, min_box_px=min_box_px,
         ignore_regions=n_ignore,
         ripe_boxes=ripe_ap.n_ground_truth, all_boxes=all_ap.n_ground_truth,
-        latency_median_ms=med, latency_p95_ms=p95, by_fruit_size=by_fruit, by_image_size=by_image,
+        latency_median_ms=latency[largest].median_ms, latency_p95_ms=latency[largest].p95_ms,
+        latency_image_size=largest, latency_by_image_size=latency, by_fruit_size=by_fruit, by_image_size=by_image,
         by_visibility=by_visibility,
     )  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import cv2
@@ -244,6 +245,32 @@ def test_predict_and_eval_commands(tmp_path: Path) -> None:
     assert all(part["ripe_ap50"] == pytest.approx(1.0) for part in parts.values() if part["ripe_boxes"])
     assert {size: part["ripe_boxes"] for size, part in report["by_image_size"].items()} == {"320x240": 3}
     assert "by_fruit_size:" in result.output
+
+
+class _SizedDelay:
+    """No boxes; a 640x480 frame takes 5 ms more than a 320x240 one, so each size's timing shows which image it used."""
+
+    name = "sized-delay"
+
+    def detect(self, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
+        if image.shape[1] == 640:
+            time.sleep(0.005)
+        return []
+
+
+def test_eval_times_each_image_size_on_an_image_of_that_size(tmp_path: Path) -> None:
+    """A folder of tip-sized frames with one base-sized frame among them: the report times each size on one of its
+    own images, and its headline latency is the largest size's, whichever image comes first."""
+    from perception.evaluate import evaluate
+
+    data = _yolo_folder(tmp_path / "data")
+    cv2.imwrite(str(data / "images" / "im3.jpg"), np.full((480, 640, 3), 90, np.uint8))
+    report = evaluate(_SizedDelay(), data / "images", data / "labels", progress=False)
+    assert list(report.latency_by_image_size) == ["320x240", "640x480"]
+    assert report.latency_image_size == "640x480"
+    assert report.latency_by_image_size["640x480"].median_ms >= 5.0 > report.latency_by_image_size["320x240"].median_ms
+    assert report.latency_median_ms == report.latency_by_image_size["640x480"].median_ms
+    assert any(line.strip().startswith("640x480") and "ms" in line for line in report.lines())
 
 
 def test_train_runs_resumes_and_fine_tunes(tmp_path: Path) -> None:
