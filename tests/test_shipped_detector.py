@@ -33,21 +33,20 @@ def test_default_weights_are_the_wide_net() -> None:
     assert detector.detect(np.zeros((240, 320, 3), np.uint8)) == []
 
 
-def test_default_weights_are_the_documented_bright_light_fine_tune_of_the_kept_previous_default(
-    detector: LearnedDetector,
-) -> None:
-    """The model card's recipe: the twentieth session's default (kept beside it as berrynet_s7.pt) fine-tuned for 4
-    epochs at a peak learning rate of 1e-3 on 4,800 renders, a third of them lit 10-25x, on one thread. That one is
-    the tenth session's wide net (kept too) fine-tuned with box targets around each centre, native-scale crops and
-    centre errors weighed by box size, 14 epochs at 3e-3 on 4,800 renders."""
+def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detector: LearnedDetector) -> None:
+    """The model card's recipe: the tenth session's wide net (kept beside it as berrynet_wide_v1.pt) fine-tuned once,
+    12 epochs at a peak learning rate of 3e-3 on 9,600 renders, half of them lit 10-25x, with box targets around each
+    centre, native-scale crops and centre errors weighed by box size, on two threads. berrynet_s7.pt, the
+    twentieth session's default, is the same wide net fine-tuned 14 epochs at 3e-3 on 4,800 renders."""
     config = detector.meta["config"]
     recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
-    assert recipe == (1, 0.5, 0.4, 4, 0.001) and config["seed"] == 11 and detector.meta["images"] == 4800
-    assert config["offset_relative"] == 3.0 and config["threads"] == 1
+    assert recipe == (1, 0.5, 0.4, 12, 0.003) and config["seed"] == 16 and detector.meta["images"] == 9600
+    assert config["offset_relative"] == 3.0 and config["threads"] == 2
     card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
     assert (
-        "--init perception/weights/berrynet_s7.pt \\\n    --out perception/weights/berrynet.pt --epochs 4 --lr 0.001 "
-        "--zoom 0.4 --native 0.5 --reg-radius 1 --offset-relative 3 --seed 11 --threads 1" in card
+        "--init perception/weights/berrynet_wide_v1.pt \\\n"
+        "    --out perception/weights/berrynet.pt --epochs 12 --lr 0.003 --zoom 0.4 --native 0.5 --reg-radius 1 "
+        "--offset-relative 3 --seed 16 --threads 2" in card
     )
     previous = LearnedDetector(DEFAULT_WEIGHTS.with_name("berrynet_s7.pt"))
     config = previous.meta["config"]
