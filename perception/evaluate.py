@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Collection
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,9 @@ class Breakdown:
     """Share of these fruit that a ripe box matches at IoU 0.5, every ranked box counted: the most ``ripe_ap50``
     could be, however the boxes were scored."""
 
+    def describe(self) -> str:
+        return f"{self.ripe_ap50:.4f} ({self.ripe_boxes} ripe boxes, {self.ripe_found:.3f} found)"
+
 
 @dataclass(frozen=True)
 class Latency:
@@ -54,6 +57,9 @@ class Latency:
 
     median_ms: float
     p95_ms: float
+
+    def describe(self) -> str:
+        return f"median {self.median_ms:.1f} ms, 95th percentile {self.p95_ms:.1f} ms"
 
 
 def _found(part: APResult) -> float:
@@ -124,15 +130,11 @@ class EvalReport:
     def lines(self) -> list[str]:
         """The report as aligned text lines, the breakdowns indented under their headings."""
         out = []
-        for key, value in self.as_dict().items():
+        for field in fields(self):
+            key, value = field.name, getattr(self, field.name)
             if isinstance(value, dict):
                 out.append(f"{key}:")
-                for part, v in value.items():
-                    if "median_ms" in v:
-                        out.append(f"  {part:22s} median {v['median_ms']:.1f} ms, 95th percentile {v['p95_ms']:.1f} ms")
-                    else:
-                        found = f"{v['ripe_found']:.3f} found"
-                        out.append(f"  {part:22s} {v['ripe_ap50']:.4f} ({v['ripe_boxes']} ripe boxes, {found})")
+                out.extend(f"  {part:22s} {v.describe()}" for part, v in value.items())
             else:
                 out.append(f"{key:24s} {value:.4f}" if isinstance(value, float) else f"{key:24s} {value}")
         return out
