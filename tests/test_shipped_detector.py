@@ -58,6 +58,24 @@ def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detec
     assert LearnedDetector(base).meta["layers"] == detector.meta["layers"] == previous.meta["layers"]
 
 
+def test_one_stage_candidate_is_the_documented_run_from_scratch_with_its_own_calibration() -> None:
+    """berrynet_onestage.pt (twenty-fifth session): the wide net trained once from scratch, 21 epochs at 3e-3 on
+    16,000 of today's renders (half lit 10-25x) with the fine-tune's flags; its calibration fits these bytes."""
+    path = DEFAULT_WEIGHTS.with_name("berrynet_onestage.pt")
+    assert path.stat().st_size < 5 * 2**20
+    candidate = LearnedDetector(path)
+    config = candidate.meta["config"]
+    recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
+    assert recipe == (1, 0.5, 0.4, 21, 0.003) and config["seed"] == 0 and candidate.meta["images"] == 16000
+    assert config["offset_relative"] == 3.0 and config["arch"] == "wide"
+    assert candidate.calibration is not None
+    card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
+    assert (
+        "--out perception/weights/berrynet_onestage.pt --arch wide --epochs 21 --lr 0.003 --zoom 0.4 --native 0.5 "
+        "--reg-radius 1 --offset-relative 3 --seed 0 --threads 2" in card
+    )
+
+
 def test_earlier_small_weights_load_are_small_and_documented() -> None:
     small = DEFAULT_WEIGHTS.with_name("berrynet_small.pt")
     assert small.stat().st_size < 5 * 2**20
