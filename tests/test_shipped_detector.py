@@ -20,6 +20,11 @@ def detector() -> LearnedDetector:
     return LearnedDetector()
 
 
+def _recipe(config: dict) -> tuple:
+    """The training flags the model card's recipes differ in: box radius, native crops, zoom, epochs, peak lr."""
+    return config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"]
+
+
 def test_weights_are_small_and_have_a_model_card() -> None:
     assert DEFAULT_WEIGHTS.is_file()
     assert DEFAULT_WEIGHTS.stat().st_size < 5 * 2**20
@@ -39,7 +44,7 @@ def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detec
     centre, native-scale crops and centre errors weighed by box size, on two threads. berrynet_s7.pt, the
     twentieth session's default, is the same wide net fine-tuned 14 epochs at 3e-3 on 4,800 renders."""
     config = detector.meta["config"]
-    recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
+    recipe = _recipe(config)
     assert recipe == (1, 0.5, 0.4, 12, 0.003) and config["seed"] == 16 and detector.meta["images"] == 9600
     assert config["offset_relative"] == 3.0 and config["threads"] == 2
     card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
@@ -50,7 +55,7 @@ def test_default_weights_are_the_documented_fine_tune_of_the_kept_wide_net(detec
     )
     previous = LearnedDetector(DEFAULT_WEIGHTS.with_name("berrynet_s7.pt"))
     config = previous.meta["config"]
-    recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
+    recipe = _recipe(config)
     assert recipe == (1, 0.5, 0.4, 14, 0.003) and config["seed"] == 7 and previous.meta["images"] == 4800
     assert "--out perception/weights/berrynet_s7.pt --epochs 14 --lr 0.003 --zoom 0.4 --native 0.5" in card
     base = DEFAULT_WEIGHTS.with_name("berrynet_wide_v1.pt")
@@ -65,7 +70,7 @@ def test_one_stage_candidate_is_the_documented_run_from_scratch_with_its_own_cal
     assert path.stat().st_size < 5 * 2**20
     candidate = LearnedDetector(path)
     config = candidate.meta["config"]
-    recipe = (config["reg_radius"], config["native_prob"], config["zoom_prob"], config["epochs"], config["lr"])
+    recipe = _recipe(config)
     assert recipe == (1, 0.5, 0.4, 21, 0.003) and config["seed"] == 0 and candidate.meta["images"] == 16000
     assert config["offset_relative"] == 3.0 and config["arch"] == "wide"
     assert candidate.calibration is not None
