@@ -232,3 +232,49 @@ def evaluate_cmd(
         json_out.write_text(json.dumps(report.as_dict(), indent=1))
     if gallery is not None:
         typer.echo(f"error gallery: {gallery / 'misses.png'}, {gallery / 'false_positives.png'}")
+
+
+@app.command()
+def compare(
+    images: Annotated[Path, typer.Option(help="Folder of images.")],
+    labels: Annotated[Path, typer.Option(help="Folder of YOLO label files with the same stems.")],
+    weights: Annotated[
+        list[Path] | None,
+        typer.Option(help="BerryNet weights; repeat for several. The first is what the others are measured against."),
+    ] = None,
+    color: Annotated[bool, typer.Option(help="Also compare the colour baseline (after the weights).")] = False,
+    ripe_classes: Annotated[str, typer.Option(help="Label class ids that count as ripe, comma separated.")] = "0",
+    ignore: Annotated[
+        Path | None, typer.Option(help="Folder of YOLO files of ignore regions (our synthetic sets have DIR/ignore).")
+    ] = None,
+    max_side: Annotated[
+        int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
+    ] = 640,
+    raw_scores: Annotated[
+        bool,
+        typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights."),
+    ] = False,
+    resamples: Annotated[int, typer.Option(min=1, help="Draws of the images with replacement.")] = 2000,
+    seed: Annotated[int, typer.Option(help="Seed of the draws.")] = 0,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the report as JSON here.")] = None,
+) -> None:
+    """Ripe AP50 of several detectors on the same labelled images, each with a 95% bootstrap interval (the images
+    drawn with replacement), and each against the first on the same draws: which differences the images can tell
+    apart from the luck of which images were taken."""
+    from perception.evaluate import compare as compare_detectors
+
+    entries = [(str(w), make_detector("berrynet", w, max_side, raw_scores)) for w in weights or []]
+    if color:
+        entries.append(("color", make_detector("color", None, max_side)))
+    if not entries:
+        raise typer.BadParameter("name at least one --weights file, or --color", param_hint="--weights")
+    names = [name for name, _ in entries]
+    if len(set(names)) < len(names):
+        raise typer.BadParameter(f"a detector is named twice: {', '.join(names)}", param_hint="--weights")
+    ripe = {int(c) for c in ripe_classes.split(",") if c.strip()}
+    report = compare_detectors(dict(entries), images, labels, ripe, ignore, resamples, seed)
+    for line in report.lines():
+        typer.echo(line)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(report.as_dict(), indent=1))

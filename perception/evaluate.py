@@ -11,7 +11,17 @@ from tqdm import tqdm
 
 from perception.data import list_images, read_rgb, read_visibility, read_yolo_labels
 from perception.detection import Detection, Detector
-from perception.metrics import APResult, SizeRange, average_precision, by_label, latency_ms, precision_recall
+from perception.metrics import (
+    APResult,
+    SizeRange,
+    ap_of_ranked,
+    average_precision,
+    bootstrap_ap,
+    by_label,
+    latency_ms,
+    match,
+    precision_recall,
+)
 
 AP_SCORE_FLOOR = 0.05
 """Detections down to this score are ranked for AP; precision and recall use the operating threshold. A detector
@@ -251,3 +261,113 @@ def evaluate(
         latency_image_size=largest, latency_by_image_size=latency, by_fruit_size=by_fruit, by_image_size=by_image,
         by_visibility=by_visibility,
     )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ComparedDetector:
+    """One detector of a ``compare``: its ripe AP50 on the images, and against the first detector on the same
+    resampled images."""
+
+    name: str
+    scores: str
+    ripe_ap50: float
+    ripe_ap50_ci95: tuple[float, float]
+    """2.5th and 97.5th percentiles of ripe AP50 over the resampled image sets: how far another draw of as many
+    images of this kind could put it."""
+    difference: float | None
+    """``ripe_ap50`` minus the first detector's; None for the first."""
+    difference_ci95: tuple[float, float] | None
+    """The same percentiles of the difference, drawn on the same images for both (a paired bootstrap): an interval
+    that holds 0 says these images cannot tell the two apart."""
+    share_not_better: float | None
+    """Share of the resampled sets where this detector's ripe AP50 is at most the first's."""
+
+
+@dataclass(frozen=True)
+class CompareReport:
+    images: int
+    ripe_boxes: int
+    resamples: int
+    seed: int
+    detectors: list[ComparedDetector]
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+    def lines(self) -> list[str]:
+        out = [f"{self.images} images, {self.ripe_boxes} ripe boxes, {self.resamples} resamples of the images (seed "
+               f"{self.seed}); ripe AP50 with its 95% interval, and against {self.detectors[0].name}:"]  # fmt: skip
+        width = max(len(d.name) for d in self.detectors)
+        for d in self.detectors:
+            line = f"  {d.name:{width}s} {d.ripe_ap50:.4f} [{d.ripe_ap50_ci95[0]:.4f}, {d.ripe_ap50_ci95[1]:.4f}]"
+            if d.difference is not None and d.difference_ci95 is not None and d.share_not_better is not None:
+                low, high = d.difference_ci95
+                line += f"  {d.difference:+.4f} [{low:+.4f}, {high:+.4f}], not better in {d.share_not_better:.1%}"
+            out.append(line + f"  ({d.scores})")
+        return out
+
+
+def compare(
+    detectors: dict[str, Detector],
+    images_dir: Path,
+    labels_dir: Path,
+    ripe_classes: Collection[int] = (0,),
+    ignore_dir: Path | None = None,
+    resamples: int = 2000,
+    seed: int = 0,
+    progress: bool = True,
+) -> CompareReport:
+    """Ripe AP50 of several detectors on one labelled folder, each with a bootstrap interval (the images drawn
+    with replacement ``resamples`` times), and each against the first on the same draws. On a small real set
+    (79 photos, 95 ripe fruit) AP moves by several hundredths with the images alone; this says which differences
+    the set can resolve. Boxes are ranked and matched as in ``evaluate``."""
+    if not detectors:
+        raise ValueError("compare needs at least one detector")
+    if resamples < 1:
+        raise ValueError(f"resamples must be at least 1, not {resamples}")
+    if ignore_dir is not None and not ignore_dir.is_dir():
+        raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
+    paths = list_images(images_dir)
+    if not paths:
+        raise ValueError(f"no images in {images_dir}")
+    truth: dict[str, np.ndarray] = {}
+    ignore: dict[str, np.ndarray] = {}
+    matched: list[dict[str, list[tuple[float, bool]]]] = [{} for _ in detectors]
+    with tqdm(total=len(paths) * len(detectors), disable=not progress, unit="img", desc="detecting") as bar:
+        for path in paths:
+            image = read_rgb(path)
+            h, w = image.shape[:2]
+            boxes, classes = read_yolo_labels(labels_dir / f"{path.stem}.txt", w, h)
+            ripe = np.isin(classes, list(ripe_classes))
+            truth[path.stem], ignore[path.stem] = boxes[ripe], np.zeros((0, 4), np.float32)
+            if ignore_dir is not None:
+                regions, region_classes = read_yolo_labels(ignore_dir / f"{path.stem}.txt", w, h)
+                ignore[path.stem] = regions[np.isin(region_classes, list(ripe_classes))]
+            for k, detector in enumerate(detectors.values()):
+                floor = float(getattr(detector, "ranking_floor", AP_SCORE_FLOOR))
+                found = by_label(detector.detect(image, threshold=floor), "ripe")
+                matched[k][path.stem] = match(found, truth[path.stem], 0.5, ignore[path.stem])
+                bar.update(1)
+    n_gt = {stem: len(boxes) for stem, boxes in truth.items()}
+    full = [average_precision_of(m, n_gt) for m in matched]
+    with tqdm(total=resamples, disable=not progress, unit="draw", desc="resampling") as bar:
+        draws = bootstrap_ap(matched, n_gt, resamples, seed, progress=bar.update)
+    out = []
+    for k, (name, detector) in enumerate(detectors.items()):
+        low, high = np.nanpercentile(draws[k], [2.5, 97.5])
+        diff: float | None = None
+        diff_ci: tuple[float, float] | None = None
+        not_better: float | None = None
+        if k > 0:
+            d = draws[k] - draws[0]
+            d_low, d_high = np.nanpercentile(d, [2.5, 97.5])
+            diff, diff_ci = full[k] - full[0], (float(d_low), float(d_high))
+            not_better = float(np.mean(d[~np.isnan(d)] <= 0))
+        scores = str(getattr(detector, "score_kind", "the detector's own"))
+        out.append(ComparedDetector(name, scores, full[k], (float(low), float(high)), diff, diff_ci, not_better))
+    return CompareReport(len(paths), sum(n_gt.values()), resamples, seed, out)
+
+
+def average_precision_of(matched: dict[str, list[tuple[float, bool]]], n_gt: dict[str, int]) -> float:
+    """AP of one detector's per-image matches over all the images."""
+    return ap_of_ranked([s for stem in sorted(n_gt) for s in matched.get(stem, [])], sum(n_gt.values())).ap

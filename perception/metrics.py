@@ -131,20 +131,50 @@ def average_precision(
         n_gt = int(sum(len(g) for g in truth.values()))
     else:
         n_gt = int(sum(_in_range(g, size_range).sum() for g in truth.values()))
+    return ap_of_ranked(scored, n_gt)
+
+
+def ap_of_ranked(scored: Sequence[tuple[float, bool]], n_gt: int) -> APResult:
+    """AP of matched predictions, (score, is_true_positive) from ``match`` over any number of images, against
+    ``n_gt`` true boxes."""
     if n_gt == 0:
         return APResult(float("nan"), 0, len(scored), 0)
     if not scored:
         return APResult(0.0, n_gt, 0, 0)
-    scored.sort(key=lambda s: -s[0])
-    tp = np.cumsum([s[1] for s in scored])
-    fp = np.cumsum([not s[1] for s in scored])
+    ranked = sorted(scored, key=lambda s: -s[0])
+    tp = np.cumsum([s[1] for s in ranked])
+    fp = np.cumsum([not s[1] for s in ranked])
     recall = tp / n_gt
     precision = tp / np.maximum(tp + fp, 1)
     r = np.concatenate([[0.0], recall, [recall[-1]]])
     p = np.concatenate([[1.0], precision, [0.0]])
     p = np.maximum.accumulate(p[::-1])[::-1]
     ap = float(np.sum((r[1:] - r[:-1]) * p[1:]))
-    return APResult(ap, n_gt, len(scored), int(tp[-1]))
+    return APResult(ap, n_gt, len(ranked), int(tp[-1]))
+
+
+def bootstrap_ap(
+    matched: Sequence[dict[str, list[tuple[float, bool]]]],
+    n_gt: dict[str, int],
+    resamples: int = 2000,
+    seed: int = 0,
+    progress: Callable[[int], object] | None = None,
+) -> NDArray[np.float64]:
+    """AP of each detector over ``resamples`` draws of the images with replacement, the same draws for every
+    detector (a paired bootstrap): an array (detectors, resamples). ``matched``: per detector, each image's
+    (score, is_true_positive) from ``match``; matching is per image, so a drawn image brings its own matches.
+    ``progress`` is called with 1 after each draw."""
+    images = sorted(n_gt)
+    rng = np.random.default_rng(seed)
+    out = np.empty((len(matched), resamples))
+    for j in range(resamples):
+        draw = [images[i] for i in rng.integers(0, len(images), len(images))]
+        total = sum(n_gt[name] for name in draw)
+        for k, per_image in enumerate(matched):
+            out[k, j] = ap_of_ranked([s for name in draw for s in per_image.get(name, [])], total).ap
+        if progress is not None:
+            progress(1)
+    return out
 
 
 def precision_recall(

@@ -21,7 +21,7 @@ from perception.data import Sample, augment, ignore_weights, load_dataset, make_
 from perception.detection import Detection, input_size_for, letterbox
 from perception.learned import LearnedDetector
 from perception.localize import LocalizationFailure, localize, uncut_center_px
-from perception.metrics import average_precision, iou_matrix, precision_recall
+from perception.metrics import average_precision, bootstrap_ap, iou_matrix, precision_recall
 from perception.model import STRIDE, BerryNet, decode, focal_loss, fold_batchnorm
 from perception.train import save_weights
 
@@ -89,6 +89,23 @@ def test_ap_hand_made_cases() -> None:
     assert r.ap == pytest.approx(0.5) and r.n_predictions == 2 and r.n_true_positives == 1
     p, rec = precision_recall(fp_first, truth, threshold=0.85)
     assert (p, rec) == (pytest.approx(0.5), pytest.approx(0.5))
+
+
+def test_bootstrap_draws_the_same_images_for_every_detector() -> None:
+    """Two images with one fruit each: A finds both, B only the first. On a draw of k copies of the first image and
+    2 - k of the second, B's AP is k / 2 and A's is 1, so B's mean over the draws is 1/2 and it is never better."""
+    n_gt = {"a": 1, "b": 1}
+    a = {"a": [(0.9, True)], "b": [(0.8, True)]}
+    b = {"a": [(0.9, True)], "b": []}
+    draws = bootstrap_ap([a, b], n_gt, resamples=4000, seed=3)
+    assert draws.shape == (2, 4000)
+    assert np.all(draws[0] == 1.0)
+    assert set(np.unique(draws[1])) <= {0.0, 0.5, 1.0} and np.all(draws[1] <= draws[0])
+    assert abs(draws[1].mean() - 0.5) < 0.03
+    assert np.array_equal(draws, bootstrap_ap([a, b], n_gt, resamples=4000, seed=3))
+    calls = []
+    bootstrap_ap([a], n_gt, resamples=5, progress=calls.append)
+    assert calls == [1] * 5
 
 
 def test_targets_and_decode_agree() -> None:
@@ -504,6 +521,43 @@ def test_eval_says_what_localisation_and_ripeness_calls_cost(tmp_path: Path) -> 
     assert report.ripe_ap30 == pytest.approx(3 / 4)
     assert report.ripe_ap50_unripe_ignored == pytest.approx(1 / 3 + 2 / 9)
     assert report.ripe_boxes == 3 and report.all_boxes == 4
+
+
+def test_compare_ranks_like_eval_and_measures_each_detector_against_the_first(tmp_path: Path) -> None:
+    """The colour detector boxes the three berries (AP 1 on every draw); the scripted one gets eval's 1/3, so it is
+    2/3 under the colour detector and never better on any draw."""
+    from perception.evaluate import compare
+
+    data = _with_unripe_fruit(tmp_path / "data")
+    report = compare({"color": ColorDetector(), "scripted": _Scripted()}, data / "images", data / "labels",
+                     resamples=300, progress=False)  # fmt: skip
+    first, second = report.detectors
+    assert (report.images, report.ripe_boxes, report.resamples) == (3, 3, 300)
+    assert first.ripe_ap50 == pytest.approx(1.0) and first.ripe_ap50_ci95 == (pytest.approx(1.0), pytest.approx(1.0))
+    assert first.difference is None and first.share_not_better is None
+    assert second.ripe_ap50 == pytest.approx(1 / 3) and second.difference == pytest.approx(-2 / 3)
+    assert second.share_not_better == 1.0 and second.difference_ci95 is not None and second.difference_ci95[1] <= 0
+    assert second.ripe_ap50_ci95[0] <= 1 / 3 <= second.ripe_ap50_ci95[1]
+    assert any("scripted" in line and "not better in 100.0%" in line for line in report.lines())
+
+
+def test_compare_command(tmp_path: Path, random_weights: Path) -> None:
+    from server.cli import app
+
+    data = _yolo_folder(tmp_path / "data")
+    out = tmp_path / "compare.json"
+    runner = CliRunner()
+    base = ["detector", "compare", "--images", str(data / "images"), "--labels", str(data / "labels")]
+    result = runner.invoke(app, [*base, "--weights", str(random_weights), "--color", "--resamples", "50",
+                                 "--json", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert [d["name"] for d in report["detectors"]] == [str(random_weights), "color"]
+    assert report["detectors"][1]["ripe_ap50"] == pytest.approx(1.0) and report["resamples"] == 50
+    result = runner.invoke(app, base)
+    assert result.exit_code != 0 and "at least one --weights" in result.output
+    result = runner.invoke(app, [*base, "--weights", str(random_weights), "--weights", str(random_weights)])
+    assert result.exit_code != 0 and "named twice" in result.output
 
 
 def test_eval_breaks_ripe_ap_down_by_how_visible_the_fruit_are(tmp_path: Path) -> None:
