@@ -14,6 +14,13 @@ app = typer.Typer(help="The berry detector: train, predict, evaluate.", no_args_
 
 DETECTORS = ("berrynet", "color")
 
+MaxSide = Annotated[
+    int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
+]
+RawScores = Annotated[
+    bool, typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights.")
+]
+
 
 def make_detector(name: str, weights: Path | None, max_side_px: int = 640, raw_scores: bool = False) -> Detector:
     if name == "color":
@@ -113,13 +120,8 @@ def predict(
     out: Annotated[Path, typer.Option(help="JSON lines file: one line per image with its boxes.")],
     weights: Annotated[Path | None, typer.Option(help="BerryNet weights (default: the shipped ones).")] = None,
     detector: Annotated[str, typer.Option(help=f"One of: {', '.join(DETECTORS)}.")] = "berrynet",
-    max_side: Annotated[
-        int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
-    ] = 640,
-    raw_scores: Annotated[
-        bool,
-        typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights."),
-    ] = False,
+    max_side: MaxSide = 640,
+    raw_scores: RawScores = False,
 ) -> None:
     """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels."""
     from tqdm import tqdm
@@ -178,13 +180,8 @@ def evaluate_cmd(
     min_box_px: Annotated[
         float, typer.Option(help="Ignore labelled boxes with a side shorter than this (neither missed nor false).")
     ] = 0.0,
-    max_side: Annotated[
-        int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
-    ] = 640,
-    raw_scores: Annotated[
-        bool,
-        typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights."),
-    ] = False,
+    max_side: MaxSide = 640,
+    raw_scores: RawScores = False,
     ignore: Annotated[
         Path | None,
         typer.Option(
@@ -247,13 +244,8 @@ def compare(
     ignore: Annotated[
         Path | None, typer.Option(help="Folder of YOLO files of ignore regions (our synthetic sets have DIR/ignore).")
     ] = None,
-    max_side: Annotated[
-        int, typer.Option(help="Shrink larger images to this many pixels on the long side (either detector).")
-    ] = 640,
-    raw_scores: Annotated[
-        bool,
-        typer.Option(help="BerryNet: score boxes by the heatmap's peaks, not by the calibration beside the weights."),
-    ] = False,
+    max_side: MaxSide = 640,
+    raw_scores: RawScores = False,
     resamples: Annotated[int, typer.Option(min=1, help="Draws of the images with replacement.")] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of the draws.")] = 0,
     json_out: Annotated[Path | None, typer.Option("--json", help="Also write the report as JSON here.")] = None,
