@@ -122,6 +122,16 @@ def predict(
     detector: Annotated[str, typer.Option(help=f"One of: {', '.join(DETECTORS)}.")] = "berrynet",
     max_side: MaxSide = 640,
     raw_scores: RawScores = False,
+    threshold: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Write boxes scored at least this (default: the detector's operating threshold). For AP with other "
+            "tools: 0 with calibrated weights writes every box `detector eval` ranks; by the peaks, or with the "
+            "colour baseline, eval ranks from 0.05.",
+        ),
+    ] = None,
 ) -> None:
     """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels."""
     from tqdm import tqdm
@@ -133,7 +143,7 @@ def predict(
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w") as f:
         for path in tqdm(paths, unit="img"):
-            boxes = [d.as_list() for d in det.detect(read_rgb(path))]
+            boxes = [d.as_list() for d in det.detect(read_rgb(path), threshold=threshold)]
             f.write(json.dumps({"image": path.name, "boxes": boxes}) + "\n")
     typer.echo(f"{len(paths)} images -> {out}")
 

@@ -251,6 +251,11 @@ def test_predict_and_eval_commands(tmp_path: Path) -> None:
     assert [line["image"] for line in lines] == ["im0.jpg", "im1.jpg", "im2.jpg"]
     box = lines[0]["boxes"][0]
     assert len(box) == 6 and box[5] == "ripe" and abs((box[0] + box[2]) / 2 - 80.5) < 3
+    strict = tmp_path / "strict.jsonl"
+    result = runner.invoke(app, ["detector", "predict", "--images", str(data / "images"), "--out", str(strict),
+                                 "--detector", "color", "--threshold", "0.99"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert all(line["boxes"] == [] for line in map(json.loads, strict.read_text().splitlines()))  # fill < 0.99
     report_path = tmp_path / "report.json"
     result = runner.invoke(app, ["detector", "eval", "--images", str(data / "images"), "--labels", str(data / "labels"),
                                  "--detector", "color", "--json", str(report_path)])  # fmt: skip
