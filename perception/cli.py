@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from perception.detection import Detector
+
+if TYPE_CHECKING:
+    from perception.evaluate import CompareReport, EvalReport
 
 app = typer.Typer(help="The berry detector: train, predict, evaluate.", no_args_is_help=True)
 
@@ -36,10 +39,22 @@ def make_detector(name: str, weights: Path | None, max_side_px: int = 640, raw_s
     )
 
 
+def _class_ids(text: str) -> set[int]:
+    """Class ids from a comma-separated option such as ``--ripe-classes 0,2``."""
+    return {int(c) for c in text.split(",") if c.strip()}
+
+
 def _class_map(ripe: str, unripe: str) -> dict[int, int]:
-    mapping = {int(c): 0 for c in ripe.split(",") if c.strip()}
-    mapping |= {int(c): 1 for c in unripe.split(",") if c.strip()}
-    return mapping
+    return {c: 0 for c in _class_ids(ripe)} | {c: 1 for c in _class_ids(unripe)}
+
+
+def _show_report(report: EvalReport | CompareReport, json_out: Path | None) -> None:
+    """Print a report's lines, and write it as JSON to ``json_out`` when given."""
+    for line in report.lines():
+        typer.echo(line)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(report.as_dict(), indent=1))
 
 
 @app.command()
@@ -226,17 +241,13 @@ def evaluate_cmd(
     from perception.evaluate import evaluate
 
     det = make_detector(detector, weights, max_side, raw_scores)
-    ripe = {int(c) for c in ripe_classes.split(",") if c.strip()}
+    ripe = _class_ids(ripe_classes)
     threshold = getattr(det, "threshold", 0.0)
     report = evaluate(
         det, images, labels, ripe_classes=ripe, operating_threshold=threshold, min_box_px=min_box_px,
         ignore_dir=ignore, gallery_dir=gallery, reliability_png=reliability, visibility_dir=visibility,
     )  # fmt: skip
-    for line in report.lines():
-        typer.echo(line)
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(report.as_dict(), indent=1))
+    _show_report(report, json_out)
     if gallery is not None:
         typer.echo(f"error gallery: {gallery / 'misses.png'}, {gallery / 'false_positives.png'}")
 
@@ -273,10 +284,6 @@ def compare(
     names = [name for name, _ in entries]
     if len(set(names)) < len(names):
         raise typer.BadParameter(f"a detector is named twice: {', '.join(names)}", param_hint="--weights")
-    ripe = {int(c) for c in ripe_classes.split(",") if c.strip()}
+    ripe = _class_ids(ripe_classes)
     report = compare_detectors(dict(entries), images, labels, ripe, ignore, resamples, seed)
-    for line in report.lines():
-        typer.echo(line)
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(report.as_dict(), indent=1))
+    _show_report(report, json_out)

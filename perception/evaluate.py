@@ -14,7 +14,7 @@ from perception.detection import Detection, Detector
 from perception.metrics import (
     APResult,
     SizeRange,
-    ap_of_ranked,
+    ap_over_images,
     average_precision,
     bootstrap_ap,
     by_label,
@@ -70,6 +70,16 @@ class Latency:
 
     def describe(self) -> str:
         return f"median {self.median_ms:.1f} ms, 95th percentile {self.p95_ms:.1f} ms"
+
+
+def _ranking_floor(detector: Detector) -> float:
+    """The threshold to ask ``detector`` for so that every box AP ranks comes back (``AP_SCORE_FLOOR``)."""
+    return float(getattr(detector, "ranking_floor", AP_SCORE_FLOOR))
+
+
+def _score_kind(detector: Detector) -> str:
+    """What the detector's scores are, in words."""
+    return str(getattr(detector, "score_kind", "the detector's own"))
 
 
 def _found(part: APResult) -> float:
@@ -185,7 +195,7 @@ def evaluate(
     paths = list_images(images_dir)
     if not paths:
         raise ValueError(f"no images in {images_dir}")
-    floor = float(getattr(detector, "ranking_floor", AP_SCORE_FLOOR))
+    floor = _ranking_floor(detector)
     first_of_size: dict[str, np.ndarray] = {}
     for path in tqdm(paths, disable=not progress, unit="img", desc="evaluating"):
         image = read_rgb(path)
@@ -242,7 +252,7 @@ def evaluate(
         any_box = {k: np.concatenate([all_truth[k], all_ignore[k]]) for k in all_truth}
         by_stem = {p.stem: p for p in paths}
         write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
-    scores = str(getattr(detector, "score_kind", "the detector's own"))
+    scores = _score_kind(detector)
     if reliability_png is not None:
         from perception.gallery import reliability_bins, write_reliability_diagram
 
@@ -333,6 +343,7 @@ def compare(
     truth: dict[str, np.ndarray] = {}
     ignore: dict[str, np.ndarray] = {}
     matched: list[dict[str, list[tuple[float, bool]]]] = [{} for _ in detectors]
+    floors = [_ranking_floor(detector) for detector in detectors.values()]
     with tqdm(total=len(paths) * len(detectors), disable=not progress, unit="img", desc="detecting") as bar:
         for path in paths:
             image = read_rgb(path)
@@ -344,12 +355,11 @@ def compare(
                 regions, region_classes = read_yolo_labels(ignore_dir / f"{path.stem}.txt", w, h)
                 ignore[path.stem] = regions[np.isin(region_classes, list(ripe_classes))]
             for k, detector in enumerate(detectors.values()):
-                floor = float(getattr(detector, "ranking_floor", AP_SCORE_FLOOR))
-                found = by_label(detector.detect(image, threshold=floor), "ripe")
+                found = by_label(detector.detect(image, threshold=floors[k]), "ripe")
                 matched[k][path.stem] = match(found, truth[path.stem], 0.5, ignore[path.stem])
                 bar.update(1)
     n_gt = {stem: len(boxes) for stem, boxes in truth.items()}
-    full = [average_precision_of(m, n_gt) for m in matched]
+    full = [ap_over_images(m, sorted(n_gt), n_gt) for m in matched]
     with tqdm(total=resamples, disable=not progress, unit="draw", desc="resampling") as bar:
         draws = bootstrap_ap(matched, n_gt, resamples, seed, progress=bar.update)
     out = []
@@ -363,11 +373,7 @@ def compare(
             d_low, d_high = np.nanpercentile(d, [2.5, 97.5])
             diff, diff_ci = full[k] - full[0], (float(d_low), float(d_high))
             not_better = float(np.mean(d[~np.isnan(d)] <= 0))
-        scores = str(getattr(detector, "score_kind", "the detector's own"))
-        out.append(ComparedDetector(name, scores, full[k], (float(low), float(high)), diff, diff_ci, not_better))
+        out.append(
+            ComparedDetector(name, _score_kind(detector), full[k], (float(low), float(high)), diff, diff_ci, not_better)
+        )
     return CompareReport(len(paths), sum(n_gt.values()), resamples, seed, out)
-
-
-def average_precision_of(matched: dict[str, list[tuple[float, bool]]], n_gt: dict[str, int]) -> float:
-    """AP of one detector's per-image matches over all the images."""
-    return ap_of_ranked([s for stem in sorted(n_gt) for s in matched.get(stem, [])], sum(n_gt.values())).ap

@@ -153,6 +153,11 @@ def ap_of_ranked(scored: Sequence[tuple[float, bool]], n_gt: int) -> APResult:
     return APResult(ap, n_gt, len(ranked), int(tp[-1]))
 
 
+def ap_over_images(matched: dict[str, list[tuple[float, bool]]], images: Sequence[str], n_gt: dict[str, int]) -> float:
+    """AP of one detector's per-image matches (``match``) over ``images``, an image named twice counted twice."""
+    return ap_of_ranked([s for name in images for s in matched.get(name, [])], sum(n_gt[name] for name in images)).ap
+
+
 def bootstrap_ap(
     matched: Sequence[dict[str, list[tuple[float, bool]]]],
     n_gt: dict[str, int],
@@ -169,9 +174,8 @@ def bootstrap_ap(
     out = np.empty((len(matched), resamples))
     for j in range(resamples):
         draw = [images[i] for i in rng.integers(0, len(images), len(images))]
-        total = sum(n_gt[name] for name in draw)
         for k, per_image in enumerate(matched):
-            out[k, j] = ap_of_ranked([s for name in draw for s in per_image.get(name, [])], total).ap
+            out[k, j] = ap_over_images(per_image, draw, n_gt)
         if progress is not None:
             progress(1)
     return out
