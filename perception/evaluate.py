@@ -86,6 +86,30 @@ def _found(part: APResult) -> float:
     return part.n_true_positives / part.n_ground_truth if part.n_ground_truth else float("nan")
 
 
+@dataclass(frozen=True)
+class _ImageLabels:
+    """One image's labels in its pixels, as ``evaluate`` and ``compare`` read them."""
+
+    boxes: np.ndarray
+    ripe: np.ndarray
+    """Which of ``boxes`` are of a ripe class."""
+    regions: np.ndarray
+    """Ignore regions, every class (none without an ignore folder)."""
+    ripe_regions: np.ndarray
+    """The ignore regions of a ripe class."""
+
+
+def _read_labels(
+    stem: str, width: int, height: int, labels_dir: Path, ripe_classes: Collection[int], ignore_dir: Path | None
+) -> _ImageLabels:
+    boxes, classes = read_yolo_labels(labels_dir / f"{stem}.txt", width, height)
+    regions, region_classes = np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
+    if ignore_dir is not None:
+        regions, region_classes = read_yolo_labels(ignore_dir / f"{stem}.txt", width, height)
+    ripe_ids = list(ripe_classes)
+    return _ImageLabels(boxes, np.isin(classes, ripe_ids), regions, regions[np.isin(region_classes, ripe_ids)])
+
+
 def _latency(detector: Detector, image: np.ndarray) -> Latency:
     return Latency(*latency_ms(lambda: detector.detect(image), repeats=20))
 
@@ -201,21 +225,17 @@ def evaluate(
         image = read_rgb(path)
         image_size[path.stem] = f"{image.shape[1]}x{image.shape[0]}"
         first_of_size.setdefault(image_size[path.stem], image)
-        boxes, classes = read_yolo_labels(labels_dir / f"{path.stem}.txt", image.shape[1], image.shape[0])
+        labels = _read_labels(path.stem, image.shape[1], image.shape[0], labels_dir, ripe_classes, ignore_dir)
+        boxes, ripe = labels.boxes, labels.ripe
         small = np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) < min_box_px
-        ripe = np.isin(classes, list(ripe_classes))
-        ripe_truth[path.stem], ripe_ignore[path.stem] = boxes[ripe & ~small], boxes[ripe & small]
+        ripe_truth[path.stem] = boxes[ripe & ~small]
+        ripe_ignore[path.stem] = np.concatenate([boxes[ripe & small], labels.ripe_regions])
         if visibility_dir is not None:
             visible = read_visibility(visibility_dir / f"{path.stem}.txt", len(boxes))
             ripe_visible[path.stem] = visible[ripe & ~small]
-        all_truth[path.stem], all_ignore[path.stem] = boxes[~small], boxes[small]
+        all_truth[path.stem], all_ignore[path.stem] = boxes[~small], np.concatenate([boxes[small], labels.regions])
         unripe_truth[path.stem] = boxes[~ripe]
-        if ignore_dir is not None:
-            regions, region_classes = read_yolo_labels(ignore_dir / f"{path.stem}.txt", image.shape[1], image.shape[0])
-            n_ignore += len(regions)
-            region_ripe = regions[np.isin(region_classes, list(ripe_classes))]
-            ripe_ignore[path.stem] = np.concatenate([ripe_ignore[path.stem], region_ripe])
-            all_ignore[path.stem] = np.concatenate([all_ignore[path.stem], regions])
+        n_ignore += len(labels.regions)
         preds[path.stem] = detector.detect(image, threshold=floor)
     ripe_preds = {k: by_label(v, "ripe") for k, v in preds.items()}
     all_preds = {k: by_label(v, None) for k, v in preds.items()}
@@ -347,13 +367,8 @@ def compare(
     with tqdm(total=len(paths) * len(detectors), disable=not progress, unit="img", desc="detecting") as bar:
         for path in paths:
             image = read_rgb(path)
-            h, w = image.shape[:2]
-            boxes, classes = read_yolo_labels(labels_dir / f"{path.stem}.txt", w, h)
-            ripe = np.isin(classes, list(ripe_classes))
-            truth[path.stem], ignore[path.stem] = boxes[ripe], np.zeros((0, 4), np.float32)
-            if ignore_dir is not None:
-                regions, region_classes = read_yolo_labels(ignore_dir / f"{path.stem}.txt", w, h)
-                ignore[path.stem] = regions[np.isin(region_classes, list(ripe_classes))]
+            labels = _read_labels(path.stem, image.shape[1], image.shape[0], labels_dir, ripe_classes, ignore_dir)
+            truth[path.stem], ignore[path.stem] = labels.boxes[labels.ripe], labels.ripe_regions
             for k, detector in enumerate(detectors.values()):
                 found = by_label(detector.detect(image, threshold=floors[k]), "ripe")
                 matched[k][path.stem] = match(found, truth[path.stem], 0.5, ignore[path.stem])
