@@ -28,6 +28,7 @@ from perception.camera import Intrinsics
 from perception.detection import Detector
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
+from robot.events import Subscriber
 from robot.interfaces import RobotBackend
 from robot.kinematics import GRASP_FRAME, ArmKinematics
 from robot.outcomes import FailureCause
@@ -198,9 +199,16 @@ class Harvester:
     """Runs trials; the detector, kinematics, collision model and calibration are built once."""
 
     def __init__(
-        self, scenario: Scenario, detector: Detector, tip_detector: Detector, cfg: HarvestConfig = HarvestConfig()
+        self,
+        scenario: Scenario,
+        detector: Detector,
+        tip_detector: Detector,
+        cfg: HarvestConfig = HarvestConfig(),
+        on_event: Subscriber | None = None,
     ) -> None:
+        """``on_event`` (optional) hears every event of every row's pipeline: scan, plans, servo frames, outcome."""
         self.scenario = scenario
+        self.on_event = on_event
         self.detector = detector
         self.tip_detector = tip_detector
         self.cfg = cfg
@@ -265,7 +273,10 @@ class Harvester:
         planner = Planner(
             world.kinematics, self.calibration, CollisionModel.from_urdf(world.model), self.pipeline_config.planning
         )
-        return Pipeline(backend, self.detector, planner, self.pipeline_config, tip_detector=self.tip_detector)
+        pipeline = Pipeline(backend, self.detector, planner, self.pipeline_config, tip_detector=self.tip_detector)
+        if self.on_event is not None:
+            pipeline.events.subscribe(self.on_event)
+        return pipeline
 
     @staticmethod
     def _retreat(pipeline: Pipeline, world: SimWorld, record: TrialRecord) -> None:
@@ -361,8 +372,10 @@ def run_experiment(
     progress: bool = True,
     cfg: HarvestConfig = HarvestConfig(),
     targets_per_row: int = 1,
+    on_event: Subscriber | None = None,
 ) -> dict:
-    """``trials`` autonomous trials, ``targets_per_row`` of them in each row (the last row may have fewer)."""
+    """``trials`` autonomous trials, ``targets_per_row`` of them in each row (the last row may have fewer);
+    ``on_event`` hears each pipeline event (``bench/servo_targets.py`` reads the servo's frames from them)."""
     from tqdm import tqdm
 
     from perception.learned import LearnedDetector
@@ -372,7 +385,7 @@ def run_experiment(
     scenario = get_scenario(scenario_name)
     tip_detector = tip_detector or (detector if detector is not None else LearnedDetector.for_tip_camera())
     detector = detector or LearnedDetector()
-    harvester = Harvester(scenario, detector, tip_detector, cfg)
+    harvester = Harvester(scenario, detector, tip_detector, cfg, on_event)
     records: list[TrialRecord] = []
     placements = placements_for(trials, seed)
     bar = tqdm(total=trials, disable=not progress, unit="trial", desc=f"harvest {scenario.name}")

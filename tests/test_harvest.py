@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from robot.events import Event
 from robot.outcomes import CAUSES
 from sim.harvest import SCENARIOS, get_scenario, placements_for, run_experiment
 
@@ -25,7 +26,8 @@ def test_unknown_scenario_names_the_known_ones() -> None:
 
 @pytest.mark.slow
 def test_two_trials_end_to_end_write_results(tmp_path: Path) -> None:
-    result = run_experiment("base", trials=2, seed=1, out=tmp_path, progress=False)
+    events: list[Event] = []
+    result = run_experiment("base", trials=2, seed=1, out=tmp_path, progress=False, on_event=events.append)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["scenario"] == "base"
     assert len(on_disk["trials"]) == 2
@@ -43,6 +45,10 @@ def test_two_trials_end_to_end_write_results(tmp_path: Path) -> None:
     assert s["trials"] == 2 and 0.0 <= s["success_rate"] <= 1.0
     assert sum(s["failures"].values()) == sum(not t["success"] for t in on_disk["trials"])
     assert result["summary"] == s
+    # The tap heard both trials: one outcome each, and a servo event for every servo frame they counted.
+    kinds = [e.kind for e in events]
+    assert kinds[0] == "state" and kinds.count("outcome") == 2 and "berries" in kinds
+    assert kinds.count("servo") == sum(t["servo_frames"] for t in on_disk["trials"]) > 0
 
 
 @pytest.mark.slow
