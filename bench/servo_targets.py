@@ -3,7 +3,8 @@
 Run: ``.venv/bin/python bench/servo_targets.py [--scenario base] [--trials 40] [--seeds 1 2] [--weights W]``.
 Runs the harvest experiment (``detect2grasp harvest``) and reads the servo's frames from the pipeline's events:
 for every trial that servoed, the tracked box at the first servo frame (the berry as the tip camera first locks on
-it, from the approach pose) and the smallest tracked box over the servo. A box's size is the side of a square of
+it, from the approach pose) and the smallest tracked box over the servo. These are the boxes the detector and the
+servo's refinement made, not the berries' true extents. A box's size is the side of a square of
 its area, in the tip image's own pixels. Prints the distribution per seed and pooled, with the counts under 8, 16
 and 24 px: the sizes the tip camera's detector has to find in use, against the few-pixel fruit its held-out
 renders also label.
@@ -81,7 +82,11 @@ def main() -> None:
         first_all += first
         smallest_all += smallest
         rate = result["summary"]["success_rate"] * 100
-        lines.append(f"seed {seed}: {rate:.1f}% reached, {len(servoed)} of {len(tap.trials)} trials servoed")
+        never = args.trials - len(tap.trials)  # the scan missed the target: the pipeline never ran
+        lines.append(
+            f"seed {seed}: {rate:.1f}% reached; {len(servoed)} of the {len(tap.trials)} trials the pipeline ran"
+            f" servoed ({never} never ran)"
+        )
         lines.append(describe("  at the first servo frame", first))
         lines.append(describe("  smallest over the servo", smallest))
     print(f"{args.scenario}, tip image {tip.width_px}x{tip.height_px}; box side in px (square of its area)")
