@@ -1,12 +1,12 @@
 """How well the servo's boxes fit close berries in the tip camera: the detector at the servo's input size, then the
 colour-disc refinement, against each berry's true visible box, for glossy and flat-lit berries side by side.
 
-Run: ``.venv/bin/python bench/tip_boxes.py [--seeds 1 2 3] [--berries 10] [--weights W]``. For each of the first
-ripe berries of each ``base`` world, the arm puts the tip camera 4, 6, 9 and 13 cm in front of it (looking along
-+y, as the servo approaches), in the same pose for a world with glossy berries and one with the renderer's flat
-ones. The servo's box is the ripe detection (score >= 0.3) that overlaps the true box most, refined as the servo
-refines it. Prints, per distance, the median IoU, how many boxes miss the berry (IoU < 0.5, or no box), and the
-median of box width over true width, for the raw and the refined boxes.
+Run: ``.venv/bin/python bench/tip_boxes.py [--seeds 1 2 3] [--berries 10] [--weights W] [--scene base]``. For each
+of the first ripe berries of each world of the scene, the arm puts the tip camera 4, 6, 9 and 13 cm in front of it
+(looking along +y, as the servo approaches), in the same pose for a world with glossy berries and one with the
+renderer's flat ones. The servo's box is the ripe detection (score >= 0.3) that overlaps the true box most, refined
+as the servo refines it. Prints, per distance, the median IoU, how many boxes miss the berry (IoU < 0.5, or no box),
+and the median of box width over true width, for the raw and the refined boxes.
 """
 
 from __future__ import annotations
@@ -37,13 +37,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--berries", type=int, default=10, help="ripe berries per world")
     parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
+    parser.add_argument("--scene", default="base", help="the scene's light and plants (light_13x, light_20x, ...)")
     args = parser.parse_args()
     detector = LearnedDetector.for_tip_camera(args.weights)
     # (glossy, refined, distance) -> list of (IoU, width ratio); IoU 0 and no ratio where no box overlaps
     fits: dict[tuple[bool, bool, float], list[tuple[float, float | None]]] = {}
     for seed in args.seeds:
         sims = {
-            gloss: make_sim_backend(replace(get_scene("base"), berry_surfaces=gloss), seed=seed)
+            gloss: make_sim_backend(replace(get_scene(args.scene), berry_surfaces=gloss), seed=seed)
             for gloss in (True, False)
         }
         world0 = sims[True][1]
