@@ -1,19 +1,18 @@
 """How large the target berry is in the tip camera's image while the servo tracks it, in harvest trials.
 
-Run: ``.venv/bin/python bench/servo_targets.py [--scenario base] [--trials 40] [--seeds 1 2] [--weights W]``.
-Runs the harvest experiment (``detect2grasp harvest``) and reads the servo's frames from the pipeline's events:
-for every trial that servoed, the tracked box at the first servo frame (the berry as the tip camera first locks on
-it, from the approach pose) and the smallest tracked box over the servo. These are the boxes the detector and the
-servo's refinement made, not the berries' true extents. A box's size is the side of a square of
-its area, in the tip image's own pixels. Prints the distribution per seed and pooled, with the counts under 8, 16
-and 24 px: the sizes the tip camera's detector has to find in use, against the few-pixel fruit its held-out
-renders also label.
+Run: ``.venv/bin/python bench/servo_targets.py [--scenario base] [--trials 40] [--seeds 1 2] [--weights W]``. Runs
+the harvest experiment (``detect2grasp harvest``) and reads the servo's frames from the pipeline's events: for every
+trial that servoed, the tracked box at the first servo frame (the berry as the tip camera first locks on it, from
+the approach pose) and the smallest tracked box over the servo. These are the boxes the detector and the servo's
+refinement made, not the berries' true extents. A box's size is the side of a square of its area
+(``perception.metrics.box_size_px``, as the evaluation's size bins measure it), in the tip image's own pixels.
+Prints the distribution per seed and pooled, with the counts under 8, 16 and 24 px: the sizes the tip camera's
+detector has to find in use, against the few-pixel fruit its held-out renders also label.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 from pathlib import Path
@@ -21,16 +20,12 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
 
 from perception.learned import LearnedDetector  # noqa: E402
+from perception.metrics import box_size_px  # noqa: E402
 from robot.events import Event  # noqa: E402
 from sim.config import get_scene  # noqa: E402
 from sim.harvest import get_scenario, run_experiment  # noqa: E402
 
 FLOORS_PX = (8, 16, 24)
-
-
-def box_side_px(box: list) -> float:
-    x1, y1, x2, y2 = (float(v) for v in box[:4])
-    return math.sqrt(max(x2 - x1, 0.0) * max(y2 - y1, 0.0))
 
 
 class ServoTap:
@@ -42,7 +37,7 @@ class ServoTap:
 
     def __call__(self, event: Event) -> None:
         if event.kind == "servo" and event.data.get("target") is not None:
-            self._current.append(box_side_px(event.data["target"]))
+            self._current.append(float(box_size_px(event.data["target"][:4])[0]))
         elif event.kind == "outcome":
             self.trials.append(self._current)
             self._current = []
