@@ -1,13 +1,21 @@
-"""How large the target berry is in the tip camera's image while the servo tracks it, in harvest trials.
+"""How large the target berry is in the tip camera's image while the servo tracks it, and how well the tracked box
+fits the berry, in harvest trials.
 
 Run: ``.venv/bin/python bench/servo_targets.py [--scenario base] [--trials 40] [--seeds 1 2] [--weights W]``. Runs
-the harvest experiment (``detect2grasp harvest``) and reads the servo's frames from the pipeline's events: for every
-trial that servoed, the tracked box at the first servo frame (the berry as the tip camera first locks on it, from
-the approach pose) and the smallest tracked box over the servo. These are the boxes the detector and the servo's
-refinement made, not the berries' true extents. A box's size is the side of a square of its area
-(``perception.metrics.box_size_px``, as the evaluation's size bins measure it), in the tip image's own pixels.
-Prints the distribution per seed and pooled, with the counts under 8, 16 and 24 px: the sizes the tip camera's
-detector has to find in use, against the few-pixel fruit its held-out renders also label.
+the harvest experiment's trials (as ``detect2grasp harvest`` does) and reads the servo's frames from the pipeline's
+events: for every trial that servoed, the tracked box at the first servo frame (the berry as the tip camera first
+locks on it, from the approach pose) and the smallest tracked box over the servo. A box's size is the side of a
+square of its area (``perception.metrics.box_size_px``, as the evaluation's size bins measure it), in the tip
+image's own pixels. Prints the distribution per seed and pooled, with the counts under 8, 16 and 24 px: the sizes
+the tip camera's detector has to find in use, against the few-pixel fruit its held-out renders also label.
+
+The fit: at each servo frame the simulator's segmentation of that same frame gives the true visible box of the
+berry under the tracked box's centre. The bench prints the median IoU of the tracked box (the detector's box after
+the servo's colour-disc refinement, ``perception/refine.py``) with it and of the detector's own box (the ripe
+detection that overlaps the tracked box most), the share of frames under IoU 0.5, the median of tracked width over
+true width, how many trials tracked a box under 0.8 of the true width at their median, and how many frames the box
+sat on a berry other than the trial's target or on no berry at all. The truth is read only here, never by the
+pipeline.
 """
 
 from __future__ import annotations
@@ -15,32 +23,87 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
 
-from perception.learned import LearnedDetector  # noqa: E402
-from perception.metrics import box_size_px  # noqa: E402
+import numpy as np  # noqa: E402
+
+from perception.detection import Detector  # noqa: E402
+from perception.learned import DEFAULT_WEIGHTS, LearnedDetector  # noqa: E402
+from perception.metrics import box_size_px, iou_matrix  # noqa: E402
 from robot.events import Event  # noqa: E402
+from robot.servo import ServoConfig  # noqa: E402
+from sim.backend import SimTipCamera  # noqa: E402
 from sim.config import get_scene  # noqa: E402
-from sim.harvest import get_scenario, run_experiment  # noqa: E402
+from sim.harvest import Harvester, TrialRecord, get_scenario, placements_for  # noqa: E402
 
 FLOORS_PX = (8, 16, 24)
+NARROW = 0.8  # a trial whose tracked box is under this share of the true width at its median
+
+
+@dataclass
+class ServoFrame:
+    side_px: float
+    berry: str | None = None  # the true berry under the tracked box's centre; None on no berry
+    iou: float | None = None  # tracked box against that berry's true visible box
+    raw_iou: float | None = None  # the detector's own box against it
+    width: float | None = None  # tracked width over true width
+
+
+@dataclass
+class Trial:
+    target: str
+    ran: bool
+    frames: list[ServoFrame] = field(default_factory=list)
 
 
 class ServoTap:
-    """Collects, per trial, the tracked box's side at each servo frame; a trial ends at its ``outcome`` event."""
+    """Hears the pipeline's events; at each servo frame measures the tracked box against the simulator's
+    segmentation of the same frame. A trial's frames end at its record (``on_record``)."""
 
-    def __init__(self) -> None:
-        self.trials: list[list[float]] = []
-        self._current: list[float] = []
+    def __init__(self, harvester: Harvester, tip_detector: Detector) -> None:
+        self.harvester = harvester
+        self.tip_detector = tip_detector
+        self.min_score = ServoConfig().min_score
+        self.trials: list[Trial] = []
+        self._frames: list[ServoFrame] = []
+        self._ran = False
 
     def __call__(self, event: Event) -> None:
-        if event.kind == "servo" and event.data.get("target") is not None:
-            self._current.append(float(box_size_px(event.data["target"][:4])[0]))
-        elif event.kind == "outcome":
-            self.trials.append(self._current)
-            self._current = []
+        if event.kind == "outcome":
+            self._ran = True
+        if event.kind != "servo" or event.data.get("target") is None:
+            return
+        box = np.asarray(event.data["target"][:4], float)
+        frame = ServoFrame(float(box_size_px(box)[0]))
+        self._frames.append(frame)
+        assert self.harvester.current_row is not None
+        backend, world = self.harvester.current_row
+        tip = backend.tip_camera
+        assert isinstance(tip, SimTipCamera)
+        # The frame the servo just used: the simulated clock has not moved since it was published.
+        tip_frame, render = tip.latest_with_render()
+        h, w = render.body.shape
+        u, v = int(np.clip((box[0] + box[2]) / 2, 0, w - 1)), int(np.clip((box[1] + box[3]) / 2, 0, h - 1))
+        body = int(render.body[v, u])
+        frame.berry = world.truth.berry_bodies.get(body)
+        if frame.berry is None:
+            return
+        ys, xs = np.nonzero(render.body == body)
+        truth = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], float)
+        frame.iou = float(iou_matrix(truth, box)[0, 0])
+        frame.width = float((box[2] - box[0]) / (truth[0, 2] - truth[0, 0]))
+        raw = [d for d in self.tip_detector.detect(tip_frame.image) if d.label == "ripe" and d.score >= self.min_score]
+        if raw:
+            boxes = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px] for d in raw])
+            own = boxes[int(np.argmax(iou_matrix(box, boxes)[0]))]
+            frame.raw_iou = float(iou_matrix(truth, own)[0, 0])
+
+    def on_record(self, record: TrialRecord) -> None:
+        self.trials.append(Trial(record.berry_id, self._ran, self._frames))
+        self._frames, self._ran = [], False
 
 
 def describe(name: str, values: list[float]) -> str:
@@ -54,42 +117,72 @@ def describe(name: str, values: list[float]) -> str:
     )
 
 
+def describe_fit(trials: list[Trial]) -> list[str]:
+    frames = [f for t in trials for f in t.frames]
+    fitted = [(f.iou, f.width) for f in frames if f.iou is not None and f.width is not None]
+    if not fitted:
+        return ["  fit: no servo frame on a berry"]
+    ious, widths = [i for i, _ in fitted], [w for _, w in fitted]
+    raw = [f.raw_iou if f.raw_iou is not None else 0.0 for f in frames if f.iou is not None]
+    per_trial = [[f.width for f in t.frames if f.width is not None] for t in trials]
+    narrow = sum(statistics.median(w) < NARROW for w in per_trial if w)
+    other = sum(f.berry is not None and f.berry != t.target for t in trials for f in t.frames)
+    return [
+        f"  fit over {len(frames)} servo frames: tracked box IoU median {statistics.median(ious):.2f}"
+        f" ({sum(i < 0.5 for i in ious) / len(ious):.1%} under 0.5), the detector's own box"
+        f" {statistics.median(raw):.2f} ({sum(r < 0.5 for r in raw) / len(raw):.1%} under 0.5)",
+        f"  tracked width over true width median {statistics.median(widths):.2f};"
+        f" {narrow} trials under {NARROW} at their median; frames on another berry {other}, on no berry"
+        f" {len(frames) - len(fitted)}",
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="base")
     parser.add_argument("--trials", type=int, default=40)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--weights", type=Path, default=None, help="BerryNet weights (default: the shipped ones)")
+    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS, help="BerryNet weights (default: shipped)")
     args = parser.parse_args()
+    from tqdm import tqdm
+
     scenario = get_scenario(args.scenario)
     tip = get_scene(scenario.scene).tip_camera
-    detector = tip_detector = None
-    if args.weights is not None:
-        detector, tip_detector = LearnedDetector(args.weights), LearnedDetector.for_tip_camera(args.weights)
+    detector, tip_detector = LearnedDetector(args.weights), LearnedDetector.for_tip_camera(args.weights)
+    harvester = Harvester(scenario, detector, tip_detector)
     first_all: list[float] = []
     smallest_all: list[float] = []
+    trials_all: list[Trial] = []
     lines = []
     for seed in args.seeds:
-        tap = ServoTap()
-        result = run_experiment(args.scenario, args.trials, seed, None, detector, tip_detector, on_event=tap)
-        servoed = [t for t in tap.trials if t]
-        first, smallest = [t[0] for t in servoed], [min(t) for t in servoed]
+        tap = ServoTap(harvester, LearnedDetector.for_tip_camera(args.weights))
+        harvester.on_event = tap
+        records: list[TrialRecord] = []
+        for row, placement in enumerate(tqdm(placements_for(args.trials, seed), desc=f"seed {seed}", unit="trial")):
+            for record in harvester.run_row(seed, row, [placement]):  # as ``run_experiment`` runs them
+                records.append(record)
+                tap.on_record(record)
+        servoed = [t.frames for t in tap.trials if t.frames]
+        first, smallest = [t[0].side_px for t in servoed], [min(f.side_px for f in t) for t in servoed]
         first_all += first
         smallest_all += smallest
-        rate = result["summary"]["success_rate"] * 100
-        never = args.trials - len(tap.trials)  # the scan missed the target: the pipeline never ran
+        trials_all += tap.trials
+        rate = sum(r.success for r in records) / len(records) * 100
+        ran = sum(t.ran for t in tap.trials)
         lines.append(
-            f"seed {seed}: {rate:.1f}% reached; {len(servoed)} of the {len(tap.trials)} trials the pipeline ran"
-            f" servoed ({never} never ran)"
+            f"seed {seed}: {rate:.1f}% reached; {len(servoed)} of the {ran} trials the pipeline ran servoed"
+            f" ({len(records) - ran} never ran: the scan missed the target)"
         )
         lines.append(describe("  at the first servo frame", first))
         lines.append(describe("  smallest over the servo", smallest))
+        lines += describe_fit(tap.trials)
     print(f"{args.scenario}, tip image {tip.width_px}x{tip.height_px}; box side in px (square of its area)")
     print("\n".join(lines))
     if len(args.seeds) > 1:
         print("pooled:")
         print(describe("  at the first servo frame", first_all))
         print(describe("  smallest over the servo", smallest_all))
+        print("\n".join(describe_fit(trials_all)))
 
 
 if __name__ == "__main__":

@@ -215,6 +215,9 @@ class Harvester:
         self.pipeline_config = replace(cfg.pipeline, use_tip_camera=scenario.use_tip_camera, mode="autonomous")
         self.calibration = load_calibration()
         self.grasp_reach_m = grasp_reach_m(ArmKinematics.default())
+        # The row's simulated robot and world while its trials run (None between rows): for benches that compare
+        # what the pipeline saw with the simulator's truth (bench/servo_targets.py).
+        self.current_row: tuple[RobotBackend, SimWorld] | None = None
 
     def run_trial(self, seed: int, index: int, placement: str) -> TrialRecord:
         return self.run_row(seed, index, [placement])[0]
@@ -250,6 +253,7 @@ class Harvester:
             world.close()
             wanted = ", ".join(placements)
             raise RuntimeError(f"no row with targets ({wanted}) in {self.cfg.layout_attempts} tries for row {index}")
+        self.current_row = (backend, world)
         try:
             pipeline = self._pipeline(backend, world)
             berries = pipeline.scan()
@@ -267,6 +271,7 @@ class Harvester:
                     on_record(record)
             return records
         finally:
+            self.current_row = None
             world.close()
 
     def _pipeline(self, backend: RobotBackend, world: SimWorld) -> Pipeline:

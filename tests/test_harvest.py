@@ -5,11 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from perception.learned import LearnedDetector
 from robot.events import Event
 from robot.outcomes import CAUSES
-from sim.harvest import SCENARIOS, get_scenario, placements_for, run_experiment
+from sim.backend import SimTipCamera
+from sim.harvest import SCENARIOS, Harvester, get_scenario, placements_for, run_experiment
 
 
 def test_placements_follow_the_papers_split() -> None:
@@ -49,6 +52,33 @@ def test_two_trials_end_to_end_write_results(tmp_path: Path) -> None:
     kinds = [e.kind for e in events]
     assert kinds[0] == "state" and kinds.count("outcome") == 2 and "berries" in kinds
     assert kinds.count("servo") == sum(t["servo_frames"] for t in on_disk["trials"]) > 0
+
+
+@pytest.mark.slow
+def test_the_harvester_shows_its_row_to_benches_while_a_trial_runs() -> None:
+    """``bench/servo_targets.py`` reads the simulator's segmentation of the frame each servo event reports: the row's
+    backend and world are there while the trial runs, the tip camera's latest frame is the one the servo used (the
+    tracked box sits on the target berry in it), and the row is gone once the trial ends."""
+    harvester = Harvester(get_scenario("base"), LearnedDetector(), LearnedDetector.for_tip_camera())
+    under_box: list[str | None] = []
+
+    def on_event(event: Event) -> None:
+        if event.kind != "servo" or event.data.get("target") is None:
+            return
+        assert harvester.current_row is not None
+        backend, world = harvester.current_row
+        assert isinstance(backend.tip_camera, SimTipCamera)
+        _, render = backend.tip_camera.latest_with_render()
+        x1, y1, x2, y2 = event.data["target"][:4]
+        u = int(np.clip((x1 + x2) / 2, 0, render.body.shape[1] - 1))
+        v = int(np.clip((y1 + y2) / 2, 0, render.body.shape[0] - 1))
+        under_box.append(world.truth.berry_bodies.get(int(render.body[v, u])))
+
+    harvester.on_event = on_event
+    record = harvester.run_trial(seed=1, index=0, placement=placements_for(40, seed=1)[0])
+    assert harvester.current_row is None
+    assert record.success and len(under_box) == record.servo_frames > 0
+    assert under_box.count(record.berry_id) >= 0.9 * len(under_box)
 
 
 @pytest.mark.slow
