@@ -10,6 +10,12 @@ much of the fruit can hold the box's deepest point, and the climb then ends on t
 not cover the box's own centre is such a neighbour and is not taken. Where the colour mask finds no
 convincing disc, the detection is kept as is. Holes in the colour mask are filled first: a glossy fruit's
 specular highlight is near white, and as a hole it would pull the inscribed disc off the fruit's centre.
+
+A known limit: where bright light washes the fruit's lit side out of its colour (orange-yellow or pale pink at 20x),
+the gap reaches the fruit's edge, is no hole, and the disc fits the darker rest, smaller than the fruit and off its
+centre. `bench/servo_targets.py` measures it in harvest trials (at 20x the tracked boxes fit worse than the
+detector's own). Keeping the detector's box where the disc is smaller made the boxes fit but did not raise the
+harvest's success (docs/harvest_history.md, "The servo's disc refinement at 20x light"), so it stays as it is.
 """
 
 from __future__ import annotations
