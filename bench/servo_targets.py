@@ -15,7 +15,9 @@ the servo's colour-disc refinement, ``perception/refine.py``) with it and of the
 detection that overlaps the tracked box most), the share of frames under IoU 0.5, the median of tracked width over
 true width, how many trials tracked a box under 0.8 of the true width at their median, and how many frames the box
 sat on a berry other than the trial's target or on no berry at all. The truth is read only here, never by the
-pipeline.
+pipeline. ``--picture FILE`` draws, for the trials where the refinement lost most, the frame where the tracked box
+fits worst while the detector's own box fits (IoU 0.5 or more): true box green, the detector's magenta, the tracked
+box yellow.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolve().parent]
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from perception.detection import Detector  # noqa: E402
@@ -53,10 +56,23 @@ class ServoFrame:
 
 
 @dataclass
+class Worst:
+    """A trial's frame where the detector's own box fits and the tracked box falls furthest short of it."""
+
+    loss: float  # the detector's box's IoU minus the tracked box's
+    image: np.ndarray
+    truth: np.ndarray
+    own: np.ndarray
+    tracked: np.ndarray
+    caption: str
+
+
+@dataclass
 class Trial:
     target: str
     ran: bool
     frames: list[ServoFrame] = field(default_factory=list)
+    worst: Worst | None = None
 
 
 class ServoTap:
@@ -69,6 +85,7 @@ class ServoTap:
         self.min_score = ServoConfig().min_score
         self.trials: list[Trial] = []
         self._frames: list[ServoFrame] = []
+        self._worst: Worst | None = None
         self._ran = False
 
     def __call__(self, event: Event) -> None:
@@ -100,10 +117,14 @@ class ServoTap:
             boxes = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px] for d in raw])
             own = boxes[int(np.argmax(iou_matrix(box, boxes)[0]))]
             frame.raw_iou = float(iou_matrix(truth, own)[0, 0])
+            loss = frame.raw_iou - frame.iou
+            if frame.raw_iou >= 0.5 and (self._worst is None or loss > self._worst.loss):
+                caption = f"IoU {frame.iou:.2f} / {frame.raw_iou:.2f}"
+                self._worst = Worst(loss, tip_frame.image.copy(), truth[0], own, box, caption)
 
     def on_record(self, record: TrialRecord) -> None:
-        self.trials.append(Trial(record.berry_id, self._ran, self._frames))
-        self._frames, self._ran = [], False
+        self.trials.append(Trial(record.berry_id, self._ran, self._frames, self._worst))
+        self._frames, self._worst, self._ran = [], None, False
 
 
 def describe(name: str, values: list[float]) -> str:
@@ -137,12 +158,44 @@ def describe_fit(trials: list[Trial]) -> list[str]:
     ]
 
 
+TILE_PX, COLUMNS, TILES = 200, 4, 8
+
+
+def write_picture(path: Path, trials: list[tuple[str, Trial]]) -> None:
+    """Crops (2.4 times the true box) of the trials' worst frames, the largest losses first."""
+    worst = sorted(((name, t.worst) for name, t in trials if t.worst is not None), key=lambda x: -x[1].loss)
+    tiles = []
+    for name, w in worst[:TILES]:
+        (x1, y1, x2, y2), half = w.truth, 1.2 * max(w.truth[2] - w.truth[0], w.truth[3] - w.truth[1], 20.0)
+        x0, y0, scale = (x1 + x2) / 2 - half, (y1 + y2) / 2 - half, TILE_PX / (2 * half)
+        m = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float32)
+        tile = cv2.warpAffine(w.image, m, (TILE_PX, TILE_PX), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+        for b, color, width in ((w.truth, (0, 255, 0), 2), (w.own, (255, 0, 255), 1), (w.tracked, (255, 255, 0), 1)):
+            p1 = (int((b[0] - x0) * scale), int((b[1] - y0) * scale))
+            p2 = (int((b[2] - x0) * scale), int((b[3] - y0) * scale))
+            cv2.rectangle(tile, p1, p2, color, width)
+        text = f"{name}: {w.caption}"
+        cv2.putText(tile, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    if not tiles:
+        print(f"no frame to draw in {path}")
+        return
+    rows = -(-len(tiles) // COLUMNS)
+    sheet = np.zeros((rows * TILE_PX, COLUMNS * TILE_PX, 3), np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, COLUMNS)
+        sheet[r * TILE_PX : (r + 1) * TILE_PX, c * TILE_PX : (c + 1) * TILE_PX] = tile
+    cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    print(f"wrote {path} ({len(tiles)} trials; caption: tracked box IoU / the detector's own)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="base")
     parser.add_argument("--trials", type=int, default=40)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS, help="BerryNet weights (default: shipped)")
+    parser.add_argument("--picture", type=Path, default=None, help="draw the worst-fitted tracked boxes here (.jpg)")
     args = parser.parse_args()
     from tqdm import tqdm
 
@@ -153,6 +206,7 @@ def main() -> None:
     first_all: list[float] = []
     smallest_all: list[float] = []
     trials_all: list[Trial] = []
+    named: list[tuple[str, Trial]] = []
     lines = []
     for seed in args.seeds:
         tap = ServoTap(harvester, LearnedDetector.for_tip_camera(args.weights))
@@ -167,6 +221,7 @@ def main() -> None:
         first_all += first
         smallest_all += smallest
         trials_all += tap.trials
+        named += [(f"s{seed} t{i}", t) for i, t in enumerate(tap.trials)]
         rate = sum(r.success for r in records) / len(records) * 100
         ran = sum(t.ran for t in tap.trials)
         lines.append(
@@ -183,6 +238,8 @@ def main() -> None:
         print(describe("  at the first servo frame", first_all))
         print(describe("  smallest over the servo", smallest_all))
         print("\n".join(describe_fit(trials_all)))
+    if args.picture is not None:
+        write_picture(args.picture, named)
 
 
 if __name__ == "__main__":
