@@ -501,12 +501,13 @@ class Pipeline:
             return None
         self._tip_image = frame.image
         h, w = frame.image.shape[:2]
-        dets = self.tip_detector.detect(frame.image)
+        servo = self.config.servo
+        # Down to the servo's keep score: the tracked berry's own weak detections keep its track (ServoConfig).
+        dets = self.tip_detector.detect(frame.image, threshold=min(servo.keep_score, servo.min_score))
         shown, self._shown_tip_index = self._shown_tip_index == frame.index, frame.index
         if self.events.has_subscribers and not shown:  # the servo's first step looks again at the finder's frame
-            self._publish(
-                "tip_frame", {"index": frame.index, "image": frame.image, "detections": [d.as_list() for d in dets]}
-            )
+            boxes = [d.as_list() for d in dets if d.score >= servo.min_score]  # what a new track needs
+            self._publish("tip_frame", {"index": frame.index, "image": frame.image, "detections": boxes})
         return dets, w, h, frame.index
 
     def _show_tip_view(self) -> None:

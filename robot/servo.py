@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.detection import Detection
+from perception.metrics import iou_matrix
 from robot.servo_control import PID, PIDGains, image_error
 from robot.transforms import FloatArray
 
@@ -66,10 +67,21 @@ class ServoConfig:
     berry stops at the same distance from the camera (the paper re-calibrates its thresholds per fruit size);
     None: all berries are taken to be ``typical_berry_diameter_m``. 40 simulated trials: 77.5% -> 80%."""
     min_score: float = 0.3
+    keep_score: float = 0.15
+    """Once locked on, the tracked berry's own detection (overlapping the last one it matched by at least
+    ``keep_iou``) still counts down to this score; any other detection needs ``min_score``. A close berry in bright
+    light can score just above ``min_score`` (0.30-0.46 over one ``light_20x`` servo), and a single frame under it
+    handed the track to a smaller neighbour within the gate, which the servo then reached instead."""
+    keep_iou: float = 0.5
     track_labels: tuple[str, ...] = ("ripe",)
     track_gate: float = 0.6
     """Once locked on, a detection counts as the tracked berry only if its centre is within this many box sizes
     of the last tracked centre (a neighbour appearing while the target is occluded is not followed)."""
+    track_min_size: float = 0.5
+    """... and only if its box's larger side is at least this share of the last tracked detection's: the camera
+    closes in, so the berry does not shrink to half between frames, while a berry farther back that shows up in
+    the gate when the target drops out is smaller (``light_20x`` seed 1: 61 px to 17 px, and the servo then
+    reached that berry instead)."""
     acquire_radius: float = 0.3
     """Before servoing, the selected berry is the ripe detection nearest to where its estimate projects in the
     tip image, if within this share of the image width (the estimate is off by the base camera's error)."""
@@ -108,6 +120,17 @@ def nearest_to_center(detections: list[Detection], width_px: int, height_px: int
     if not detections:
         return None
     return min(detections, key=lambda d: float(np.hypot(*image_error(d.center_px, width_px, height_px))))
+
+
+def continuations(detections: list[Detection], last: Detection, c: ServoConfig) -> list[Detection]:
+    """The tracked berry's own detections scoring under ``min_score`` but at least ``keep_score``: those of a
+    tracked label overlapping ``last`` (its previous detection) by at least ``keep_iou``."""
+    weak = [d for d in detections if c.keep_score <= d.score < c.min_score and d.label in c.track_labels]
+    if not weak:
+        return []
+    boxes = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px] for d in [last, *weak]])
+    iou = iou_matrix(boxes[:1], boxes[1:])[0]
+    return [d for d, i in zip(weak, iou, strict=True) if i >= c.keep_iou]
 
 
 def reacquire(detections: list[Detection], expected: Expectation) -> Detection | None:
@@ -149,6 +172,7 @@ class Servo:
     lost_s: float = field(init=False, default=0.0)
     last_fraction: float = field(init=False, default=0.0)
     last_target: Detection | None = field(init=False, default=None)
+    last_raw: Detection | None = field(init=False, default=None)  # last_target as detected, before refinement
     _pid: PID = field(init=False)
 
     def __post_init__(self) -> None:
@@ -165,12 +189,12 @@ class Servo:
 
     def lock(self, target: Detection) -> None:
         """Start tracking ``target`` (the detection the pipeline identified as the selected berry)."""
-        self.last_target = target
+        self.last_target = self.last_raw = target
 
     def reset(self) -> None:
         self._pid.reset()
         self.phase, self.travel_m, self.lost_s, self.last_fraction = ServoPhase.CENTER, 0.0, 0.0, 0.0
-        self.last_target = None
+        self.last_target = self.last_raw = None
 
     @property
     def finished(self) -> bool:
@@ -206,7 +230,14 @@ class Servo:
         if self.last_target is not None:
             (u0, v0), size = self.last_target.center_px, max(self.last_target.size_px)
             gate = c.track_gate * max(size, 0.05 * width_px)
-            candidates = [d for d in ripe if np.hypot(d.center_px[0] - u0, d.center_px[1] - v0) <= gate]
+            least = c.track_min_size * max(self.last_raw.size_px) if self.last_raw is not None else 0.0
+            candidates = [
+                d
+                for d in ripe
+                if np.hypot(d.center_px[0] - u0, d.center_px[1] - v0) <= gate and max(d.size_px) >= least
+            ]
+            if self.last_raw is not None:
+                candidates += continuations(detections, self.last_raw, c)
         target = nearest_to_center(candidates, width_px, height_px)
         if target is None and self.lost_s > 0 and expected is not None:
             target = reacquire(ripe, expected)
@@ -220,6 +251,7 @@ class Servo:
             self._pid.reset()
             self.travel_m += c.creep_speed_m_s * dt_s
             return ServoCommand(np.array([0, 0, c.creep_speed_m_s, 0, 0, 0.0]), self.phase, None, None, 0.0)
+        self.last_raw = target
         if refine is not None:
             target = refine(target)
         self.last_target = target

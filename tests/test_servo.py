@@ -97,6 +97,35 @@ def test_the_detection_nearest_the_centre_wins_and_a_neighbour_does_not_capture_
     assert abs(p[0]) < 0.004  # ended on the central berry, not its neighbour
 
 
+def test_a_weak_frame_of_the_tracked_berry_does_not_hand_the_track_to_a_smaller_neighbour() -> None:
+    """The tracked berry scores under ``min_score`` for a third of a second (a close berry in bright light scores
+    near it) while a berry 10 cm behind lies within the gate. Either rule keeps the track: the berry's own weak
+    detections count while they overlap the last one (``keep_score``), and a detection under half the tracked
+    box's size is not the tracked berry (``track_min_size``). Without both the servo follows the neighbour."""
+    behind = np.array([0.02, 0.0, 0.10])
+
+    def approach(cfg: ServoConfig) -> tuple[np.ndarray, Servo]:
+        servo = Servo(cfg, focal_px=F)
+        p = np.array([0.0, 0.0, 0.08])
+        for k in range(900):
+            det, other = view(p), view(p + behind)
+            weak = 0.3 < k / 30 < 0.65
+            dets = [] if other is None else [other]
+            if det is not None:
+                dets.append(Detection(det.x1_px, det.y1_px, det.x2_px, det.y2_px, 0.2 if weak else 0.9, "ripe"))
+            cmd = servo.step(dets, W, H, 1 / 30)
+            if servo.finished:
+                break
+            p -= cmd.twist_tip[:3] / 30
+        return p, servo
+
+    for cfg in (ServoConfig(), ServoConfig(keep_score=0.3), ServoConfig(track_min_size=0.0)):
+        p, servo = approach(cfg)
+        assert servo.phase == ServoPhase.REACHED and abs(p[0]) < 0.004 and 0.025 < p[2] < 0.045
+    p, servo = approach(ServoConfig(keep_score=0.3, track_min_size=0.0))
+    assert abs((p + behind)[0]) < 0.004  # centred on the neighbour instead
+
+
 def test_a_measured_diameter_makes_small_and_large_berries_stop_at_the_same_distance() -> None:
     sized = ServoConfig(measured_diameter_range_m=(0.018, 0.032))
     typical_only = ServoConfig(measured_diameter_range_m=None)
