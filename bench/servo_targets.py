@@ -1,13 +1,14 @@
 """How large the target berry is in the tip camera's image while the servo tracks it, and how well the tracked box
 fits the berry, in harvest trials.
 
-Run: ``.venv/bin/python bench/servo_targets.py [--scenario base] [--trials 40] [--seeds 1 2] [--weights W]``. Runs
-the harvest experiment's trials (as ``detect2grasp harvest`` does) and reads the servo's frames from the pipeline's
-events: for every trial that servoed, the tracked box at the first servo frame (the berry as the tip camera first
-locks on it, from the approach pose) and the smallest tracked box over the servo. A box's size is the side of a
-square of its area (``perception.metrics.box_size_px``, as the evaluation's size bins measure it), in the tip
-image's own pixels. Prints the distribution per seed and pooled, with the counts under 8, 16 and 24 px: the sizes
-the tip camera's detector has to find in use, against the few-pixel fruit its held-out renders also label.
+Run: ``.venv/bin/python bench/servo_targets.py [--scenario base] [--trials 40] [--seeds 1 2] [--weights W]
+[--picture FILE]``. Runs the harvest experiment's trials (as ``detect2grasp harvest`` does) and reads the servo's
+frames from the pipeline's events: for every trial that servoed, the tracked box at the first servo frame (the berry
+as the tip camera first locks on it, from the approach pose) and the smallest tracked box over the servo. A box's
+size is the side of a square of its area (``perception.metrics.box_size_px``, as the evaluation's size bins measure
+it), in the tip image's own pixels. Prints the distribution per seed and pooled, with the counts under 8, 16 and 24
+px: the sizes the tip camera's detector has to find in use, against the few-pixel fruit its held-out renders also
+label.
 
 The fit: at each servo frame the simulator's segmentation of that same frame gives the true visible box of the
 berry under the tracked box's centre. The bench prints the median IoU of the tracked box (the detector's box after
@@ -41,6 +42,7 @@ from robot.servo import ServoConfig  # noqa: E402
 from sim.backend import SimTipCamera  # noqa: E402
 from sim.config import get_scene  # noqa: E402
 from sim.harvest import Harvester, TrialRecord, get_scenario, placements_for  # noqa: E402
+from sim.truth import visible_box  # noqa: E402
 
 FLOORS_PX = (8, 16, 24)
 NARROW = 0.8  # a trial whose tracked box is under this share of the true width at its median
@@ -108,8 +110,7 @@ class ServoTap:
         frame.berry = world.truth.berry_bodies.get(body)
         if frame.berry is None:
             return
-        ys, xs = np.nonzero(render.body == body)
-        truth = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], float)
+        truth = np.array([visible_box(render.body, body)], float)  # the body is under the box's centre: it shows
         frame.iou = float(iou_matrix(truth, box)[0, 0])
         frame.width = float((box[2] - box[0]) / (truth[0, 2] - truth[0, 0]))
         raw = [d for d in self.tip_detector.detect(tip_frame.image) if d.label == "ripe" and d.score >= self.min_score]
@@ -209,7 +210,7 @@ def main() -> None:
     named: list[tuple[str, Trial]] = []
     lines = []
     for seed in args.seeds:
-        tap = ServoTap(harvester, LearnedDetector.for_tip_camera(args.weights))
+        tap = ServoTap(harvester, tip_detector)  # the servo's own detector: its boxes before refinement
         harvester.on_event = tap
         records: list[TrialRecord] = []
         for row, placement in enumerate(tqdm(placements_for(args.trials, seed), desc=f"seed {seed}", unit="trial")):

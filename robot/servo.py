@@ -227,17 +227,16 @@ class Servo:
             return ServoCommand(zero, self.phase, None, None, self.last_fraction)
         ripe = [d for d in detections if d.score >= c.min_score and d.label in c.track_labels]
         candidates = ripe
-        if self.last_target is not None:
+        if self.last_target is not None and self.last_raw is not None:  # set together (lock, step, reset)
             (u0, v0), size = self.last_target.center_px, max(self.last_target.size_px)
             gate = c.track_gate * max(size, 0.05 * width_px)
-            least = c.track_min_size * max(self.last_raw.size_px) if self.last_raw is not None else 0.0
+            least = c.track_min_size * max(self.last_raw.size_px)
             candidates = [
                 d
                 for d in ripe
                 if np.hypot(d.center_px[0] - u0, d.center_px[1] - v0) <= gate and max(d.size_px) >= least
             ]
-            if self.last_raw is not None:
-                candidates += continuations(detections, self.last_raw, c)
+            candidates += continuations(detections, self.last_raw, c)
         target = nearest_to_center(candidates, width_px, height_px)
         if target is None and self.lost_s > 0 and expected is not None:
             target = reacquire(ripe, expected)

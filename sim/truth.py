@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from perception.camera import Intrinsics, project
 from robot.transforms import FloatArray, invert, transform_points
@@ -38,6 +39,14 @@ def projected_disc_area_px(K: Intrinsics, p_camera: FloatArray, radius_m: float)
     return float(inside.sum())
 
 
+def visible_box(body_ids: NDArray[np.int32], body: int) -> tuple[float, float, float, float] | None:
+    """The box (x1 y1 x2 y2, pixel edges) of the pixels of ``body`` in a render's body ids; None where none shows."""
+    ys, xs = np.nonzero(body_ids == body)
+    if len(xs) == 0:
+        return None
+    return (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+
+
 def berry_views(world: SimWorld, result: RenderResult, T_base_camera: FloatArray, K: Intrinsics) -> list[BerryView]:
     """Every berry in front of the camera with its visible box and visible fraction in this render."""
     T_camera_base = invert(T_base_camera)
@@ -54,9 +63,6 @@ def berry_views(world: SimWorld, result: RenderResult, T_base_camera: FloatArray
         if full <= 0:
             continue
         n_visible = pixel_count.get(body, 0)
-        box = None
-        if n_visible:
-            ys, xs = np.nonzero(result.body == body)
-            box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+        box = visible_box(result.body, body) if n_visible else None
         views.append(BerryView(berry_id, berry.ripe, p_cam, box, min(1.0, n_visible / full)))
     return views
