@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.data import read_rgb
-from perception.metrics import iou_matrix
+from perception.metrics import box_size_px, iou_matrix
 
 TILE_PX = 160
 COLUMNS = 8
@@ -76,7 +76,7 @@ def write_error_gallery(
         for t in truth:
             best = _best_iou(t, pred_boxes)
             if best < MISS_IOU:
-                misses.append((float(np.sqrt((t[2] - t[0]) * (t[3] - t[1]))), stem, t, best))
+                misses.append((float(box_size_px(t)[0]), stem, t, best))
         for s, b in kept:
             if _best_iou(b, any_box[stem]) < NO_FRUIT_IOU:
                 false.append((s, stem, b))
@@ -94,7 +94,7 @@ def write_error_gallery(
         for size, st, t, iou in misses[:limit]
     ]
     false_tiles = [
-        _tile(image(st), b, f"{s:.2f} {np.sqrt((b[2] - b[0]) * (b[3] - b[1])):.0f}px", ripe_truth[st], shown[st])
+        _tile(image(st), b, f"{s:.2f} {box_size_px(b)[0]:.0f}px", ripe_truth[st], shown[st])
         for s, st, b in false[:limit]
     ]
     _mosaic(miss_tiles, out_dir / "misses.png")
