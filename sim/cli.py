@@ -73,13 +73,23 @@ def dataset(
             "images with the renderer's flat facets, as the generator made them before."
         ),
     ] = True,
+    exposed_share: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Share of renders whose camera exposes for bright light before its pixels clip: the lit side keeps "
+            "its colour and the shade darkens, where the others wash the lit side white (0: as before).",
+        ),
+    ] = 0.0,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
     cfg = DatasetConfig(
-        calyces=calyces, tip_fraction=tip_fraction, distractors=distractors, berry_surfaces=berry_surfaces
-    )
+        calyces=calyces, tip_fraction=tip_fraction, distractors=distractors, berry_surfaces=berry_surfaces,
+        exposed_share=exposed_share,
+    )  # fmt: skip
     if light is not None and light_range is not None:
         raise typer.BadParameter("give --light or --light-range, not both")
     if light_range is not None:

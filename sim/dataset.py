@@ -3,7 +3,8 @@
 Domain randomisation, per world: plant layout, berry size, calyces on half to all berries, leaf, stem,
 ground and berry colours (within each ripeness class); per image: camera (base camera at random pan and
 tilt, or the tip camera anywhere from 3 to 30 cm of a berry, fingers in view when the arm can get there),
-light from dim to beyond 20x, its direction, colour temperature, a random background where the render is
+light from dim to beyond 20x, its direction, how the camera exposes for it (optionally, ``exposed_share``),
+colour temperature, a random background where the render is
 empty, glossy berry surfaces (smooth shading, mottling, specular highlights), distractors painted where no
 berry is (flowers, leaf blotches, clips and debris of any colour, soil grit), motion blur, sensor noise and
 JPEG artefacts. Labels are the visible parts of berries from the
@@ -67,6 +68,10 @@ class DatasetConfig:
     berry_surfaces: bool = True
     """Give berries smooth shading, mottling and glossy highlights in place of the renderer's flat facets; drawn
     from a side stream, so False renders the same images (and the same labels) without them."""
+    exposed_share: float = 0.0
+    """Share of renders whose camera exposes for the key light before its pixels clip (``exposed_lighting``): strong
+    light then deepens the shade instead of washing the lit side white. Drawn from a side stream, so 0 renders the
+    same images as before and any share the same labels; at 1x light or less it changes nothing."""
 
 
 def _hsv(h: float, s: float, v: float) -> list[float]:
@@ -122,6 +127,17 @@ def random_lighting(rng: np.random.Generator, light_range: tuple[float, float]) 
         intensity=intensity, direction=direction, ambient=rng.uniform(0.35, 0.7), diffuse=rng.uniform(0.3, 0.6),
         specular=rng.uniform(0.02, 0.2),
     )  # fmt: skip
+
+
+def exposed_lighting(lighting: Lighting, strength: float) -> Lighting:
+    """The light as a camera sees it that shortens its exposure before the pixels clip, rather than darkening
+    clipped pixels afterwards (``sim.sensors.auto_exposure``, at most 4x): every coefficient divided by ``g **
+    strength``, where ``g`` brings the lit side of a surface facing the key light back to what 1x gives. So the lit
+    side keeps its colour and the shade, lit by the ambient term alone, darkens by as much. ``strength`` 0 is the
+    light unchanged, 1 the whole way; 1x light or less is unchanged either way."""
+    full = lighting.ambient + lighting.diffuse * lighting.intensity
+    g = max(1.0, full / (lighting.ambient + lighting.diffuse)) ** strength
+    return replace(lighting, ambient=lighting.ambient / g, intensity=lighting.intensity / g)
 
 
 def random_background(rng: np.random.Generator, h: int, w: int) -> NDArray[np.uint8]:
@@ -354,7 +370,11 @@ def render_view(
         bc = world.scene.base_camera
         K = Intrinsics.from_vertical_fov(bc.width_px, bc.height_px, math.radians(bc.vfov_deg))
         near, far = bc.near_m, bc.far_m
-    result = render(world.client, T, K, near, far, lighting)
+    exposure = _side_stream(rng, 13)
+    seen = lighting
+    if cfg.exposed_share > 0 and exposure.random() < cfg.exposed_share:
+        seen = exposed_lighting(lighting, float(exposure.uniform(0.3, 1.0)))
+    result = render(world.client, T, K, near, far, seen)
     rgb = texture_foliage(result.rgb, np.isin(result.body, world_foliage(world)), rng)
     empty = result.body < 0
     rgb[empty] = random_background(rng, K.height_px, K.width_px)[empty]

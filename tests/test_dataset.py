@@ -227,3 +227,54 @@ def test_light_range_randomises_between_its_bounds_and_rejects_bad_ones(tmp_path
         result = runner.invoke(app, ["detector", "dataset", "--out", str(tmp_path / "bad"), "--images", "1", *bad])
         assert result.exit_code != 0
         assert not (tmp_path / "bad").exists()
+
+
+def test_exposed_lighting_brings_the_lit_side_back_to_1x_and_leaves_dim_light_alone() -> None:
+    from sim.config import Lighting
+    from sim.dataset import exposed_lighting
+
+    dim = Lighting(intensity=0.8, ambient=0.5, diffuse=0.4)
+    assert exposed_lighting(dim, 1.0) == dim
+    bright = Lighting(intensity=20.0, ambient=0.5, diffuse=0.4)
+    assert exposed_lighting(bright, 0.0) == bright
+    seen = exposed_lighting(bright, 1.0)
+    assert seen.ambient + seen.diffuse * seen.intensity == pytest.approx(0.5 + 0.4)  # the lit side, as at 1x
+    g = (0.5 + 0.4 * 20.0) / 0.9
+    assert seen.ambient == pytest.approx(0.5 / g)  # the shade darkens by as much
+    half = exposed_lighting(bright, 0.5)
+    assert half.ambient == pytest.approx(0.5 / np.sqrt(g))
+
+
+def test_exposed_share_keeps_ripe_berries_red_under_20x_light_with_the_same_labels(tmp_path: Path) -> None:
+    """Under 20x light the renderer clips the lit side of a red berry towards white; a camera that exposes for the
+    light first keeps it red. Same worlds, views and labels either way (the draw is a side stream)."""
+
+    def render(name: str, share: str) -> Path:
+        out = tmp_path / name
+        args = ["detector", "dataset", "--out", str(out), "--images", "4", "--seed", "5", "--light", "20"]
+        result = CliRunner().invoke(app, [*args, "--tip-fraction", "1", "--exposed-share", share])
+        assert result.exit_code == 0, result.output
+        return out
+
+    clipped, exposed = render("clipped", "0"), render("exposed", "1")
+
+    def ripe_saturation(root: Path) -> float:
+        values = []
+        for label in sorted((root / "labels").glob("*.txt")):
+            hsv = cv2.cvtColor(cv2.imread(str(root / "images" / f"{label.stem}.jpg")), cv2.COLOR_BGR2HSV)
+            h, w = hsv.shape[:2]
+            for line in label.read_text().splitlines():
+                c, cx, cy, bw, bh = line.split()
+                x1, x2 = int((float(cx) - float(bw) / 2) * w), int((float(cx) + float(bw) / 2) * w)
+                y1, y2 = int((float(cy) - float(bh) / 2) * h), int((float(cy) + float(bh) / 2) * h)
+                if c == "0" and x2 - x1 >= 8:
+                    values.append(float(hsv[y1:y2, x1:x2, 1].mean()))
+        assert len(values) >= 3
+        return float(np.median(values))
+
+    for folder in ("labels", "ignore", "visibility"):
+        for p in sorted((clipped / folder).glob("*.txt")):
+            assert p.read_text() == (exposed / folder / p.name).read_text()
+    assert ripe_saturation(exposed) > ripe_saturation(clipped) + 20
+    result = CliRunner().invoke(app, ["detector", "dataset", "--out", str(tmp_path / "x"), "--exposed-share", "2"])
+    assert result.exit_code != 0
