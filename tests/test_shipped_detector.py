@@ -81,6 +81,25 @@ def test_one_stage_candidate_is_the_documented_run_from_scratch_with_its_own_cal
     )
 
 
+def test_bright_light_candidate_is_the_default_recipe_on_exposed_renders_with_its_own_calibration() -> None:
+    """berrynet_exposed.pt (thirty-third session): the default's fine-tune, same flags, seed and render seeds, on
+    renders half of whose views come through a camera that exposes before it clips; its calibration fits these
+    bytes, and the card gives the commands that make it."""
+    path = DEFAULT_WEIGHTS.with_name("berrynet_exposed.pt")
+    assert path.stat().st_size < 5 * 2**20
+    candidate, default = LearnedDetector(path), LearnedDetector()
+    assert candidate.calibration is not None
+    assert _recipe(candidate.meta["config"]) == _recipe(default.meta["config"]) == (1, 0.5, 0.4, 12, 0.003)
+    assert candidate.meta["config"]["seed"] == 16 and candidate.meta["images"] == 9600
+    assert candidate.meta["layers"] == default.meta["layers"]
+    card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
+    assert "--light-range 10 25 --exposed-share 0.5" in card
+    assert (
+        "--out perception/weights/berrynet_exposed.pt --epochs 12 --lr 0.003 --zoom 0.4 --native 0.5 --reg-radius 1 "
+        "--offset-relative 3 --seed 16 --threads 2" in card
+    )
+
+
 def test_earlier_small_weights_load_are_small_and_documented() -> None:
     small = DEFAULT_WEIGHTS.with_name("berrynet_small.pt")
     assert small.stat().st_size < 5 * 2**20
