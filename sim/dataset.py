@@ -4,11 +4,10 @@ Domain randomisation, per world: plant layout, berry size, calyces on half to al
 ground and berry colours (within each ripeness class); per image: camera (base camera at random pan and
 tilt, or the tip camera anywhere from 3 to 30 cm of a berry, fingers in view when the arm can get there),
 light from dim to beyond 20x, its direction, how the camera exposes for it (optionally, ``exposed_share``),
-colour temperature, a random background where the render is
-empty, glossy berry surfaces (smooth shading, mottling, specular highlights), distractors painted where no
-berry is (flowers, leaf blotches, clips and debris of any colour, soil grit), motion blur, sensor noise and
-JPEG artefacts. Labels are the visible parts of berries from the
-segmentation mask.
+colour temperature, a random background where the render is empty, glossy berry surfaces (smooth shading,
+mottling, specular highlights), distractors painted where no berry is (flowers, leaf blotches, clips and debris
+of any colour, soil grit), motion blur, sensor noise and JPEG artefacts. Labels are the visible parts of berries
+from the segmentation mask.
 
 Layout written: ``DIR/images/NAME.jpg``, ``DIR/labels/NAME.txt`` (``class cx cy w h``, normalised; class 0
 ripe, 1 unripe), ``DIR/classes.txt`` and ``DIR/data.yaml`` for tools that read the YOLO format. Berries in
