@@ -16,8 +16,9 @@ app = typer.Typer(help="The simulated world: scenes, snapshots of both cameras."
 @app.command()
 def scenes() -> None:
     """List the scenes the simulator can build, with a line on each."""
+    width = max(map(len, SCENES))
     for name, scene in SCENES.items():
-        typer.echo(f"{name:12s} {scene.description}")
+        typer.echo(f"{name:{width}s} {scene.description}")
 
 
 @app.command()
@@ -157,5 +158,6 @@ def scenarios_command() -> None:
     """List the harvest experiment scenarios."""
     from sim.harvest import SCENARIOS
 
+    width = max(map(len, SCENARIOS))
     for name, s in SCENARIOS.items():
-        typer.echo(f"{name:16s} {s.description}")
+        typer.echo(f"{name:{width}s} {s.description}")

@@ -92,6 +92,10 @@ class Lighting:
     specular: float = 0.08
     auto_exposure_max_reduction: float = 4.0
     """Auto exposure can darken the image by at most this factor; brighter light saturates."""
+    exposes_first: float = 0.0
+    """How far the camera shortens its exposure for a key light above 1x before its pixels clip
+    (``sim.sensors.exposed_lighting``): 0 clips first, then darkens by at most ``auto_exposure_max_reduction``, so
+    the lit side washes out; 1 brings the lit side back to its 1x level, keeping its colour, and the shade darkens."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,12 @@ SCENES: dict[str, SceneConfig] = {
     ),
     "light_20x": replace(
         _BASE, name="light_20x", description="Studio lights at 20x.", lighting=Lighting(intensity=20.0)
+    ),
+    "light_20x_exposed": replace(
+        _BASE,
+        name="light_20x_exposed",
+        description="Studio lights at 20x, through cameras that expose for them before their pixels clip.",
+        lighting=Lighting(intensity=20.0, exposes_first=1.0),
     ),
     "dense": replace(
         _BASE,

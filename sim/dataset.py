@@ -68,9 +68,10 @@ class DatasetConfig:
     """Give berries smooth shading, mottling and glossy highlights in place of the renderer's flat facets; drawn
     from a side stream, so False renders the same images (and the same labels) without them."""
     exposed_share: float = 0.0
-    """Share of renders whose camera exposes for the key light before its pixels clip (``exposed_lighting``): strong
-    light then deepens the shade instead of washing the lit side white. Drawn from a side stream, so 0 renders the
-    same images as before and any share the same labels; at 1x light or less it changes nothing."""
+    """Share of renders whose camera exposes for the key light before its pixels clip (``Lighting.exposes_first``,
+    drawn from 0.3 to 1): strong light then deepens the shade instead of washing the lit side white. Drawn from a
+    side stream, so 0 renders the same images as before and any share the same labels; at 1x light or less it
+    changes nothing."""
 
 
 def _hsv(h: float, s: float, v: float) -> list[float]:
@@ -126,17 +127,6 @@ def random_lighting(rng: np.random.Generator, light_range: tuple[float, float]) 
         intensity=intensity, direction=direction, ambient=rng.uniform(0.35, 0.7), diffuse=rng.uniform(0.3, 0.6),
         specular=rng.uniform(0.02, 0.2),
     )  # fmt: skip
-
-
-def exposed_lighting(lighting: Lighting, strength: float) -> Lighting:
-    """The light as a camera sees it that shortens its exposure before the pixels clip, rather than darkening
-    clipped pixels afterwards (``sim.sensors.auto_exposure``, at most 4x): every coefficient divided by ``g **
-    strength``, where ``g`` brings the lit side of a surface facing the key light back to what 1x gives. So the lit
-    side keeps its colour and the shade, lit by the ambient term alone, darkens by as much. ``strength`` 0 is the
-    light unchanged, 1 the whole way; 1x light or less is unchanged either way."""
-    full = lighting.ambient + lighting.diffuse * lighting.intensity
-    g = max(1.0, full / (lighting.ambient + lighting.diffuse)) ** strength
-    return replace(lighting, ambient=lighting.ambient / g, intensity=lighting.intensity / g)
 
 
 def random_background(rng: np.random.Generator, h: int, w: int) -> NDArray[np.uint8]:
@@ -372,7 +362,7 @@ def render_view(
     exposure = _side_stream(rng, 13)
     seen = lighting
     if cfg.exposed_share > 0 and exposure.random() < cfg.exposed_share:
-        seen = exposed_lighting(lighting, float(exposure.uniform(0.3, 1.0)))
+        seen = replace(lighting, exposes_first=float(exposure.uniform(0.3, 1.0)))
     result = render(world.client, T, K, near, far, seen)
     rgb = texture_foliage(result.rgb, np.isin(result.body, world_foliage(world)), rng)
     empty = result.body < 0

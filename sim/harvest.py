@@ -72,6 +72,11 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("light_13x", "Studio lights at 13x (paper, Table I: 60%, 8.84 +- 2.94 s).", scene="light_13x"),
         Scenario("light_20x", "Studio lights at 20x (paper: 80%, 11.89 +- 7.55 s).", scene="light_20x"),
         Scenario(
+            "light_20x_exposed",
+            "Studio lights at 20x, cameras that expose before they clip: colour kept, shade dark (not in the paper).",
+            scene="light_20x_exposed",
+        ),
+        Scenario(
             "high_tunnel",
             "Full trusses of 4-8 berries (paper, outdoor high tunnel: 85%, 10.98 +- 5.81 s).",
             scene="high_tunnel",

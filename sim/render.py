@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 from perception.camera import Intrinsics
 from robot.transforms import FloatArray
 from sim.config import Lighting
+from sim.sensors import exposed_lighting
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,9 @@ def render(
     far_m: float,
     lighting: Lighting,
 ) -> RenderResult:
-    """Render with pybullet's CPU (tiny) renderer; the key light is scaled by ``lighting.intensity``."""
+    """Render with pybullet's CPU (tiny) renderer; the key light is scaled by ``lighting.intensity``, as the camera
+    takes it (``Lighting.exposes_first``)."""
+    lighting = exposed_lighting(lighting)
     w, h, rgba, depth_buf, seg = pb.getCameraImage(
         K.width_px,
         K.height_px,

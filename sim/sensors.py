@@ -6,6 +6,7 @@ Pure functions of arrays and a seeded generator; sim/README.md documents each ef
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -29,6 +30,19 @@ def auto_exposure(rgb: NDArray[np.uint8], lighting: Lighting) -> NDArray[np.uint
         return rgb
     gain = max(EXPOSURE_TARGET_LEVEL / mean, 1.0 / lighting.auto_exposure_max_reduction)
     return np.clip(rgb.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+
+
+def exposed_lighting(lighting: Lighting) -> Lighting:
+    """The light as the renderer must draw it for a camera that shortens its exposure before its pixels clip
+    (``Lighting.exposes_first``, the strength ``s``), rather than darkening clipped pixels afterwards
+    (``auto_exposure``): every coefficient divided by ``g ** s``, where ``g`` brings the lit side of a surface facing
+    the key light back to what 1x gives. So the lit side keeps its colour and the shade, lit by the ambient term
+    alone, darkens by as much. ``s`` 0, or light of 1x or less, leaves the light as it is."""
+    if lighting.exposes_first <= 0:
+        return lighting
+    full = lighting.ambient + lighting.diffuse * lighting.intensity
+    g = max(1.0, full / (lighting.ambient + lighting.diffuse)) ** lighting.exposes_first
+    return replace(lighting, ambient=lighting.ambient / g, intensity=lighting.intensity / g)
 
 
 def add_color_noise(rgb: NDArray[np.uint8], std: float, rng: np.random.Generator) -> NDArray[np.uint8]:

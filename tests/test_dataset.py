@@ -230,18 +230,20 @@ def test_light_range_randomises_between_its_bounds_and_rejects_bad_ones(tmp_path
 
 
 def test_exposed_lighting_brings_the_lit_side_back_to_1x_and_leaves_dim_light_alone() -> None:
-    from sim.config import Lighting
-    from sim.dataset import exposed_lighting
+    from dataclasses import replace
 
-    dim = Lighting(intensity=0.8, ambient=0.5, diffuse=0.4)
-    assert exposed_lighting(dim, 1.0) == dim
+    from sim.config import Lighting
+    from sim.sensors import exposed_lighting
+
+    dim = Lighting(intensity=0.8, ambient=0.5, diffuse=0.4, exposes_first=1.0)
+    assert exposed_lighting(dim) == dim
     bright = Lighting(intensity=20.0, ambient=0.5, diffuse=0.4)
-    assert exposed_lighting(bright, 0.0) == bright
-    seen = exposed_lighting(bright, 1.0)
+    assert exposed_lighting(bright) == bright  # the scenes' cameras clip first
+    seen = exposed_lighting(replace(bright, exposes_first=1.0))
     assert seen.ambient + seen.diffuse * seen.intensity == pytest.approx(0.5 + 0.4)  # the lit side, as at 1x
     g = (0.5 + 0.4 * 20.0) / 0.9
     assert seen.ambient == pytest.approx(0.5 / g)  # the shade darkens by as much
-    half = exposed_lighting(bright, 0.5)
+    half = exposed_lighting(replace(bright, exposes_first=0.5))
     assert half.ambient == pytest.approx(0.5 / np.sqrt(g))
 
 

@@ -1,4 +1,5 @@
-"""Sensor models: depth error grows with z^2, edges fly, pixels go missing, bright light saturates."""
+"""Sensor models: depth error grows with z^2, edges fly, pixels go missing, bright light saturates (or, through a
+camera that exposes first, keeps its colour)."""
 
 from __future__ import annotations
 
@@ -63,3 +64,31 @@ def test_bright_light_saturates() -> None:
         flat = (out == out.max()).mean()
         assert (flat > 0.5) == expect_clipped
         assert out.mean() <= max(lit.mean(), 1.0)
+
+
+def test_the_exposed_20x_scene_keeps_ripe_berries_red_where_the_paper_scene_washes_them_out() -> None:
+    """`light_20x_exposed`: the same row as `light_20x`, but its cameras expose before they clip
+    (``Lighting.exposes_first``), so the ripe berries keep their colour in both cameras."""
+    import cv2
+
+    from sim.backend import make_sim_backend
+    from sim.config import get_scene
+
+    saturation = {}
+    for name in ("light_20x", "light_20x_exposed"):
+        backend, world = make_sim_backend(get_scene(name), seed=2)
+        try:
+            layout = world.truth.layout
+            ripe = [body for body, berry in world.truth.berry_bodies.items() if layout.berry(berry).ripe]
+            frame, result = backend.base_camera.capture_with_render()
+            tip, tip_result = backend.tip_camera.latest_with_render()
+            values = []
+            for image, body in ((frame.color, result.body), (tip.image, tip_result.body)):
+                mask = np.isin(body, ripe)
+                assert mask.sum() > 200
+                values.append(float(np.median(cv2.cvtColor(image, cv2.COLOR_RGB2HSV)[..., 1][mask])))
+            saturation[name] = values
+        finally:
+            world.close()
+    for clipped, exposed in zip(saturation["light_20x"], saturation["light_20x_exposed"], strict=True):
+        assert exposed > clipped + 40, saturation
