@@ -94,6 +94,12 @@ def train(
             min=0.0, help="Weigh each box's centre error by this many cells over its size (0.5-4x; 0: all alike)."
         ),
     ] = 0.0,
+    ema: Annotated[
+        float,
+        typer.Option(
+            min=0.0, max=0.99999, help="Write a moving average of the weights over the steps with this decay (0: off)."
+        ),
+    ] = 0.0,
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
     from perception.train import TrainConfig
@@ -119,6 +125,7 @@ def train(
         arch=arch,
         box_iou_weight=box_iou,
         offset_relative=offset_relative,
+        ema_decay=ema,
     )
     path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import random
@@ -47,6 +48,10 @@ class TrainConfig:
     """One of ``perception.model.ARCHITECTURES``; fine-tuning keeps the architecture of the ``init`` weights."""
     max_minutes: float | None = None
     """Stop (after a finished epoch, with a checkpoint) once this much wall time has passed."""
+    ema_decay: float = 0.0
+    """When above 0, the written weights are an exponential moving average of the weights over the steps (batch-norm
+    statistics included), its decay ramped up as ``min(decay, (1 + n) / (10 + n))`` after ``n`` steps; 0: the last
+    step's weights."""
 
 
 def _batch(samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
@@ -145,6 +150,9 @@ def train(
             print(f"resuming from {ckpt_path} at epoch {start_epoch}")
     elif init_state is not None:
         model.load_state_dict(init_state)
+    ema = _Ema(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    if ema is not None and ckpt_path.is_file():
+        ema.load(ckpt)
     t_start = time.monotonic()
     for epoch in range(start_epoch, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])
@@ -165,13 +173,15 @@ def train(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
+            if ema is not None:
+                ema.update(model)
             sums["loss"] += loss.item()
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v
             bar.set_postfix(loss=f"{sums['loss'] / (step + 1):.3f}", lr=f"{lr:.1e}")
         history.append({k: v / steps_per_epoch for k, v in sums.items()} | {"epoch": epoch + 1})
         save_weights(
-            model,
+            model if ema is None else ema.model,
             out,
             {
                 "arch": cfg.arch,
@@ -182,12 +192,43 @@ def train(
             },
         )
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                    "history": history}, ckpt_path)  # fmt: skip
+                    "history": history} | ({} if ema is None else ema.state()), ckpt_path)  # fmt: skip
         if cfg.max_minutes is not None and (time.monotonic() - t_start) / 60 > cfg.max_minutes:
             if progress:
                 print(f"stopping after epoch {epoch + 1}: {cfg.max_minutes} min budget spent (resume to continue)")
             break
     return out
+
+
+class _Ema:
+    """A moving average of a model's state, updated after every optimiser step (see ``TrainConfig.ema_decay``)."""
+
+    def __init__(self, model: BerryNet, decay: float) -> None:
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.decay = decay
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: BerryNet) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        live = model.state_dict()
+        for k, v in self.model.state_dict().items():
+            if v.is_floating_point():
+                v.mul_(d).add_(live[k].detach(), alpha=1 - d)
+            else:
+                v.copy_(live[k])
+
+    def state(self) -> dict:
+        return {"ema": self.model.state_dict(), "ema_updates": self.updates}
+
+    def load(self, ckpt: dict) -> None:
+        if "ema" not in ckpt:
+            raise ValueError("the checkpoint was written without --ema: resume it without --ema, or start afresh")
+        self.model.load_state_dict(ckpt["ema"])
+        self.updates = int(ckpt["ema_updates"])
 
 
 def save_weights(model: BerryNet, path: Path, meta: dict) -> None:

@@ -311,6 +311,42 @@ def test_train_runs_resumes_and_fine_tunes(tmp_path: Path) -> None:
     LearnedDetector(tuned).detect(np.zeros((240, 320, 3), np.uint8))
 
 
+def test_train_writes_the_moving_average_and_resumes_it(tmp_path: Path) -> None:
+    """Three images in a batch of three: one step an epoch, so the average after step n is, by its ramp,
+    d * (the average before) + (1 - d) * (the step's weights) with d = (1 + n) / (10 + n) below the decay."""
+    from perception.train import TrainConfig, load_weights, train
+
+    data = _yolo_folder(tmp_path / "data")
+    base = tmp_path / "base.pt"
+    train([data], base, TrainConfig(epochs=1, batch_size=3, input_size=(128, 96)), progress=False)
+    init = {k: v.float() for k, v in load_weights(base)[0].items()}
+    out = tmp_path / "ema.pt"
+    ckpt_path = out.with_suffix(".pt.ckpt")
+    before = init
+    for epochs in (1, 2):  # the second call resumes from the checkpoint, average included
+        cfg = TrainConfig(epochs=epochs, batch_size=3, input_size=(128, 96), ema_decay=0.5)
+        train([data], out, cfg, init=base, progress=False)
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        assert ckpt["ema_updates"] == epochs
+        d = (1 + epochs) / (10 + epochs)
+        written = load_weights(out)[0]
+        moved = 0.0
+        for k, v in ckpt["ema"].items():
+            if not v.is_floating_point() or k.endswith("num_batches_tracked"):
+                continue
+            expected = d * before[k] + (1 - d) * ckpt["model"][k]
+            assert torch.allclose(v, expected, atol=1e-6), k
+            assert torch.equal(written[k], v.half()), k
+            moved = max(moved, (ckpt["model"][k] - v).abs().max().item())
+        assert moved > 0  # the average trails the weights
+        before = {k: v.clone() for k, v in ckpt["ema"].items()}
+    plain = tmp_path / "plain.pt"
+    train([data], plain, TrainConfig(epochs=1, batch_size=3, input_size=(128, 96)), progress=False)
+    with pytest.raises(ValueError, match="without --ema"):
+        cfg = TrainConfig(epochs=2, batch_size=3, input_size=(128, 96), ema_decay=0.5)
+        train([data], plain, cfg, progress=False)
+
+
 def test_giou_loss_on_hand_made_boxes() -> None:
     from perception.train import giou_loss
 
