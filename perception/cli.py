@@ -127,7 +127,11 @@ def train(
         offset_relative=offset_relative,
         ema_decay=ema,
     )
-    path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
+    try:
+        path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
+    except ValueError as e:  # no images, or a checkpoint that does not match the flags: say so, no traceback
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(2) from None
     typer.echo(f"weights written to {path}")
     from perception.scores import ScoreCalibration, calibration_path
 

@@ -347,6 +347,17 @@ def test_train_writes_the_moving_average_and_resumes_it(tmp_path: Path) -> None:
         train([data], plain, cfg, progress=False)
 
 
+def test_train_command_says_what_is_wrong_without_a_traceback(tmp_path: Path) -> None:
+    from server.cli import app
+
+    (tmp_path / "empty" / "images").mkdir(parents=True)
+    result = CliRunner().invoke(
+        app, ["detector", "train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "w.pt")]
+    )
+    assert result.exit_code == 2 and "no images found" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "w.pt").exists()
+
+
 def test_giou_loss_on_hand_made_boxes() -> None:
     from perception.train import giou_loss
 
