@@ -127,11 +127,7 @@ def train(
         offset_relative=offset_relative,
         ema_decay=ema,
     )
-    try:
-        path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
-    except ValueError as e:  # no images, or a checkpoint that does not match the flags: say so, no traceback
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(2) from None
+    path = run(list(data), out, cfg, init=init, class_map=_class_map(ripe_classes, unripe_classes))
     typer.echo(f"weights written to {path}")
     from perception.scores import ScoreCalibration, calibration_path
 

@@ -21,6 +21,8 @@ app = typer.Typer(
     ),
     no_args_is_help=True,
     add_completion=False,
+    epilog="Bad input (a missing file, an empty folder) ends with its message and exit status 2; "
+    "DETECT2GRASP_TRACEBACK=1 shows the traceback.",
 )
 # `detector dataset` renders from the simulator, so it is attached here, on the floor that sees both.
 detector_app.command("dataset")(dataset_command)
@@ -118,5 +120,19 @@ def export_dataset(
     typer.echo(f"wrote {n_images} images with {n_boxes} boxes to {out}")
 
 
+TRACEBACK_ENV = "DETECT2GRASP_TRACEBACK"
+
+
 def main() -> None:
-    app()
+    """Run the command line; bad input (a missing file, an empty folder, a checkpoint that does not fit) ends with
+    its message and exit status 2 instead of a traceback, unless DETECT2GRASP_TRACEBACK=1."""
+    import os
+
+    try:
+        app()
+    except (FileNotFoundError, NotADirectoryError, ValueError) as e:
+        if os.environ.get(TRACEBACK_ENV) == "1":
+            raise
+        print(f"Error: {e}", file=sys.stderr)
+        print(f"(set {TRACEBACK_ENV}=1 to see where it was raised)", file=sys.stderr)
+        raise SystemExit(2) from None

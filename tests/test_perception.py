@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -347,15 +348,35 @@ def test_train_writes_the_moving_average_and_resumes_it(tmp_path: Path) -> None:
         train([data], plain, cfg, progress=False)
 
 
-def test_train_command_says_what_is_wrong_without_a_traceback(tmp_path: Path) -> None:
-    from server.cli import app
+@pytest.mark.parametrize("command", ["train", "eval", "missing weights"])
+def test_detector_commands_say_what_is_wrong_without_a_traceback(
+    command: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli import TRACEBACK_ENV, main
 
-    (tmp_path / "empty" / "images").mkdir(parents=True)
-    result = CliRunner().invoke(
-        app, ["detector", "train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "w.pt")]
-    )
-    assert result.exit_code == 2 and "no images found" in result.output and "Traceback" not in result.output
+    empty = tmp_path / "empty"
+    (empty / "images").mkdir(parents=True)
+    (empty / "labels").mkdir()
+    args = {
+        "train": (["train", "--data", str(empty), "--out", str(tmp_path / "w.pt")], "no images found"),
+        "eval": (["eval", "--images", str(empty / "images"), "--labels", str(empty / "labels")], "no images in"),
+        "missing weights": (
+            ["predict", "--images", str(empty / "images"), "--out", str(tmp_path / "p.jsonl"), "--weights",
+             str(tmp_path / "none.pt")],
+            "no detector weights at",
+        ),
+    }  # fmt: skip
+    argv, message = args[command]
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    monkeypatch.setattr(sys, "argv", ["detect2grasp", "detector", *argv])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and "Traceback" not in err
     assert not (tmp_path / "w.pt").exists()
+    monkeypatch.setenv(TRACEBACK_ENV, "1")  # asked for, the exception itself comes through
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        main()
 
 
 def test_giou_loss_on_hand_made_boxes() -> None:
