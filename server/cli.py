@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -126,8 +127,6 @@ TRACEBACK_ENV = "DETECT2GRASP_TRACEBACK"
 def main() -> None:
     """Run the command line; bad input (a missing file, an empty folder, a checkpoint that does not fit) ends with
     its message and exit status 2 instead of a traceback, unless DETECT2GRASP_TRACEBACK=1."""
-    import os
-
     try:
         app()
     except (FileNotFoundError, NotADirectoryError, ValueError) as e:

@@ -359,10 +359,11 @@ def render_view(
         bc = world.scene.base_camera
         K = Intrinsics.from_vertical_fov(bc.width_px, bc.height_px, math.radians(bc.vfov_deg))
         near, far = bc.near_m, bc.far_m
-    exposure = _side_stream(rng, 13)
     seen = lighting
-    if cfg.exposed_share > 0 and exposure.random() < cfg.exposed_share:
-        seen = replace(lighting, exposes_first=float(exposure.uniform(0.3, 1.0)))
+    if cfg.exposed_share > 0:
+        exposure = _side_stream(rng, 13)  # draws nothing from rng, so share 0 renders the same bytes
+        if exposure.random() < cfg.exposed_share:
+            seen = replace(lighting, exposes_first=float(exposure.uniform(0.3, 1.0)))
     result = render(world.client, T, K, near, far, seen)
     rgb = texture_foliage(result.rgb, np.isin(result.body, world_foliage(world)), rng)
     empty = result.body < 0
