@@ -232,7 +232,8 @@ def evaluate_cmd(
         Path | None,
         typer.Option(
             help="Also write DIR/misses.png (missed ripe fruit, largest first) and DIR/false_positives.png "
-            "(ripe boxes at the operating threshold on no fruit, highest score first): 40 crops each."
+            "(ripe boxes at the operating threshold on no fruit, highest score first): 40 crops each; and "
+            "DIR/small.png, 16 ripe fruit drawn at random under 8 px and 16 at 8-16 px, found or missed."
         ),
     ] = None,
     reliability: Annotated[
@@ -256,7 +257,8 @@ def evaluate_cmd(
     )  # fmt: skip
     _show_report(report, json_out)
     if gallery is not None:
-        typer.echo(f"error gallery: {gallery / 'misses.png'}, {gallery / 'false_positives.png'}")
+        shown = ", ".join(str(gallery / name) for name in ("misses.png", "false_positives.png", "small.png"))
+        typer.echo(f"error gallery: {shown}")
 
 
 @app.command()

@@ -199,9 +199,10 @@ def evaluate(
 ) -> EvalReport:
     """``ignore_dir``: YOLO files of ignore regions (fruit too hidden or small to label); a detection matching
     one and no label is neither a true nor a false positive, for ripe AP the ripe ones only. ``gallery_dir``: also
-    write pictures of the missed ripe fruit and the confident ripe boxes on no fruit there
-    (``perception.gallery``). ``reliability_png``: also draw the ripe boxes' reliability diagram there (score bins
-    against the share of boxes that match a ripe label, ``perception.gallery.write_reliability_diagram``).
+    write pictures of the missed ripe fruit, the confident ripe boxes on no fruit and a draw of the ripe fruit
+    under 16 px there (``perception.gallery``). ``reliability_png``: also draw the ripe boxes' reliability diagram
+    there (score bins against the share of boxes that match a ripe label,
+    ``perception.gallery.write_reliability_diagram``).
     ``visibility_dir``: the visible share of each label (``perception.data.VISIBILITY_DIR``), for the breakdown by
     occlusion."""
     for folder, what in ((ignore_dir, "ignore"), (visibility_dir, "visibility")):
@@ -267,11 +268,12 @@ def evaluate(
         stems = [k for k, v in image_size.items() if v == size]
         by_image[size] = _breakdown({k: ripe_preds[k] for k in stems}, {k: ripe_truth[k] for k in stems}, ripe_ignore)
     if gallery_dir is not None:
-        from perception.gallery import write_error_gallery
+        from perception.gallery import write_error_gallery, write_small_fruit_sheet
 
         any_box = {k: np.concatenate([all_truth[k], all_ignore[k]]) for k in all_truth}
         by_stem = {p.stem: p for p in paths}
         write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
+        write_small_fruit_sheet(gallery_dir / "small.png", by_stem, ripe_truth, ripe_preds, operating_threshold)
     scores = _score_kind(detector)
     if reliability_png is not None:
         from perception.gallery import reliability_bins, write_reliability_diagram

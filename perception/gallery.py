@@ -27,15 +27,20 @@ def _best_iou(box: NDArray[np.float64], others: Boxes) -> float:
     return float(iou_matrix(box[None], others).max(initial=0.0)) if len(others) else 0.0
 
 
-def _tile(image: NDArray[np.uint8], box: NDArray[np.float64], caption: str, truth: Boxes, preds: Scored) -> NDArray:
-    """A square crop around ``box``, 2.4 times its size (at least 48 px), labels in green, ripe boxes in magenta."""
+def _tile(
+    image: NDArray[np.uint8], box: NDArray[np.float64], caption: str, truth: Boxes, preds: Scored,
+    pixels: bool = False,
+) -> NDArray:  # fmt: skip
+    """A square crop around ``box``, 2.4 times its size (at least 48 px), labels in green, ripe boxes in magenta.
+    ``pixels``: enlarge the camera's pixels as squares (nearest neighbour), not smoothed."""
     x1, y1, x2, y2 = box
     half = max(24.0, 1.2 * max(x2 - x1, y2 - y1))
     cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
     x0, y0 = cx - half, cy - half
     scale = TILE_PX / (2 * half)
     m = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float32)
-    tile = cv2.warpAffine(image, m, (TILE_PX, TILE_PX), flags=cv2.INTER_AREA, borderValue=(0, 0, 0))
+    flags = cv2.INTER_NEAREST if pixels else cv2.INTER_AREA
+    tile = cv2.warpAffine(image, m, (TILE_PX, TILE_PX), flags=flags, borderValue=(0, 0, 0))
 
     def draw(b: NDArray[np.float64], color: tuple[int, int, int], width: int) -> None:
         p1 = (int((b[0] - x0) * scale), int((b[1] - y0) * scale))
@@ -100,6 +105,45 @@ def write_error_gallery(
     _mosaic(miss_tiles, out_dir / "misses.png")
     _mosaic(false_tiles, out_dir / "false_positives.png")
     return {"misses": len(misses), "false_positives": len(false)}
+
+
+SMALL_BINS_PX = ((0.0, 8.0), (8.0, 16.0))
+"""The sizes the small-fruit sheet draws from (``perception.metrics.box_size_px``): the evaluation's two smallest
+bins."""
+
+
+def write_small_fruit_sheet(
+    path: Path, paths: dict[str, Path], ripe_truth: dict[str, Boxes], ripe_preds: dict[str, Scored],
+    threshold: float, per_bin: int = 16, seed: int = 0,
+) -> dict[str, tuple[int, int]]:  # fmt: skip
+    """Write ``path``: a seeded random draw of ``per_bin`` ripe labels from each of ``SMALL_BINS_PX``, for judging
+    by eye whether fruit that small should count. Each label is a pair of tiles, both with the camera's pixels
+    enlarged as squares: the crop as the camera saw it, nothing drawn on it, captioned with the size and "found"
+    (a ripe box at ``threshold`` matches it at IoU 0.5) or "missed"; then the same crop with that label alone
+    (green) and the ripe boxes at ``threshold`` (magenta). A bin's draw starts a new row. Returns, per bin ("A-B px"), how many of its labels
+    there are and how many of them are found."""
+    rng = np.random.default_rng(seed)
+    shown = {stem: [(s, b) for s, b in preds if s >= threshold] for stem, preds in ripe_preds.items()}
+    tiles: list[NDArray] = []
+    counts: dict[str, tuple[int, int]] = {}
+    for lo, hi in SMALL_BINS_PX:
+        picks: list[tuple[str, NDArray[np.float64], bool]] = []
+        for stem in sorted(ripe_truth):
+            pred_boxes = np.array([b for _, b in shown.get(stem, [])]).reshape(-1, 4)
+            for t in ripe_truth[stem]:
+                if lo <= box_size_px(t)[0] < hi:
+                    picks.append((stem, t, _best_iou(t, pred_boxes) >= MISS_IOU))
+        counts[f"{lo:.0f}-{hi:.0f} px"] = (len(picks), sum(found for _, _, found in picks))
+        chosen = sorted(rng.choice(len(picks), size=min(per_bin, len(picks)), replace=False)) if picks else []
+        for i in chosen:
+            stem, t, found = picks[i]
+            rgb = read_rgb(paths[stem])
+            caption = f"{box_size_px(t)[0]:.1f}px {'found' if found else 'missed'}"
+            tiles.append(_tile(rgb, t, caption, np.zeros((0, 4)), [], pixels=True))
+            tiles.append(_tile(rgb, t, "", t[None], shown.get(stem, []), pixels=True))
+        tiles.extend([np.zeros((TILE_PX, TILE_PX, 3), np.uint8)] * (-len(tiles) % COLUMNS))
+    _mosaic(tiles, path)
+    return counts
 
 
 RELIABILITY_BINS = 10

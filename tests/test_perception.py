@@ -690,6 +690,39 @@ def test_eval_gallery_shows_the_missed_fruit_and_the_boxes_on_no_fruit(tmp_path:
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "error gallery" in result.output and (tmp_path / "g3" / "false_positives.png").is_file()
+    assert (tmp_path / "g3" / "small.png").is_file()
+
+
+def test_small_fruit_sheet_draws_each_small_size_in_rows_of_its_own(tmp_path: Path) -> None:
+    """Three ripe labels of about 5, 12 and 24 px; a ripe box at the threshold on the 12 px one, another under it
+    on the 5 px one. The sheet shows the first two only, each bin in a row of its own, each label as a bare
+    crop then one with its boxes; only the 12 px one counts as found."""
+    from perception.gallery import COLUMNS, TILE_PX, write_small_fruit_sheet
+
+    image = np.full((120, 160, 3), 90, np.uint8)
+    truth = np.array([[20.0, 20, 25, 25], [60, 20, 72, 32], [100, 40, 124, 64]])
+    for x1, y1, x2, y2 in truth:
+        cv2.circle(image, (int((x1 + x2) / 2), int((y1 + y2) / 2)), int((x2 - x1) / 2), (200, 30, 20), -1)
+    cv2.imwrite(str(tmp_path / "a.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    preds = {"a": [(0.9, np.array([60.0, 21, 72, 32])), (0.1, np.array([20.0, 20, 25, 25]))]}
+    sheet_path = tmp_path / "small.png"
+    counts = write_small_fruit_sheet(sheet_path, {"a": tmp_path / "a.png"}, {"a": truth}, preds, threshold=0.3)
+    assert counts == {"0-8 px": (1, 0), "8-16 px": (1, 1)}
+    sheet = cv2.cvtColor(cv2.imread(str(sheet_path)), cv2.COLOR_BGR2RGB)
+    assert sheet.shape == (2 * TILE_PX, COLUMNS * TILE_PX, 3)  # one row a bin
+
+    def drawn(tile: np.ndarray, full: tuple[bool, bool, bool]) -> int:
+        """How many pixels of ``tile`` have exactly the channels ``full`` says bright: green or magenta lines."""
+        return int(np.all((tile > 200) == np.array(full), axis=-1).sum())
+
+    for row in range(2):
+        bare, boxed, empty = (
+            sheet[row * TILE_PX : (row + 1) * TILE_PX, c * TILE_PX : (c + 1) * TILE_PX] for c in range(3)
+        )
+        assert drawn(bare, (False, True, False)) == 0 and drawn(boxed, (False, True, False)) > 0
+        assert empty.max() == 0
+        assert (drawn(boxed, (True, False, True)) > 0) == (row == 1)  # the box under the threshold is not drawn
+        assert (bare[..., 0] > 150).sum() > 0  # the berry itself, red, in the bare crop
 
 
 # ----------------------------------------------------------------------------- localisation
