@@ -7,12 +7,15 @@ import json
 import math
 import random
 import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from perception.data import Sample, augment, ignore_weights, load_dataset, make_targets
@@ -67,6 +70,25 @@ def _batch(samples: list[Sample], cfg: TrainConfig, rng: np.random.Generator) ->
         neg_weights.append(ignore_weights(ignore, cfg.input_size))
     x = torch.from_numpy(np.stack(imgs)).float().div_(255.0)
     return x, *(torch.from_numpy(np.stack(a)) for a in (heats, whs, offs, masks, neg_weights))
+
+
+def _batches(
+    samples: list[Sample], order: NDArray[np.int64], steps: int, cfg: TrainConfig, rng: np.random.Generator
+) -> Iterator[tuple[torch.Tensor, ...]]:
+    """The epoch's ``steps`` batches in ``order``, each built in a worker thread while the one before it trains.
+    One thread builds them in turn from the same ``rng``, so they are the very batches a plain loop would build;
+    augmentation is mostly OpenCV and NumPy, which let the training step run meanwhile."""
+
+    def build(step: int) -> tuple[torch.Tensor, ...]:
+        return _batch([samples[i] for i in order[step * cfg.batch_size : (step + 1) * cfg.batch_size]], cfg, rng)
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        ahead = pool.submit(build, 0) if steps else None
+        for step in range(steps):
+            assert ahead is not None
+            batch = ahead.result()
+            ahead = pool.submit(build, step + 1) if step + 1 < steps else None
+            yield batch
 
 
 def loss_terms(
@@ -159,15 +181,16 @@ def train(
         order = rng.permutation(len(samples))
         model.train()
         sums: dict[str, float] = {"loss": 0.0}  # and each term ``loss_terms`` reports
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress, unit="batch")
-        for step in bar:
+        bar = tqdm(
+            _batches(samples, order, steps_per_epoch, cfg, rng), total=steps_per_epoch,
+            desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress, unit="batch",
+        )  # fmt: skip
+        for step, batch in enumerate(bar):
             global_step = epoch * steps_per_epoch + step
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * global_step / total_steps))
             warm = min(1.0, (global_step + 1) / 100)
             for g in opt.param_groups:
                 g["lr"] = lr * warm
-            idx = order[step * cfg.batch_size : (step + 1) * cfg.batch_size]
-            batch = _batch([samples[i] for i in idx], cfg, rng)
             loss, terms = loss_terms(model, batch, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -312,6 +312,23 @@ def test_train_runs_resumes_and_fine_tunes(tmp_path: Path) -> None:
     LearnedDetector(tuned).detect(np.zeros((240, 320, 3), np.uint8))
 
 
+def test_train_builds_ahead_the_very_batches_a_plain_loop_builds(tmp_path: Path) -> None:
+    """Batches built in the worker thread, one step ahead, equal those of plain calls in order on the same seed."""
+    from perception.train import TrainConfig, _batch, _batches
+
+    samples = load_dataset(_yolo_folder(tmp_path / "data"))
+    cfg = TrainConfig(batch_size=1, input_size=(128, 96), zoom_prob=0.5, native_prob=0.5)
+    order = np.array([2, 0, 1])
+    rng = np.random.default_rng(7)
+    plain = [_batch([samples[i]], cfg, rng) for i in order]
+    ahead = list(_batches(samples, order, len(order), cfg, np.random.default_rng(7)))
+    assert len(ahead) == len(plain) == 3
+    for a, b in zip(ahead, plain, strict=True):
+        assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not torch.equal(ahead[0][0], ahead[1][0])  # three different crops
+    assert list(_batches(samples, order, 0, cfg, rng)) == []
+
+
 def test_train_writes_the_moving_average_and_resumes_it(tmp_path: Path) -> None:
     """Three images in a batch of three: one step an epoch, so the average after step n is, by its ramp,
     d * (the average before) + (1 - d) * (the step's weights) with d = (1 + n) / (10 + n) below the decay."""
