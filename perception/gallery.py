@@ -120,8 +120,8 @@ def write_small_fruit_sheet(
     by eye whether fruit that small should count. Each label is a pair of tiles, both with the camera's pixels
     enlarged as squares: the crop as the camera saw it, nothing drawn on it, captioned with the size and "found"
     (a ripe box at ``threshold`` matches it at IoU 0.5) or "missed"; then the same crop with that label alone
-    (green) and the ripe boxes at ``threshold`` (magenta). A bin's draw starts a new row. Returns, per bin ("A-B px"), how many of its labels
-    there are and how many of them are found."""
+    (green) and the ripe boxes at ``threshold`` (magenta). A bin's draw starts a new row. Returns, per bin
+    ("A-B px"), how many of its labels there are and how many of them are found."""
     rng = np.random.default_rng(seed)
     shown = {stem: [(s, b) for s, b in preds if s >= threshold] for stem, preds in ripe_preds.items()}
     tiles: list[NDArray] = []
