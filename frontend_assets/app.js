@@ -25,7 +25,7 @@ function renderBerries(berries) {
     const tr = document.createElement("tr");
     tr.dataset.berry = b.id;
     if (b.state === "selected") tr.className = "selected";
-    tr.innerHTML = `<td>${b.id}</td><td>${fmt(b.confidence)}</td><td>${b.ripe ? "yes" : "no"}</td>` +
+    tr.innerHTML = `<td>${b.id}</td><td>${fmt(b.confidence)}</td><td>${b.n_views ?? "–"}</td><td>${b.ripe ? "yes" : "no"}</td>` +
       `<td class="s-${b.state}">${b.state}</td><td><button class="small" data-focus="${b.id}" title="Point the 3D view at it">view</button></td>`;
     tr.addEventListener("click", (e) => {
       if (e.target.dataset.focus) { api("POST", "/api/view/focus", { berry_id: b.id }); return; }

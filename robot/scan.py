@@ -2,8 +2,10 @@
 
 Each view's detections are localised with the aligned depth (perception/localize.py) and put in a
 ``BerryMap``: a detection within ``merge_distance_m`` of a known berry updates it (inverse-variance mean
-of the positions, a noisy-or of the scores, a score-weighted vote on ripeness); anything else is a new
+of the positions, the best of the scores, a score-weighted vote on ripeness); anything else is a new
 berry with the next id. Ids are stable for the life of the map, so an operator's choice stays valid.
+The best score, not a noisy-or: the views of one berry see the same fruit from nearby, so their scores
+are not independent chances, and multiplying them out made two views at 0.7 read 0.91.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class BerryEstimate:
     id: str
     p_base_m: FloatArray
     confidence: float
+    """The best score among the detections merged into this berry (with calibrated scores: the chance, by the
+    surest view, that the berry is a fruit)."""
     ripe: bool
     sigma_m: float
     radius_m: float
@@ -107,7 +111,7 @@ class BerryMap:
             nearest.p_base_m = (w_old * nearest.p_base_m + w_new * p) / (w_old + w_new)
             nearest.sigma_m = float(np.sqrt(1.0 / (w_old + w_new)))
             nearest.radius_m = (nearest.radius_m * nearest.n_views + radius_m) / (nearest.n_views + 1)
-            nearest.confidence = 1.0 - (1.0 - nearest.confidence) * (1.0 - score)
+            nearest.confidence = max(nearest.confidence, score)
             nearest.ripe_votes += vote
             nearest.ripe = nearest.ripe_votes > 0
             nearest.n_views += 1

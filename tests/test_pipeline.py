@@ -32,6 +32,26 @@ def states_of(events: list[Event]) -> list[str]:
     return [e.data["state"] for e in events if e.kind == "state"]
 
 
+def test_berry_map_merges_views_keeping_the_best_score_and_counting_the_views() -> None:
+    """Three views of one berry (scores 0.6, 0.7, 0.5; a noisy-or would read 0.94) and one of a neighbour 2 cm off:
+    the berry keeps its id, the inverse-variance mean of its positions, its best score and a count of 3 views."""
+    from robot.scan import BerryMap
+
+    berries = BerryMap()
+    p = np.array([0.05, 0.48, 0.55])
+    first = berries.add(p, 0.004, 0.6, True, 0.012)
+    berries.add(p + np.array([0.004, 0, 0]), 0.002, 0.7, True, 0.012)
+    merged = berries.add(p - np.array([0.002, 0, 0]), 0.004, 0.5, False, 0.012)
+    neighbour = berries.add(p + np.array([0.0, 0.02, 0]), 0.004, 0.9, True, 0.012)
+    assert merged is first and merged.id == "b1" and neighbour.id == "b2" and len(berries) == 2
+    assert merged.confidence == pytest.approx(0.7) and merged.n_views == 3
+    assert merged.ripe  # votes 0.6 + 0.7 - 0.5
+    weights = np.array([1 / 0.004**2, 1 / 0.002**2, 1 / 0.004**2])
+    xs = np.array([0.05, 0.054, 0.048])
+    assert merged.p_base_m[0] == pytest.approx(float((weights * xs).sum() / weights.sum()))
+    assert neighbour.confidence == pytest.approx(0.9) and neighbour.n_views == 1
+
+
 def test_table_covers_every_state_and_failed_is_reachable_from_every_working_state() -> None:
     assert set(TRANSITIONS) == set(State)
     for s in State:
