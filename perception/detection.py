@@ -85,14 +85,21 @@ def input_size_for(width_px: int, height_px: int, max_side_px: int = 640, multip
     return w, h
 
 
+def letterbox_geometry(width_px: int, height_px: int, size: tuple[int, int]) -> Letterbox:
+    """How ``letterbox`` fits an image of this size into ``size`` (w, h), without the pixels."""
+    W, H = size
+    scale = min(W / width_px, H / height_px)
+    nw, nh = round(width_px * scale), round(height_px * scale)
+    return Letterbox(scale, float((W - nw) // 2), float((H - nh) // 2), W, H)
+
+
 def letterbox(image: NDArray[np.uint8], size: tuple[int, int], fill: int = 114) -> tuple[NDArray[np.uint8], Letterbox]:
     """Scale ``image`` to fit ``size`` (w, h) keeping its aspect ratio, centred on a grey canvas."""
     h, w = image.shape[:2]
-    W, H = size
-    scale = min(W / w, H / h)
-    nw, nh = round(w * scale), round(h * scale)
+    box = letterbox_geometry(w, h, size)
+    nw, nh = round(w * box.scale), round(h * box.scale)
     resized = image if (nw, nh) == (w, h) else cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    pad_x, pad_y = (W - nw) // 2, (H - nh) // 2
-    canvas = np.full((H, W, 3), fill, dtype=np.uint8)
+    pad_x, pad_y = int(box.pad_x_px), int(box.pad_y_px)
+    canvas = np.full((box.input_height_px, box.input_width_px, 3), fill, dtype=np.uint8)
     canvas[pad_y : pad_y + nh, pad_x : pad_x + nw] = resized
-    return canvas, Letterbox(scale, float(pad_x), float(pad_y), W, H)
+    return canvas, box

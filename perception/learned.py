@@ -10,8 +10,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from perception.detection import LABELS, Detection, input_size_for, letterbox
-from perception.metrics import box_size_px
+from perception.detection import LABELS, Detection, Letterbox, input_size_for, letterbox, letterbox_geometry
 from perception.model import decode, fold_batchnorm, model_for
 from perception.scores import ScoreCalibration, calibration_path
 from perception.train import load_weights
@@ -142,8 +141,8 @@ class LearnedDetector:
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
         labels = [LABELS[int(c)] for c in out[:, 5]]
         scores = out[:, 4].astype(float)
-        if self.calibration is not None:  # sizes as the network saw them
-            scores = self.calibration.apply(scores, box_size_px(boxes) * box.scale, labels)
+        if self.calibration is not None:
+            scores = self.calibration.apply(scores, boxes, labels, (w, h), box)
         return [
             Detection(float(b[0]), float(b[1]), float(b[2]), float(b[3]), float(s), label)
             for b, s, label in zip(boxes, scores, labels, strict=True)
@@ -162,7 +161,6 @@ class LearnedDetector:
         """The threshold the evaluation asks for to rank every box down to a peak of 0.05 (``RAW_SCORE_FLOOR``)."""
         return 0.0 if self.calibration is not None else RAW_SCORE_FLOOR
 
-    def input_scale(self, width_px: int, height_px: int) -> float:
-        """Network input pixels per image pixel for an image of this size."""
-        W, H = input_size_for(width_px, height_px, self.max_side_px)
-        return min(W / width_px, H / height_px)
+    def input_letterbox(self, width_px: int, height_px: int) -> Letterbox:
+        """How an image of this size is letterboxed into the network's input."""
+        return letterbox_geometry(width_px, height_px, input_size_for(width_px, height_px, self.max_side_px))

@@ -11,43 +11,102 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from perception.detection import Letterbox
 from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
 from perception.scores import (
     FEATURES,
+    FEATURES_V1,
+    TERMS,
     ScoreCalibration,
+    box_terms,
     calibration_path,
-    features,
+    feature_matrix,
     fit_logistic,
     weights_digest,
 )
 
+TIP = Letterbox(1.0, 0.0, 8.0, 320, 256)
+"""A 320x240 frame in its 320x256 input: a small input."""
+BASE = Letterbox(1.0, 0.0, 0.0, 640, 480)
+
+
+def _square(size: float, x: float = 100.0, y: float = 100.0) -> list[float]:
+    return [x, y, x + size, y + size]
+
+
+def test_box_terms_and_the_features_built_from_them() -> None:
+    boxes = np.array([_square(20.0), [0.0, 50, 10, 90], [300, 220, 320, 240]])
+    terms = box_terms(np.array([0.5, 0.8, 0.2]), boxes, (320, 240), TIP)
+    assert set(terms) == set(TERMS)
+    assert terms["logit(score)"] == pytest.approx([0.0, np.log(4.0), -np.log(4.0)])
+    assert terms["log(size)"] == pytest.approx(np.log([20.0, 20.0, 20.0]))
+    assert list(terms["small input"]) == [1.0, 1.0, 1.0]
+    assert terms["|log(aspect)|"] == pytest.approx([0.0, np.log(4.0), 0.0])  # 10 px wide, 40 tall
+    assert list(terms["at edge"]) == [0.0, 1.0, 1.0]  # the left edge; the bottom-right corner
+    assert list(box_terms(np.array([0.5]), boxes[:1], (640, 480), BASE)["small input"]) == [0.0]
+    halved = Letterbox(0.5, 0.0, 0.0, 640, 480)  # a 1280x960 photo: sizes as the network saw them
+    assert box_terms(np.array([0.5]), boxes[:1], (1280, 960), halved)["log(size)"] == pytest.approx([np.log(10.0)])
+    x = feature_matrix(FEATURES, terms)
+    assert x.shape == (3, len(FEATURES)) == (3, 19) and list(x[:, 0]) == [1.0, 1.0, 1.0]
+    column = {name: x[:, i] for i, name in enumerate(FEATURES)}
+    assert column["logit(score) * log(size)"] == pytest.approx(terms["logit(score)"] * terms["log(size)"])
+    assert column["log(size)^2"] == pytest.approx(terms["log(size)"] ** 2)
+    assert "small input^2" not in column and "at edge^2" not in column  # a 0-or-1 term squared is itself
+    with pytest.raises(ValueError, match="unknown calibration feature"):
+        feature_matrix(["1", "log(colour)"], terms)
+
 
 def test_the_fit_recovers_the_coefficients_that_drew_the_outcomes() -> None:
     rng = np.random.default_rng(0)
-    scores, sizes = rng.uniform(0.05, 0.95, 40_000), np.exp(rng.uniform(np.log(4), np.log(200), 40_000))
+    n = 40_000
+    scores, sizes = rng.uniform(0.05, 0.95, n), np.exp(rng.uniform(np.log(4), np.log(200), n))
+    terms = {"logit(score)": np.log(scores / (1 - scores)), "log(size)": np.log(sizes)}
     truth = np.array([-3.0, 1.5, 1.2, 0.3, -0.1])
-    x = features(scores, sizes)
+    x = feature_matrix(FEATURES_V1, terms)
     correct = rng.random(len(x)) < 1 / (1 + np.exp(-x @ truth))
     assert fit_logistic(x, correct) == pytest.approx(truth, abs=0.12)
 
 
 def test_apply_save_and_load(tmp_path: Path) -> None:
-    cal = ScoreCalibration({"ripe": [-4.9, 1.5, 2.5, 0.5, -0.26]}, {"weights": "x.pt"})
+    """A calibration of the first format (the peak and the size alone) applies as it was fitted, and saves and
+    loads with its features; one that names a feature nobody computes does not load."""
+    cal = ScoreCalibration({"ripe": [-4.9, 1.5, 2.5, 0.5, -0.26]}, {"weights": "x.pt"}, FEATURES_V1)
     scores = np.array([0.5, 0.5, 0.5, 0.2, 0.8])
-    sizes = np.array([5.0, 20.0, 60.0, 20.0, 20.0])
-    out = cal.apply(scores, sizes, ["ripe", "ripe", "ripe", "ripe", "unripe"])
+    boxes = np.array([_square(5.0), _square(20.0), _square(60.0), _square(20.0), _square(20.0)])
+    out = cal.apply(scores, boxes, ["ripe", "ripe", "ripe", "ripe", "unripe"], (640, 480), BASE)
     assert out[0] < out[1] < out[2]  # at one peak, larger boxes are likelier right
     assert out[3] < out[1]  # at one size, higher peaks are
     assert out[4] == 0.8  # a label without coefficients keeps its raw score
+    logit = np.array([-4.9, 1.5, 2.5, 0.5, -0.26]) @ [1, 0, np.log(20), 0, np.log(20) ** 2]  # a peak of 0.5: logit 0
+    assert out[1] == pytest.approx(1 / (1 + np.exp(-logit)))
     path = tmp_path / "c.calibration.json"
     cal.save(path)
     assert ScoreCalibration.load(path) == cal
     body = json.loads(path.read_text())
+    body["features"] = ["1", "logit(score)", "log(size)", "logit(score) * log(size)", "log(colour)"]
+    path.write_text(json.dumps(body))
+    with pytest.raises(ValueError, match="unknown calibration feature 'log\\(colour\\)'"):
+        ScoreCalibration.load(path)
     body["features"] = ["1", "logit(score)"]
     path.write_text(json.dumps(body))
-    with pytest.raises(ValueError, match="features"):
+    with pytest.raises(ValueError, match="5 coefficients for 2 features"):
         ScoreCalibration.load(path)
     assert calibration_path(Path("w/berrynet.pt")) == Path("w/berrynet.calibration.json")
+
+
+def test_the_new_terms_tell_a_tip_view_and_a_sliver_at_the_edge_apart() -> None:
+    """With a weight on "small input" and one on "at edge", the same peak and size score lower in a tip frame and
+    lower again for a box against the frame's edge."""
+    w = [0.0] * len(FEATURES)
+    w[FEATURES.index("logit(score)")] = 1.0
+    w[FEATURES.index("small input")] = -0.5
+    w[FEATURES.index("at edge")] = -1.0
+    cal = ScoreCalibration({"ripe": w})
+    boxes = np.array([_square(20.0), _square(20.0, x=0.0)])
+    base = cal.apply(np.array([0.5, 0.5]), boxes, ["ripe", "ripe"], (640, 480), BASE)
+    tip = cal.apply(np.array([0.5, 0.5]), boxes, ["ripe", "ripe"], (320, 240), TIP)
+    assert base[0] == pytest.approx(0.5) and tip[0] == pytest.approx(1 / (1 + np.exp(0.5)))
+    assert tip[1] == pytest.approx(1 / (1 + np.exp(1.5))) and base[1] == pytest.approx(1 / (1 + np.exp(1.0)))
 
 
 def test_the_detector_scores_with_the_calibration_beside_its_weights(tmp_path: Path) -> None:
@@ -97,7 +156,9 @@ def test_calibrate_command_fits_on_rendered_images(tmp_path: Path) -> None:
     cal = ScoreCalibration.load(out)
     assert "ripe" in cal.coefficients and cal.fitted_on["images"] == 24
     # A larger box at the same peak is likelier right, as on the shipped calibration's 600 renders.
-    small, large = cal.apply(np.array([0.5, 0.5]), np.array([6.0, 40.0]), ["ripe", "ripe"])
+    assert cal.features == FEATURES
+    boxes = np.array([_square(6.0), _square(40.0)])
+    small, large = cal.apply(np.array([0.5, 0.5]), boxes, ["ripe", "ripe"], (640, 480), BASE)
     assert large > small
 
 
