@@ -50,7 +50,7 @@ FEATURES = (
     ),
 )
 """Inputs of the logistic model that ``detect2grasp detector calibrate`` fits: a constant, the terms, and every
-product of two of them (19 in all). Measured on the default weights (fitted on seeds 905 / 906): ripe AP50 0.840
+product of two of them (19 in all). Measured on the default weights (fitted on seeds 905 / 906): ripe AP50 0.839
 on the mean of the eleven held-out render sets, against 0.833 with ``FEATURES_V1``."""
 FEATURES_V1 = ("1", "logit(score)", "log(size)", "logit(score) * log(size)", "log(size)^2")
 """The first format's features: the peak and the box's size alone."""
