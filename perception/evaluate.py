@@ -273,7 +273,10 @@ def evaluate(
         any_box = {k: np.concatenate([all_truth[k], all_ignore[k]]) for k in all_truth}
         by_stem = {p.stem: p for p in paths}
         write_error_gallery(gallery_dir, by_stem, ripe_truth, any_box, ripe_preds, operating_threshold)
-        write_small_fruit_sheet(gallery_dir / "small.png", by_stem, ripe_truth, ripe_preds, operating_threshold)
+        smallest = list(SIZE_BINS_PX.values())[:2]
+        write_small_fruit_sheet(
+            gallery_dir / "small.png", by_stem, ripe_truth, ripe_preds, operating_threshold, smallest
+        )
     scores = _score_kind(detector)
     if reliability_png is not None:
         from perception.gallery import reliability_bins, write_reliability_diagram

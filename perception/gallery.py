@@ -3,6 +3,7 @@ boxes on no fruit, as tiled crops, for people who would rather look than read co
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -10,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.data import read_rgb
-from perception.metrics import box_size_px, iou_matrix
+from perception.metrics import SizeRange, box_size_px, iou_matrix
 
 TILE_PX = 160
 COLUMNS = 8
@@ -107,39 +108,40 @@ def write_error_gallery(
     return {"misses": len(misses), "false_positives": len(false)}
 
 
-SMALL_BINS_PX = ((0.0, 8.0), (8.0, 16.0))
-"""The sizes the small-fruit sheet draws from (``perception.metrics.box_size_px``): the evaluation's two smallest
-bins."""
-
-
 def write_small_fruit_sheet(
     path: Path, paths: dict[str, Path], ripe_truth: dict[str, Boxes], ripe_preds: dict[str, Scored],
-    threshold: float, per_bin: int = 16, seed: int = 0,
+    threshold: float, bins: Sequence[SizeRange], per_bin: int = 16, seed: int = 0,
 ) -> dict[str, tuple[int, int]]:  # fmt: skip
-    """Write ``path``: a seeded random draw of ``per_bin`` ripe labels from each of ``SMALL_BINS_PX``, for judging
-    by eye whether fruit that small should count. Each label is a pair of tiles, both with the camera's pixels
-    enlarged as squares: the crop as the camera saw it, nothing drawn on it, captioned with the size and "found"
-    (a ripe box at ``threshold`` matches it at IoU 0.5) or "missed"; then the same crop with that label alone
-    (green) and the ripe boxes at ``threshold`` (magenta). A bin's draw starts a new row. Returns, per bin
-    ("A-B px"), how many of its labels there are and how many of them are found."""
+    """Write ``path``: a seeded random draw of ``per_bin`` ripe labels from each size range of ``bins``
+    (``perception.metrics.box_size_px``; the evaluation passes its two smallest), for judging by eye whether fruit
+    that small should count. Each label is a pair of tiles, both with the camera's pixels enlarged as squares: the
+    crop as the camera saw it, nothing drawn on it, captioned with the size and "found" (a ripe box at ``threshold``
+    matches it at IoU 0.5) or "missed"; then the same crop with that label alone (green) and the ripe boxes at
+    ``threshold`` (magenta). A bin's draw starts a new row. Returns, per bin ("A-B px"), how many of its labels
+    there are and how many of them are found."""
     rng = np.random.default_rng(seed)
     shown = {stem: [(s, b) for s, b in preds if s >= threshold] for stem, preds in ripe_preds.items()}
+    labels: list[tuple[str, NDArray[np.float64], float, bool]] = []  # stem, box, size, found
+    for stem in sorted(ripe_truth):
+        truth = ripe_truth[stem]
+        pred_boxes = np.array([b for _, b in shown.get(stem, [])]).reshape(-1, 4)
+        best = iou_matrix(truth, pred_boxes).max(axis=1) if len(truth) and len(pred_boxes) else np.zeros(len(truth))
+        labels += [
+            (stem, t, float(size), bool(iou >= MISS_IOU))
+            for t, size, iou in zip(truth, box_size_px(truth), best, strict=True)
+        ]
     tiles: list[NDArray] = []
     counts: dict[str, tuple[int, int]] = {}
-    for lo, hi in SMALL_BINS_PX:
-        picks: list[tuple[str, NDArray[np.float64], bool]] = []
-        for stem in sorted(ripe_truth):
-            pred_boxes = np.array([b for _, b in shown.get(stem, [])]).reshape(-1, 4)
-            for t in ripe_truth[stem]:
-                if lo <= box_size_px(t)[0] < hi:
-                    picks.append((stem, t, _best_iou(t, pred_boxes) >= MISS_IOU))
-        counts[f"{lo:.0f}-{hi:.0f} px"] = (len(picks), sum(found for _, _, found in picks))
+    for lo, hi in bins:
+        picks = [label for label in labels if lo <= label[2] < hi]
+        counts[f"{lo:.0f}-{hi:.0f} px"] = (len(picks), sum(found for *_, found in picks))
         chosen = sorted(rng.choice(len(picks), size=min(per_bin, len(picks)), replace=False)) if picks else []
         for i in chosen:
-            stem, t, found = picks[i]
+            stem, t, size, found = picks[i]
             rgb = read_rgb(paths[stem])
-            caption = f"{box_size_px(t)[0]:.1f}px {'found' if found else 'missed'}"
-            tiles.append(_tile(rgb, t, caption, np.zeros((0, 4)), [], pixels=True))
+            tiles.append(
+                _tile(rgb, t, f"{size:.1f}px {'found' if found else 'missed'}", np.zeros((0, 4)), [], pixels=True)
+            )
             tiles.append(_tile(rgb, t, "", t[None], shown.get(stem, []), pixels=True))
         tiles.extend([np.zeros((TILE_PX, TILE_PX, 3), np.uint8)] * (-len(tiles) % COLUMNS))
     _mosaic(tiles, path)

@@ -723,7 +723,8 @@ def test_small_fruit_sheet_draws_each_small_size_in_rows_of_its_own(tmp_path: Pa
     cv2.imwrite(str(tmp_path / "a.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     preds = {"a": [(0.9, np.array([60.0, 21, 72, 32])), (0.1, np.array([20.0, 20, 25, 25]))]}
     sheet_path = tmp_path / "small.png"
-    counts = write_small_fruit_sheet(sheet_path, {"a": tmp_path / "a.png"}, {"a": truth}, preds, threshold=0.3)
+    bins = [(0.0, 8.0), (8.0, 16.0)]  # the evaluation's two smallest
+    counts = write_small_fruit_sheet(sheet_path, {"a": tmp_path / "a.png"}, {"a": truth}, preds, 0.3, bins)
     assert counts == {"0-8 px": (1, 0), "8-16 px": (1, 1)}
     sheet = cv2.cvtColor(cv2.imread(str(sheet_path)), cv2.COLOR_BGR2RGB)
     assert sheet.shape == (2 * TILE_PX, COLUMNS * TILE_PX, 3)  # one row a bin
