@@ -99,12 +99,23 @@ def model_for(meta: dict) -> BerryNet:
     return build_model(meta.get("arch", "small"))
 
 
+def local_maxima(x: torch.Tensor) -> torch.Tensor:
+    """Each cell's maximum over its 3x3 neighbourhood (cells beyond the edge left out): what
+    ``F.max_pool2d(x, 3, 1, 1)`` gives, as two passes of shifted maxima. The same values; on this CPU 10 to 20
+    times faster than torch's pooling for a heatmap (0.04 against 0.38 ms at 80x60 cells, 0.07 against 1.55 at
+    160x120, channels-last as the frozen graph returns it)."""
+    row = F.pad(x, (1, 1, 0, 0), value=float("-inf"))
+    row = torch.maximum(torch.maximum(row[..., :-2], row[..., 2:]), x)
+    col = F.pad(row, (0, 0, 1, 1), value=float("-inf"))
+    return torch.maximum(torch.maximum(col[..., :-2, :], col[..., 2:, :]), row)
+
+
 def decode(
     heat_logits: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, threshold: float, top_k: int = 100
 ) -> list[torch.Tensor]:
     """Per image, a (N, 6) tensor of x1, y1, x2, y2 (input pixels), score, class."""
     heat = torch.sigmoid(heat_logits)
-    peaks = (heat == F.max_pool2d(heat, 3, 1, 1)) & (heat >= threshold)
+    peaks = (heat == local_maxima(heat)) & (heat >= threshold)
     out = []
     B, _, H, W = heat.shape
     for b in range(B):

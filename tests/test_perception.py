@@ -23,7 +23,7 @@ from perception.detection import Detection, input_size_for, letterbox
 from perception.learned import LearnedDetector
 from perception.localize import LocalizationFailure, localize, uncut_center_px
 from perception.metrics import average_precision, bootstrap_ap, iou_matrix, precision_recall
-from perception.model import STRIDE, BerryNet, decode, focal_loss, fold_batchnorm
+from perception.model import STRIDE, BerryNet, decode, focal_loss, fold_batchnorm, local_maxima
 from perception.train import save_weights
 
 
@@ -123,6 +123,16 @@ def test_targets_and_decode_agree() -> None:
     for box, cls in zip(boxes, classes, strict=True):
         row = out[out[:, 5] == cls][0]
         np.testing.assert_allclose(row[:4], box, atol=1e-3)
+
+
+@pytest.mark.parametrize("shape", [(1, 2, 60, 80), (2, 2, 120, 160), (1, 2, 1, 1), (1, 1, 7, 2)])
+def test_local_maxima_match_torch_pooling(shape: tuple[int, int, int, int]) -> None:
+    """The decoder's 3x3 maxima are torch's max pooling value for value, plateaus and edges included, in either
+    memory layout (the frozen graph returns channels-last heatmaps)."""
+    x = torch.randn(shape, generator=torch.Generator().manual_seed(sum(shape))).mul_(3).round_()  # many ties
+    for layout in (torch.contiguous_format, torch.channels_last):
+        heat = torch.sigmoid(x).contiguous(memory_format=layout)
+        assert torch.equal(local_maxima(heat), torch.nn.functional.max_pool2d(heat, 3, 1, 1))
 
 
 def test_box_targets_around_the_centre_decode_the_same_box() -> None:
