@@ -24,8 +24,12 @@ Boxes = NDArray[np.float64]
 Scored = list[tuple[float, NDArray[np.float64]]]
 
 
-def _best_iou(box: NDArray[np.float64], others: Boxes) -> float:
-    return float(iou_matrix(box[None], others).max(initial=0.0)) if len(others) else 0.0
+def _best_ious(boxes: Boxes, others: Boxes) -> NDArray[np.float64]:
+    """Each box's best IoU with any of ``others`` (0 where there are none)."""
+    boxes, others = np.asarray(boxes, float).reshape(-1, 4), np.asarray(others, float).reshape(-1, 4)
+    if not len(boxes) or not len(others):
+        return np.zeros(len(boxes))
+    return np.asarray(iou_matrix(boxes, others).max(axis=1), float)
 
 
 def _tile(
@@ -79,12 +83,11 @@ def write_error_gallery(
     for stem, truth in ripe_truth.items():
         kept = shown[stem]
         pred_boxes = np.array([b for _, b in kept]).reshape(-1, 4)
-        for t in truth:
-            best = _best_iou(t, pred_boxes)
+        for t, best in zip(truth, _best_ious(truth, pred_boxes), strict=True):
             if best < MISS_IOU:
-                misses.append((float(box_size_px(t)[0]), stem, t, best))
-        for s, b in kept:
-            if _best_iou(b, any_box[stem]) < NO_FRUIT_IOU:
+                misses.append((float(box_size_px(t)[0]), stem, t, float(best)))
+        for (s, b), best in zip(kept, _best_ious(pred_boxes, any_box[stem]), strict=True):
+            if best < NO_FRUIT_IOU:
                 false.append((s, stem, b))
     misses.sort(key=lambda m: -m[0])
     false.sort(key=lambda f: -f[0])
@@ -124,8 +127,7 @@ def write_small_fruit_sheet(
     labels: list[tuple[str, NDArray[np.float64], float, bool]] = []  # stem, box, size, found
     for stem in sorted(ripe_truth):
         truth = ripe_truth[stem]
-        pred_boxes = np.array([b for _, b in shown.get(stem, [])]).reshape(-1, 4)
-        best = iou_matrix(truth, pred_boxes).max(axis=1) if len(truth) and len(pred_boxes) else np.zeros(len(truth))
+        best = _best_ious(truth, np.array([b for _, b in shown.get(stem, [])]))
         labels += [
             (stem, t, float(size), bool(iou >= MISS_IOU))
             for t, size, iou in zip(truth, box_size_px(truth), best, strict=True)
