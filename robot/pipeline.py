@@ -553,7 +553,8 @@ class Pipeline:
         return None
 
     def _projected_neighbours(self, plan: ApproachPlan, K: Intrinsics) -> list[Expectation]:
-        """Where the scanned berries other than the target project in the tip image now, with their radii."""
+        """Where the scanned berries other than the target project in the tip image now, each with its radius plus
+        ``ServoConfig.neighbour_margin_m`` (its estimate is off by the base camera's error)."""
         T_tip_base = self._T_tip_base()
         out = []
         for other in self.berries.all():
@@ -561,7 +562,7 @@ class Pipeline:
                 continue
             p = T_tip_base[:3, :3] @ other.p_base_m + T_tip_base[:3, 3]
             if p[2] > other.radius_m:
-                out.append(_disc_in_tip(K, p, other.radius_m))
+                out.append(_disc_in_tip(K, p, other.radius_m + self.config.servo.neighbour_margin_m))
         return out
 
     def _search(self, plan: ApproachPlan, outcome: TrialOutcome) -> Detection:

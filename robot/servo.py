@@ -89,6 +89,10 @@ class ServoConfig:
     """Before servoing, a detection that is another scanned berry (``is_known_neighbour``: it sits on that berry's
     projection, apart from the target's) is not taken for the target. 40-trial runs (2026-12-15): `base` 33 / 29 /
     30 of 40 on seeds 1-3 against 32 / 29 / 30, `corrupted_depth` 8 against 6."""
+    neighbour_margin_m: float = 0.008
+    """A scanned neighbour covers its projected radius plus this margin (its estimate is off by the base camera's
+    error, as the target's is: ``reacquire_margin_m``), both for a detection sitting on it and for the overlap with
+    the target's projection that leaves it out."""
     reacquire_margin_m: float = 0.008
     """While the berry is lost (a leaf in front, the view shifted as it was pushed aside), a ripe detection counts
     as the berry again if its centre lies within the berry's radius plus this margin of where the base camera's

@@ -367,3 +367,26 @@ def test_depth_only_goes_straight_to_the_estimate(kin: ArmKinematics) -> None:
     T_grasp = ArmKinematics(kin.model, tool_frame="grasp_center").fk(world.q)
     assert np.linalg.norm(T_grasp[:3, 3] - berry.p_base_m) < 0.005
     assert math.isclose(outcome.servo_frames, 0)
+
+
+def test_a_known_neighbour_covers_its_radius_plus_the_estimate_margin(kin: ArmKinematics) -> None:
+    """Another scanned berry's estimate is off by the base camera's error, as the target's is: the disc a tip
+    detection must sit on to be that neighbour is its projected radius plus ``neighbour_margin_m`` (a 0.5 px miss
+    of the bare radius once handed `light_13x` seed 1's trial 2 to a neighbour)."""
+    from types import SimpleNamespace
+
+    pipe, world = make(kin)
+    [target] = pipe.scan()
+    pipe.harvest(target.id)  # leaves the tip camera before the berry, looking at it
+    p_other = target.p_base_m + np.array([0.03, 0.0, 0.0])
+    pipe.berries.add(p_other, 0.004, 0.9, True, 0.012)
+    z = (np.linalg.inv(world.T_base_tip()) @ np.append(p_other, 1.0))[2]
+    K = pipe.backend.tip_camera.intrinsics
+    plan = SimpleNamespace(berry_id=target.id)
+    [disc] = pipe._projected_neighbours(plan, K)  # type: ignore[arg-type]
+    margin = pipe.config.servo.neighbour_margin_m
+    assert margin == pytest.approx(0.008)
+    assert disc.radius_px == pytest.approx(K.fx_px * (0.012 + margin) / z)
+    pipe.config = replace(pipe.config, servo=replace(pipe.config.servo, neighbour_margin_m=0.0))
+    [bare] = pipe._projected_neighbours(plan, K)  # type: ignore[arg-type]
+    assert bare.center_px == disc.center_px and bare.radius_px == pytest.approx(K.fx_px * 0.012 / z)
