@@ -3,7 +3,9 @@
 Run: ``.venv/bin/python bench/detector.py [--repeats 5] [--frames 40]``. The learned detector (as shipped:
 camera sizes run as frozen graphs, boxes scored by the calibration beside the weights), the same scored by the
 heatmap's peaks ("peaks": what the calibration costs), the same weights run eagerly (the frozen graphs' baseline) and
-the colour baseline run side by side on the same simulator frames; medians over repeats of each statistic. The tip
+the colour baseline run side by side on the same simulator frames, each repeat timing every detector of a row in
+turn; medians over repeats of each statistic, and of each detector's ratio to the row's last one (the colour
+baseline; for the servo's row the eager graph) within a repeat, which a busy host changes less. The tip
 frame is also timed as the servo runs it: at its input size (``TIP_MAX_SIDE_PX``) on ``LOOP_THREADS`` threads.
 """
 
@@ -60,18 +62,24 @@ def main() -> None:
         (servo_row, [("berrynet", servo), ("eager", servo_eager)]),
         ("640x480 (base)", named),
     ]
-    print(f"{'resolution':16s} {'detector':10s} {'median ms':>10s} {'p95 ms':>8s} {'boxes':>6s}")
-    print("-" * 54)
+    print(f"{'resolution':16s} {'detector':10s} {'median ms':>10s} {'p95 ms':>8s} {'x last':>7s} {'boxes':>6s}")
+    print("-" * 62)
     for res, detectors in rows:
         image = images["320x240 (tip)" if res.startswith("320") else "640x480 (base)"]
         torch.set_num_threads(LOOP_THREADS if res == servo_row else args.threads)
+        runs: dict[str, list[tuple[float, float]]] = {label: [] for label, _ in detectors}
+        for _ in range(args.repeats):  # each repeat times every detector of the row in turn: noise hits them alike
+            for label, det in detectors:
+                runs[label].append(latency_ms(lambda d=det, im=image: d.detect(im), repeats=args.frames))
+        baseline = runs[detectors[-1][0]]
         for label, det in detectors:
-            runs = [latency_ms(lambda d=det, im=image: d.detect(im), repeats=args.frames) for _ in range(args.repeats)]
-            med = statistics.median(r[0] for r in runs)
-            p95 = statistics.median(r[1] for r in runs)
-            print(f"{res:16s} {label:10s} {med:10.2f} {p95:8.2f} {len(det.detect(image)):6d}")
+            med = statistics.median(r[0] for r in runs[label])
+            p95 = statistics.median(r[1] for r in runs[label])
+            ratio = statistics.median(r[0] / b[0] for r, b in zip(runs[label], baseline, strict=True))
+            print(f"{res:16s} {label:10s} {med:10.2f} {p95:8.2f} {ratio:7.2f} {len(det.detect(image)):6d}")
     threads = f"torch threads {args.threads}, {LOOP_THREADS} for the servo's row"
-    print(f"({args.repeats} repeats of {args.frames} frames, {threads})")
+    print(f"({args.repeats} repeats of {args.frames} frames, {threads}; the repeats of a row interleaved;")
+    print(" 'x last': the median over repeats of each median's ratio to the row's last detector's in the same repeat)")
 
 
 if __name__ == "__main__":
