@@ -77,8 +77,19 @@ class Letterbox:
         return b
 
 
-def input_size_for(width_px: int, height_px: int, max_side_px: int = 640, multiple: int = 32) -> tuple[int, int]:
-    """Model input size for an image: native size when it fits (rounded up to the stride), else scaled down."""
+INPUT_MULTIPLE_PX = 16
+"""Model inputs are rounded up to a multiple of this. BerryNet takes any multiple of its stride, 4 (each stage
+halves the map, rounding up, and the pyramid's nearest upsampling then lines the maps up cell for cell); 16 runs
+both cameras' frames as they are (320x240, 640x480) and keeps the servo's 160 px input at 160x128, as the harvest
+rows were measured with it (at 160x120 `base` seed 1 lost a trial to a neighbour the tip camera then took for its
+target). Rounding up to 32, as before the thirty-sixth session, padded a tip frame to 320x256: 7% more work for the
+same mean ripe AP50 over the eleven render sets (0.8388 against 0.8386)."""
+
+
+def input_size_for(
+    width_px: int, height_px: int, max_side_px: int = 640, multiple: int = INPUT_MULTIPLE_PX
+) -> tuple[int, int]:
+    """Model input size for an image: native size when it fits (rounded up to ``multiple``), else scaled down."""
     scale = min(1.0, max_side_px / max(width_px, height_px))
     w = int(np.ceil(width_px * scale / multiple) * multiple)
     h = int(np.ceil(height_px * scale / multiple) * multiple)

@@ -62,7 +62,9 @@ class BerryNet(nn.Module):
         nn.init.constant_(self.heatmap.bias, -2.19)  # start at p = 0.1, as CenterNet does
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x: (B, 3, H, W) floats in [0, 1], H and W multiples of 32. Returns heatmap logits, size, offset at H/4."""
+        """x: (B, 3, H, W) floats in [0, 1], H and W multiples of ``STRIDE``. Returns heatmap logits, size, offset
+        at H/4. Each stage halves the map, rounding up, so a coarser map upsampled to the finer one's size is the
+        coarser one's cells each repeated twice (a 240-row input: 8 rows at stride 32 to 15 at stride 16)."""
         c4 = self.s4(self.stem(x))
         c8 = self.s8(c4)
         c16 = self.s16(c8)

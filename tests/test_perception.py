@@ -41,7 +41,7 @@ def test_letterbox_round_trip(w: int, h: int, fx: float, fy: float, fw: float, f
     size = input_size_for(w, h)
     inp, box = letterbox(image, size)
     assert inp.shape == (size[1], size[0], 3)
-    assert size[0] % 32 == 0 and size[1] % 32 == 0
+    assert size[0] % 16 == 0 and size[1] % 16 == 0
     b = np.array([[fx * w, fy * h, min(w, fx * w + fw * w), min(h, fy * h + fh * h)]])
     np.testing.assert_allclose(box.to_image(box.to_input(b)), b, atol=1e-6)
     inside = box.to_input(np.array([[0, 0, w, h]]))[0]
@@ -49,10 +49,26 @@ def test_letterbox_round_trip(w: int, h: int, fx: float, fy: float, fw: float, f
 
 
 def test_input_sizes_for_both_cameras_and_photos() -> None:
-    assert input_size_for(320, 240) == (320, 256)
+    assert input_size_for(320, 240) == (320, 240)
     assert input_size_for(640, 480) == (640, 480)
     assert input_size_for(1280, 960) == (640, 480)
     assert input_size_for(960, 1280) == (480, 640)
+    assert input_size_for(320, 240, max_side_px=160) == (160, 128)  # the servo's, as the harvest rows ran it
+    assert input_size_for(1000, 667) == (640, 432)  # a 3:2 photo: 427 rows rounded up to 16
+
+
+@pytest.mark.parametrize("h", [240, 120, 428, 64])
+def test_the_network_takes_any_multiple_of_its_stride(h: int) -> None:
+    """Stages halve rounding up; the pyramid's nearest upsampling to the finer map's size is then each coarse cell
+    repeated twice, so the levels line up cell for cell whatever the input's size."""
+    for n in (8, 15, 30, 4, 7):
+        coarse = torch.arange(float((n + 1) // 2)).reshape(1, 1, -1, 1)
+        up = torch.nn.functional.interpolate(coarse, size=(n, 1), mode="nearest")
+        assert torch.equal(up, coarse.repeat_interleave(2, dim=2)[:, :, :n])
+    net = BerryNet().eval()
+    with torch.inference_mode():
+        heat, size, offset = net(torch.rand(1, 3, h, 160))
+    assert heat.shape == (1, 2, h // STRIDE, 160 // STRIDE) and size.shape[-2:] == offset.shape[-2:] == heat.shape[-2:]
 
 
 def test_letterbox_places_content_by_scale_and_pad() -> None:
@@ -196,7 +212,7 @@ def test_a_size_seen_twice_runs_frozen_with_the_eager_answers(random_weights: Pa
     eager = det.detect(image)
     assert not det._frozen and len(eager) > 0  # a size seen once stays eager
     frozen, again = det.detect(image), det.detect(image)
-    assert list(det._frozen) == [(256, 320)]
+    assert list(det._frozen) == [(240, 320)]
     for runs in (frozen, again):
         assert [d.label for d in runs] == [d.label for d in eager]
         got = np.array([[d.x1_px, d.y1_px, d.x2_px, d.y2_px, d.score] for d in runs])

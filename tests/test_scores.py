@@ -25,8 +25,8 @@ from perception.scores import (
     weights_digest,
 )
 
-TIP = Letterbox(1.0, 0.0, 8.0, 320, 256)
-"""A 320x240 frame in its 320x256 input: a small input."""
+TIP = Letterbox(1.0, 0.0, 0.0, 320, 240)
+"""A 320x240 frame as the network's input: a small input."""
 BASE = Letterbox(1.0, 0.0, 0.0, 640, 480)
 
 
@@ -139,6 +139,11 @@ def test_the_shipped_weights_have_their_calibration() -> None:
     assert LearnedDetector().calibration == cal and cal.fits(DEFAULT_WEIGHTS)
     card = DEFAULT_WEIGHTS.with_name("MODEL_CARD.md").read_text()
     assert "detect2grasp detector calibrate" in card
+    # Fitted on 600 renders: at the same peak a larger box is likelier right, in either camera.
+    boxes = np.array([_square(6.0), _square(40.0)])
+    for image_wh, box in (((640, 480), BASE), ((320, 240), TIP)):
+        small, large = cal.apply(np.array([0.5, 0.5]), boxes, ["ripe", "ripe"], image_wh, box)
+        assert large > small
 
 
 @pytest.mark.slow
@@ -155,11 +160,12 @@ def test_calibrate_command_fits_on_rendered_images(tmp_path: Path) -> None:
     assert "ripe:" in done.output and "right" in done.output
     cal = ScoreCalibration.load(out)
     assert "ripe" in cal.coefficients and cal.fitted_on["images"] == 24
-    # A larger box at the same peak is likelier right, as on the shipped calibration's 600 renders.
     assert cal.features == FEATURES
-    boxes = np.array([_square(6.0), _square(40.0)])
-    small, large = cal.apply(np.array([0.5, 0.5]), boxes, ["ripe", "ripe"], (640, 480), BASE)
-    assert large > small
+    # 24 renders fix the coefficients too loosely for claims about them (the shipped calibration's test makes
+    # those); the fit must still give every box a probability.
+    boxes = np.array([_square(6.0), _square(40.0), [0.0, 50, 10, 90]])
+    scores = cal.apply(np.array([0.2, 0.5, 0.9]), boxes, ["ripe", "ripe", "ripe"], (640, 480), BASE)
+    assert np.all((scores > 0) & (scores < 1))
 
 
 def test_predict_and_eval_can_ask_for_the_peaks(tmp_path: Path) -> None:
