@@ -82,7 +82,7 @@ INPUT_MULTIPLE_PX = 16
 halves the map, rounding up, and the pyramid's nearest upsampling then lines the maps up cell for cell); 16 runs
 both cameras' frames as they are (320x240, 640x480) and keeps the servo's 160 px input at 160x128, as the harvest
 rows were measured with it (at 160x120 `base` seed 1 lost a trial to a neighbour the tip camera then took for its
-target). Rounding up to 32, as before the thirty-sixth session, padded a tip frame to 320x256: 7% more work for the
+target). Rounding up to 32, as before the thirty-sixth session, padded a tip frame to 320x256: 7% more pixels for the
 same mean ripe AP50 over the eleven render sets (0.8388 against 0.8386)."""
 
 
