@@ -96,19 +96,23 @@ def input_size_for(
     return w, h
 
 
-def letterbox_geometry(width_px: int, height_px: int, size: tuple[int, int]) -> Letterbox:
-    """How ``letterbox`` fits an image of this size into ``size`` (w, h), without the pixels."""
+def _fit(width_px: int, height_px: int, size: tuple[int, int]) -> tuple[Letterbox, int, int]:
+    """The letterbox of an image of this size in ``size`` (w, h), and the size the image is resized to in it."""
     W, H = size
     scale = min(W / width_px, H / height_px)
     nw, nh = round(width_px * scale), round(height_px * scale)
-    return Letterbox(scale, float((W - nw) // 2), float((H - nh) // 2), W, H)
+    return Letterbox(scale, float((W - nw) // 2), float((H - nh) // 2), W, H), nw, nh
+
+
+def letterbox_geometry(width_px: int, height_px: int, size: tuple[int, int]) -> Letterbox:
+    """How ``letterbox`` fits an image of this size into ``size`` (w, h), without the pixels."""
+    return _fit(width_px, height_px, size)[0]
 
 
 def letterbox(image: NDArray[np.uint8], size: tuple[int, int], fill: int = 114) -> tuple[NDArray[np.uint8], Letterbox]:
     """Scale ``image`` to fit ``size`` (w, h) keeping its aspect ratio, centred on a grey canvas."""
     h, w = image.shape[:2]
-    box = letterbox_geometry(w, h, size)
-    nw, nh = round(w * box.scale), round(h * box.scale)
+    box, nw, nh = _fit(w, h, size)
     resized = image if (nw, nh) == (w, h) else cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
     pad_x, pad_y = int(box.pad_x_px), int(box.pad_y_px)
     canvas = np.full((box.input_height_px, box.input_width_px, 3), fill, dtype=np.uint8)
