@@ -3,7 +3,8 @@ boxes on no fruit, as tiled crops, for people who would rather look than read co
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -60,6 +61,11 @@ def _tile(
     return tile
 
 
+def _reader(paths: dict[str, Path]) -> Callable[[str], NDArray[np.uint8]]:
+    """Each image by its stem, read once however many crops are drawn from it."""
+    return functools.cache(lambda stem: read_rgb(paths[stem]))
+
+
 def _mosaic(tiles: list[NDArray], path: Path) -> None:
     rows = max(1, -(-len(tiles) // COLUMNS))
     sheet = np.zeros((rows * TILE_PX, COLUMNS * TILE_PX, 3), np.uint8)
@@ -91,13 +97,7 @@ def write_error_gallery(
                 false.append((s, stem, b))
     misses.sort(key=lambda m: -m[0])
     false.sort(key=lambda f: -f[0])
-    images: dict[str, NDArray[np.uint8]] = {}
-
-    def image(stem: str) -> NDArray[np.uint8]:
-        if stem not in images:
-            images[stem] = read_rgb(paths[stem])
-        return images[stem]
-
+    image = _reader(paths)
     miss_tiles = [
         _tile(image(st), t, f"{size:.0f}px iou {iou:.2f}", ripe_truth[st], shown[st])
         for size, st, t, iou in misses[:limit]
@@ -134,13 +134,14 @@ def write_small_fruit_sheet(
         ]
     tiles: list[NDArray] = []
     counts: dict[str, tuple[int, int]] = {}
+    image = _reader(paths)
     for lo, hi in bins:
         picks = [label for label in labels if lo <= label[2] < hi]
         counts[f"{lo:.0f}-{hi:.0f} px"] = (len(picks), sum(found for *_, found in picks))
         chosen = sorted(rng.choice(len(picks), size=min(per_bin, len(picks)), replace=False)) if picks else []
         for i in chosen:
             stem, t, size, found = picks[i]
-            rgb = read_rgb(paths[stem])
+            rgb = image(stem)
             tiles.append(
                 _tile(rgb, t, f"{size:.1f}px {'found' if found else 'missed'}", np.zeros((0, 4)), [], pixels=True)
             )
