@@ -155,7 +155,9 @@ def predict(
         ),
     ] = None,
 ) -> None:
-    """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels."""
+    """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels.
+    An image that cannot be read gets no line: the others are still written, the unreadable ones are named at the
+    end, and the command then exits with status 1."""
     from tqdm import tqdm
 
     from perception.data import list_images, read_rgb
@@ -163,11 +165,22 @@ def predict(
     det = make_detector(detector, weights, max_side, raw_scores)
     paths = list_images(images)
     out.parent.mkdir(parents=True, exist_ok=True)
+    unreadable: list[str] = []
     with out.open("w") as f:
         for path in tqdm(paths, unit="img"):
-            boxes = [d.as_list() for d in det.detect(read_rgb(path), threshold=threshold)]
+            try:
+                image = read_rgb(path)
+            except ValueError:
+                unreadable.append(path.name)
+                continue
+            boxes = [d.as_list() for d in det.detect(image, threshold=threshold)]
             f.write(json.dumps({"image": path.name, "boxes": boxes}) + "\n")
-    typer.echo(f"{len(paths)} images -> {out}")
+    typer.echo(f"{len(paths) - len(unreadable)} images -> {out}")
+    if unreadable:
+        shown = ", ".join(unreadable[:10]) + (f" and {len(unreadable) - 10} more" if len(unreadable) > 10 else "")
+        typer.echo(f"Error: {len(unreadable)} of {len(paths)} images could not be read, so they have no line: {shown}",
+                   err=True)  # fmt: skip
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -264,6 +264,24 @@ def _yolo_folder(root: Path) -> Path:
     return root
 
 
+def test_predict_writes_every_readable_image_and_names_the_unreadable(tmp_path: Path) -> None:
+    """A broken file among the images costs its own line only: the rest are written, then it is named and the
+    command fails (status 1), so a script notices."""
+    from server.cli import app
+
+    data = _yolo_folder(tmp_path / "data")
+    (data / "images" / "im1b.jpg").write_bytes(b"not a JPEG")  # sorts between im1 and im2
+    out = tmp_path / "pred.jsonl"
+    result = CliRunner().invoke(
+        app, ["detector", "predict", "--images", str(data / "images"), "--out", str(out), "--detector", "color"]
+    )
+    assert result.exit_code == 1
+    assert "1 of 4 images could not be read" in result.output and "im1b.jpg" in result.output
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [line["image"] for line in lines] == ["im0.jpg", "im1.jpg", "im2.jpg"]
+    assert all(line["boxes"] for line in lines)
+
+
 def test_predict_and_eval_commands(tmp_path: Path) -> None:
     from server.cli import app
 
