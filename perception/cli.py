@@ -160,10 +160,14 @@ def predict(
     end, and the command then exits with status 1."""
     from tqdm import tqdm
 
-    from perception.data import list_images, read_rgb
+    from perception.data import IMAGE_SUFFIXES, list_images, read_rgb
 
-    det = make_detector(detector, weights, max_side, raw_scores)
     paths = list_images(images)
+    if not paths:
+        inner = images / "images"
+        hint = f" (a YOLO dataset? its images are in {inner})" if inner.is_dir() and list_images(inner) else ""
+        raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {images}{hint}")
+    det = make_detector(detector, weights, max_side, raw_scores)
     out.parent.mkdir(parents=True, exist_ok=True)
     unreadable: list[str] = []
     with out.open("w") as f:

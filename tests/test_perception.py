@@ -280,6 +280,9 @@ def test_predict_writes_every_readable_image_and_names_the_unreadable(tmp_path: 
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert [line["image"] for line in lines] == ["im0.jpg", "im1.jpg", "im2.jpg"]
     assert all(line["boxes"] for line in lines)
+    # A dataset's root instead of its images/ folder: no images there, and the message says where they are.
+    result = CliRunner().invoke(app, ["detector", "predict", "--images", str(data), "--out", str(tmp_path / "x.jsonl")])
+    assert isinstance(result.exception, ValueError) and f"its images are in {data / 'images'}" in str(result.exception)
 
 
 def test_predict_and_eval_commands(tmp_path: Path) -> None:
