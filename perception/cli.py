@@ -108,6 +108,9 @@ def train(
     for d in data:
         if not (d / "images").is_dir():
             raise typer.BadParameter(f"{d} has no images/ folder", param_hint="--data")
+        if not (d / "labels").is_dir() or not any((d / "labels").glob("*.txt")):
+            # A misnamed folder would otherwise train on every fruit as background.
+            raise FileNotFoundError(f"{d} has no labels/ folder of YOLO .txt files (NAME.txt for each NAME.jpg)")
     from perception.model import ARCHITECTURES
 
     if arch not in ARCHITECTURES:
@@ -162,12 +165,12 @@ def predict(
 
     from perception.data import IMAGE_SUFFIXES, list_images, read_rgb
 
+    det = make_detector(detector, weights, max_side, raw_scores)
     paths = list_images(images)
     if not paths:
         inner = images / "images"
         hint = f" (a YOLO dataset? its images are in {inner})" if inner.is_dir() and list_images(inner) else ""
         raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {images}{hint}")
-    det = make_detector(detector, weights, max_side, raw_scores)
     out.parent.mkdir(parents=True, exist_ok=True)
     unreadable: list[str] = []
     with out.open("w") as f:

@@ -99,6 +99,23 @@ class _ImageLabels:
     """The ignore regions of a ripe class."""
 
 
+def _labelled_images(images_dir: Path, labels_dir: Path) -> list[Path]:
+    """The images to score, checked before any is detected: a labels folder that is missing, or holds a label file
+    for none of the images (NAME.txt beside NAME.jpg), is an error, not a set without fruit. An image without a
+    label file of its own, among others that have one, shows no fruit."""
+    if not labels_dir.is_dir():
+        raise FileNotFoundError(f"no labels folder at {labels_dir}")
+    paths = list_images(images_dir)
+    if not paths:
+        raise ValueError(f"no images in {images_dir}")
+    if not any((labels_dir / f"{p.stem}.txt").is_file() for p in paths):
+        raise ValueError(
+            f"none of the {len(paths)} images in {images_dir} has a label file in {labels_dir} "
+            f"(expected {paths[0].stem}.txt and so on, YOLO format)"
+        )
+    return paths
+
+
 def _read_labels(
     stem: str, width: int, height: int, labels_dir: Path, ripe_classes: Collection[int], ignore_dir: Path | None
 ) -> _ImageLabels:
@@ -217,9 +234,7 @@ def evaluate(
     preds: dict[str, list[Detection]] = {}
     image_size: dict[str, str] = {}
     n_ignore = 0
-    paths = list_images(images_dir)
-    if not paths:
-        raise ValueError(f"no images in {images_dir}")
+    paths = _labelled_images(images_dir, labels_dir)
     floor = _ranking_floor(detector)
     first_of_size: dict[str, np.ndarray] = {}
     for path in tqdm(paths, disable=not progress, unit="img", desc="evaluating"):
@@ -362,9 +377,7 @@ def compare(
         raise ValueError(f"resamples must be at least 1, not {resamples}")
     if ignore_dir is not None and not ignore_dir.is_dir():
         raise FileNotFoundError(f"no ignore folder at {ignore_dir}")
-    paths = list_images(images_dir)
-    if not paths:
-        raise ValueError(f"no images in {images_dir}")
+    paths = _labelled_images(images_dir, labels_dir)
     truth: dict[str, np.ndarray] = {}
     ignore: dict[str, np.ndarray] = {}
     matched: list[dict[str, list[tuple[float, bool]]]] = [{} for _ in detectors]

@@ -412,7 +412,10 @@ def test_train_writes_the_moving_average_and_resumes_it(tmp_path: Path) -> None:
         train([data], plain, cfg, progress=False)
 
 
-@pytest.mark.parametrize("command", ["train", "eval", "missing weights"])
+@pytest.mark.parametrize(
+    "command",
+    ["train", "train without labels", "eval", "eval without labels", "eval, labels of other images", "missing weights"],
+)
 def test_detector_commands_say_what_is_wrong_without_a_traceback(
     command: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -421,9 +424,20 @@ def test_detector_commands_say_what_is_wrong_without_a_traceback(
     empty = tmp_path / "empty"
     (empty / "images").mkdir(parents=True)
     (empty / "labels").mkdir()
+    (empty / "labels" / "other.txt").write_text("0 0.5 0.5 0.1 0.1\n")
+    photos = tmp_path / "images"  # tmp_path is then a dataset without labels/
+    photos.mkdir()
+    cv2.imwrite(str(photos / "a.jpg"), np.zeros((48, 64, 3), np.uint8))
     args = {
         "train": (["train", "--data", str(empty), "--out", str(tmp_path / "w.pt")], "no images found"),
+        "train without labels": (["train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")], "no labels/"),
         "eval": (["eval", "--images", str(empty / "images"), "--labels", str(empty / "labels")], "no images in"),
+        "eval without labels": (
+            ["eval", "--images", str(photos), "--labels", str(tmp_path / "nowhere")], "no labels folder at"
+        ),
+        "eval, labels of other images": (
+            ["eval", "--images", str(photos), "--labels", str(empty / "labels")], "none of the 1 images"
+        ),
         "missing weights": (
             ["predict", "--images", str(empty / "images"), "--out", str(tmp_path / "p.jsonl"), "--weights",
              str(tmp_path / "none.pt")],
@@ -436,7 +450,8 @@ def test_detector_commands_say_what_is_wrong_without_a_traceback(
     with pytest.raises(SystemExit) as exit_info:
         main()
     err = capsys.readouterr().err
-    assert exit_info.value.code == 2 and message in err and "Traceback" not in err
+    flat = " ".join(err.replace("│", " ").split())  # a usage error comes in a box, its lines wrapped
+    assert exit_info.value.code == 2 and message in flat and "Traceback" not in err
     assert not (tmp_path / "w.pt").exists()
     monkeypatch.setenv(TRACEBACK_ENV, "1")  # asked for, the exception itself comes through
     with pytest.raises((ValueError, FileNotFoundError), match=message):
