@@ -185,8 +185,8 @@ def predict(
     typer.echo(f"{len(paths) - len(unreadable)} images -> {out}")
     if unreadable:
         shown = ", ".join(unreadable[:10]) + (f" and {len(unreadable) - 10} more" if len(unreadable) > 10 else "")
-        typer.echo(f"Error: {len(unreadable)} of {len(paths)} images could not be read, so they have no line: {shown}",
-                   err=True)  # fmt: skip
+        message = f"{len(unreadable)} of {len(paths)} images could not be read, so they have no line: {shown}"
+        typer.echo(f"Error: {message}", err=True)
         raise typer.Exit(1)
 
 
