@@ -430,7 +430,9 @@ def test_detector_commands_say_what_is_wrong_without_a_traceback(
     cv2.imwrite(str(photos / "a.jpg"), np.zeros((48, 64, 3), np.uint8))
     args = {
         "train": (["train", "--data", str(empty), "--out", str(tmp_path / "w.pt")], "no images found"),
-        "train without labels": (["train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")], "no labels/"),
+        "train without labels": (
+            ["train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")], "holds no label file"
+        ),
         "eval": (["eval", "--images", str(empty / "images"), "--labels", str(empty / "labels")], "no images in"),
         "eval without labels": (
             ["eval", "--images", str(photos), "--labels", str(tmp_path / "nowhere")], "no labels folder at"
