@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -414,7 +415,15 @@ def test_train_writes_the_moving_average_and_resumes_it(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "command",
-    ["train", "train without labels", "eval", "eval without labels", "eval, labels of other images", "missing weights"],
+    [
+        "train",
+        "train without labels",
+        "train, labels of other images",
+        "eval",
+        "eval without labels",
+        "eval, labels of other images",
+        "missing weights",
+    ],
 )
 def test_detector_commands_say_what_is_wrong_without_a_traceback(
     command: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
@@ -428,10 +437,17 @@ def test_detector_commands_say_what_is_wrong_without_a_traceback(
     photos = tmp_path / "images"  # tmp_path is then a dataset without labels/
     photos.mkdir()
     cv2.imwrite(str(photos / "a.jpg"), np.zeros((48, 64, 3), np.uint8))
+    other = tmp_path / "other"  # a dataset whose label files name other images
+    (other / "labels").mkdir(parents=True)
+    shutil.copytree(photos, other / "images")
+    (other / "labels" / "b.txt").write_text("0 0.5 0.5 0.1 0.1\n")
     args = {
         "train": (["train", "--data", str(empty), "--out", str(tmp_path / "w.pt")], "no images found"),
         "train without labels": (
             ["train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")], "holds no label file"
+        ),
+        "train, labels of other images": (
+            ["train", "--data", str(other), "--out", str(tmp_path / "w.pt")], "holds no label file"
         ),
         "eval": (["eval", "--images", str(empty / "images"), "--labels", str(empty / "labels")], "no images in"),
         "eval without labels": (
