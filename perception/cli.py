@@ -102,18 +102,12 @@ def train(
     ] = 0.0,
 ) -> None:
     """Train BerryNet on YOLO datasets (ours or yours); resumes from OUT.ckpt when it exists."""
-    from perception.data import list_images
     from perception.train import TrainConfig
     from perception.train import train as run
 
     for d in data:
         if not (d / "images").is_dir():
             raise typer.BadParameter(f"{d} has no images/ folder", param_hint="--data")
-        paths = list_images(d / "images")  # none: the loader says so
-        if paths and not any((d / "labels" / f"{p.stem}.txt").is_file() for p in paths):
-            # A misnamed folder would otherwise train on every fruit as background.
-            raise FileNotFoundError(f"{d / 'labels'} holds no label file for any of the {len(paths)} images in "
-                                    f"{d / 'images'} (YOLO format: NAME.txt for each NAME.jpg)")  # fmt: skip
     from perception.model import ARCHITECTURES
 
     if arch not in ARCHITECTURES:

@@ -44,6 +44,22 @@ def list_images(images_dir: Path) -> list[Path]:
     return sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
+def labelled_images(images_dir: Path, labels_dir: Path) -> list[Path]:
+    """``list_images``, checked against ``labels_dir`` when there are images: a labels folder that is missing, or
+    holds a label file (NAME.txt for NAME.jpg) for none of them, is an error, where it would read as a set without
+    fruit (a misnamed folder trained every fruit as background). An image without a label file of its own, among
+    others that have one, shows no fruit (YOLO's convention)."""
+    paths = list_images(images_dir)
+    if paths and not labels_dir.is_dir():
+        raise FileNotFoundError(f"no labels folder at {labels_dir}")
+    if paths and not any((labels_dir / f"{p.stem}.txt").is_file() for p in paths):
+        raise FileNotFoundError(
+            f"none of the {len(paths)} images in {images_dir} has a label file in {labels_dir} "
+            f"(expected {paths[0].stem}.txt and so on, YOLO format)"
+        )
+    return paths
+
+
 def read_rgb(path: Path) -> NDArray[np.uint8]:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
@@ -97,7 +113,7 @@ def load_dataset(root: Path, max_side_px: int = 640, class_map: dict[int, int] |
     ``class_map`` maps the dataset's class ids to ours (0 ripe, 1 unripe); ids it lacks are dropped.
     """
     samples = []
-    for path in list_images(root / "images"):
+    for path in labelled_images(root / "images", root / "labels"):
         image = read_rgb(path)
         h, w = image.shape[:2]
         boxes, classes = read_yolo_labels(root / "labels" / f"{path.stem}.txt", w, h)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from perception.data import list_images, read_rgb, read_visibility, read_yolo_labels
+from perception.data import labelled_images, read_rgb, read_visibility, read_yolo_labels
 from perception.detection import Detection, Detector
 from perception.metrics import (
     APResult,
@@ -100,19 +100,10 @@ class _ImageLabels:
 
 
 def _labelled_images(images_dir: Path, labels_dir: Path) -> list[Path]:
-    """The images to score, checked before any is detected: a labels folder that is missing, or holds a label file
-    for none of the images (NAME.txt beside NAME.jpg), is an error, not a set without fruit. An image without a
-    label file of its own, among others that have one, shows no fruit."""
-    if not labels_dir.is_dir():
-        raise FileNotFoundError(f"no labels folder at {labels_dir}")
-    paths = list_images(images_dir)
+    """The images to score, checked before any is detected (``perception.data.labelled_images``)."""
+    paths = labelled_images(images_dir, labels_dir)
     if not paths:
         raise ValueError(f"no images in {images_dir}")
-    if not any((labels_dir / f"{p.stem}.txt").is_file() for p in paths):
-        raise ValueError(
-            f"none of the {len(paths)} images in {images_dir} has a label file in {labels_dir} "
-            f"(expected {paths[0].stem}.txt and so on, YOLO format)"
-        )
     return paths
 
 

@@ -187,13 +187,13 @@ def fit_calibration(
     datasets' class ids to labels ("ripe", "unripe"); use renders the weights were not trained on."""
     from tqdm import tqdm
 
-    from perception.data import list_images, read_rgb, read_yolo_labels
+    from perception.data import labelled_images, read_rgb, read_yolo_labels
     from perception.learned import RAW_SCORE_FLOOR, LearnedDetector
     from perception.metrics import match_flags
 
     detector = LearnedDetector(weights, calibrate=False)
     rows: dict[str, list[tuple[NDArray[np.float64], bool]]] = {label: [] for label in set(class_labels.values())}
-    paths = [(d, p) for d in data_dirs for p in list_images(Path(d) / "images")]
+    paths = [(d, p) for d in data_dirs for p in labelled_images(Path(d) / "images", Path(d) / "labels")]
     if not paths:
         raise ValueError(f"no images in {', '.join(str(Path(d) / 'images') for d in data_dirs)}")
     for folder, path in tqdm(paths, disable=not progress, unit="img", desc="calibrating"):

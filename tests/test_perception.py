@@ -444,10 +444,10 @@ def test_detector_commands_say_what_is_wrong_without_a_traceback(
     args = {
         "train": (["train", "--data", str(empty), "--out", str(tmp_path / "w.pt")], "no images found"),
         "train without labels": (
-            ["train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")], "holds no label file"
+            ["train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")], "no labels folder at"
         ),
         "train, labels of other images": (
-            ["train", "--data", str(other), "--out", str(tmp_path / "w.pt")], "holds no label file"
+            ["train", "--data", str(other), "--out", str(tmp_path / "w.pt")], "none of the 1 images"
         ),
         "eval": (["eval", "--images", str(empty / "images"), "--labels", str(empty / "labels")], "no images in"),
         "eval without labels": (
