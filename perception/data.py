@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,16 +49,32 @@ def labelled_images(images_dir: Path, labels_dir: Path) -> list[Path]:
     """``list_images``, checked against ``labels_dir`` when there are images: a labels folder that is missing, or
     holds a label file (NAME.txt for NAME.jpg) for none of them, is an error, where it would read as a set without
     fruit (a misnamed folder trained every fruit as background). An image without a label file of its own, among
-    others that have one, shows no fruit (YOLO's convention)."""
+    others that have one, shows no fruit (YOLO's convention); as our writers give every image a label file, even an
+    empty one, a set where some lack one may have lost them, so that is warned of (``MissingLabelsWarning``)."""
     paths = list_images(images_dir)
     if paths and not labels_dir.is_dir():
         raise FileNotFoundError(f"no labels folder at {labels_dir}")
-    if paths and not any((labels_dir / f"{p.stem}.txt").is_file() for p in paths):
+    unlabelled = [p for p in paths if not (labels_dir / f"{p.stem}.txt").is_file()]
+    if paths and len(unlabelled) == len(paths):
         raise FileNotFoundError(
             f"none of the {len(paths)} images in {images_dir} has a label file in {labels_dir} "
             f"(expected {paths[0].stem}.txt and so on, YOLO format)"
         )
+    if unlabelled:
+        shown = ", ".join(p.name for p in unlabelled[:3]) + (" and others" if len(unlabelled) > 3 else "")
+        warnings.warn(
+            MissingLabelsWarning(
+                f"{len(unlabelled)} of the {len(paths)} images in {images_dir} "
+                f"{'has' if len(unlabelled) == 1 else 'have'} no label file in {labels_dir} "
+                f"({shown}); they count as images without fruit"
+            ),
+            stacklevel=2,
+        )
     return paths
+
+
+class MissingLabelsWarning(UserWarning):
+    """Some images of a labelled set have no label file of their own (``labelled_images``)."""
 
 
 def read_rgb(path: Path) -> NDArray[np.uint8]:

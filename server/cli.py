@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Annotated
 
@@ -124,9 +125,23 @@ def export_dataset(
 TRACEBACK_ENV = "DETECT2GRASP_TRACEBACK"
 
 
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: object = None,
+    line: object = None,
+) -> None:
+    print(f"Warning: {message}", file=sys.stderr)
+
+
 def main() -> None:
     """Run the command line; bad input (a missing file, an empty folder, a checkpoint that does not fit) ends with
-    its message and exit status 2 instead of a traceback, unless DETECT2GRASP_TRACEBACK=1."""
+    its message and exit status 2 instead of a traceback, unless DETECT2GRASP_TRACEBACK=1; a warning (say, some
+    images without a label file) is one line, "Warning: ...", without the line of code that raised it."""
+    if os.environ.get(TRACEBACK_ENV) != "1":
+        warnings.showwarning = _show_warning
     try:
         app()
     except (FileNotFoundError, NotADirectoryError, ValueError) as e:

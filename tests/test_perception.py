@@ -336,6 +336,7 @@ def test_eval_times_each_image_size_on_an_image_of_that_size(tmp_path: Path) -> 
 
     data = _yolo_folder(tmp_path / "data")
     cv2.imwrite(str(data / "images" / "im3.jpg"), np.full((480, 640, 3), 90, np.uint8))
+    (data / "labels" / "im3.txt").write_text("")  # a frame without fruit, labelled so
     report = evaluate(_SizedDelay(), data / "images", data / "labels", progress=False)
     assert list(report.latency_by_image_size) == ["320x240", "640x480"]
     assert report.latency_image_size == "640x480"
@@ -474,6 +475,49 @@ def test_detector_commands_say_what_is_wrong_without_a_traceback(
     monkeypatch.setenv(TRACEBACK_ENV, "1")  # asked for, the exception itself comes through
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         main()
+
+
+def test_a_set_where_some_images_lack_a_label_file_is_scored_with_a_one_line_warning(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Our writers give every image a label file, so a set where some lack one may have lost them: it is still
+    scored (those images as without fruit, YOLO's convention), and the command line says how many, in one line."""
+    import warnings
+
+    from perception.data import MissingLabelsWarning, labelled_images
+    from server.cli import TRACEBACK_ENV, main
+
+    data = tmp_path / "set"
+    (data / "images").mkdir(parents=True)
+    (data / "labels").mkdir()
+    for name in "abcde":
+        cv2.imwrite(str(data / "images" / f"{name}.png"), np.zeros((48, 64, 3), np.uint8))
+    (data / "labels" / "a.txt").write_text("0 0.5 0.5 0.2 0.2\n")
+    with pytest.warns(MissingLabelsWarning, match=r"4 of the 5 images .* \(b.png, c.png, d.png and others\)"):
+        assert [p.name for p in labelled_images(data / "images", data / "labels")] == [f"{n}.png" for n in "abcde"]
+    for name in "bcde":  # every image labelled (empty files included): no warning
+        (data / "labels" / f"{name}.txt").write_text("")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MissingLabelsWarning)
+        assert len(labelled_images(data / "images", data / "labels")) == 5
+    (data / "labels" / "e.txt").unlink()
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # main() sets its own; put it back after
+    out = tmp_path / "report.json"
+    argv = ["eval", "--images", str(data / "images"), "--labels", str(data / "labels"), "--detector", "color"]
+    monkeypatch.setattr(sys, "argv", ["detect2grasp", "detector", *argv, "--json", str(out)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", MissingLabelsWarning)
+        with pytest.raises(SystemExit) as exit_info:
+            main()
+    assert exit_info.value.code == 0
+    err = capsys.readouterr().err
+    warning = [line for line in err.splitlines() if line.startswith("Warning:")]
+    assert warning == [
+        f"Warning: 1 of the 5 images in {data / 'images'} has no label file in {data / 'labels'} (e.png); "
+        "they count as images without fruit"
+    ]
+    assert json.loads(out.read_text())["images"] == 5
 
 
 def test_giou_loss_on_hand_made_boxes() -> None:
