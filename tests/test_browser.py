@@ -36,6 +36,15 @@ def until(check, timeout_s: float, what: str, every_s: float = 0.25):  # type: i
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def _unloaded_file(message) -> list[str]:  # type: ignore[no-untyped-def]
+    """A file the page or the 3D client could not load, from a console message (the API's refusals are the page's
+    to show, and not counted here)."""
+    url = message.location.get("url", "")
+    if message.type == "error" and "Failed to load resource" in message.text and "/api/" not in url:
+        return [f"{message.text}: {url}"]
+    return []
+
+
 @pytest.mark.browser
 @pytest.mark.slow
 def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
@@ -50,6 +59,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
         with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
             page = browser.new_page(viewport={"width": 1400, "height": 860})
             page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("console", lambda m: errors.extend(_unloaded_file(m)))
             page.goto(f"{url}/?token={TOKEN}")  # the token becomes a cookie; the iframe and websockets use it
             canvas = page.frame_locator("#scene").locator("canvas").first
             canvas.wait_for(state="visible", timeout=60_000)

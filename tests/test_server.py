@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -82,6 +83,12 @@ def test_page_and_viser_client(client: TestClient) -> None:
     viser_page = client.get("/viser/", headers=AUTH)
     assert viser_page.status_code == 200 and "<html" in viser_page.text.lower()
     assert "viser/ws" in client.get("/assets/app.js", headers=AUTH).text
+    page = client.get("/", headers=AUTH).text
+    linked = re.findall(r'(?:href|src)="(/assets/[^"]+)"', page)
+    assert {"/assets/app.js", "/assets/style.css", "/assets/favicon.svg"} <= set(linked)
+    for path in linked:  # every file the page links is served (the browser asks for its icon too)
+        assert client.get(path, headers=AUTH).status_code == 200, path
+    assert client.get("/assets/favicon.svg", headers=AUTH).headers["content-type"].startswith("image/svg+xml")
 
 
 def test_relay_speaks_to_the_private_viser_server(client: TestClient) -> None:
