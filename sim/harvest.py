@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from perception.camera import Intrinsics
 from perception.detection import Detector
@@ -53,6 +54,10 @@ class Scenario:
     use_tip_camera: bool = True
     target_noise_std_m: float = 0.0
     """Zero-mean Gaussian noise added to the target position, per axis (the paper's corrupted depth: 7.5 cm)."""
+    noise_along_ray: bool = False
+    """Keep only the noise's component along the base camera's line of sight to the berry: a depth error, the
+    bearing kept. The same draws as per axis, so trial for trial the error is the per-axis error's depth part,
+    with the same spread (7.5 cm) along the ray."""
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -66,8 +71,15 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             "corrupted_depth",
-            "Gaussian noise of 7.5 cm on the target position (paper: 46.7%, 8.55 +- 1.12 s).",
+            "Gaussian noise of 7.5 cm per axis on the target position (paper: 46.7%, 8.55 +- 1.12 s).",
             target_noise_std_m=0.075,
+        ),
+        Scenario(
+            "corrupted_depth_ray",
+            "corrupted_depth's noise along the base camera's line of sight only: a depth error, the bearing kept "
+            "(the paper's words allow either; not in its table).",
+            target_noise_std_m=0.075,
+            noise_along_ray=True,
         ),
         Scenario("light_13x", "Studio lights at 13x (paper, Table I: 60%, 8.84 +- 2.94 s).", scene="light_13x"),
         Scenario("light_20x", "Studio lights at 20x (paper: 80%, 11.89 +- 7.55 s).", scene="light_20x"),
@@ -124,6 +136,8 @@ class TrialRecord:
     plan_detail: str = ""
     """The executed plan's detail: which candidate approach it took (angle, turn, roll) and its caveats."""
     selected_estimate_error_m: float | None = None
+    target_noise_m: list[float] | None = None
+    """In the corrupted-depth scenarios: the noise added to the selected berry's estimate (base frame, m)."""
     world_seed: int = 0
     sim_s: float = 0.0
     wall_s: float = 0.0
@@ -330,7 +344,10 @@ class Harvester:
             record.selected_estimate_error_m = float(np.linalg.norm(chosen.p_base_m - target.center_m))
             override = None
             if self.scenario.target_noise_std_m > 0:
-                override = chosen.p_base_m + rng.normal(0.0, self.scenario.target_noise_std_m, 3)
+                camera = world.T_base_camera_believed()[:3, 3] if self.scenario.noise_along_ray else None
+                noise = target_noise(rng, self.scenario.target_noise_std_m, chosen.p_base_m, camera)
+                override = chosen.p_base_m + noise
+                record.target_noise_m = [round(float(v), 5) for v in noise]
             t_selected = backend.clock.now()
             outcome = pipeline.harvest(chosen.id, override)
             record.pipeline_cause, record.pipeline_reached = outcome.cause, outcome.reached
@@ -343,6 +360,19 @@ class Harvester:
             record.final_error_m, record.detail = judged.final_error_m, judged.detail
             record.time_to_reach_s = outcome.time_to_reach_s
         return record
+
+
+def target_noise(
+    rng: np.random.Generator, std_m: float, p_m: NDArray[np.float64], camera_m: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """Zero-mean Gaussian noise of ``std_m`` per axis for the estimate ``p_m``; given the camera's position, only its
+    component along the camera's line of sight to ``p_m`` (the same draws; a depth error of ``std_m``)."""
+    noise = rng.normal(0.0, std_m, 3)
+    if camera_m is None:
+        return noise
+    ray = np.asarray(p_m, float) - np.asarray(camera_m, float)
+    ray /= np.linalg.norm(ray)
+    return float(noise @ ray) * ray
 
 
 def summarize(records: list[TrialRecord]) -> dict:

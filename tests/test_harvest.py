@@ -12,7 +12,7 @@ from perception.learned import LearnedDetector
 from robot.events import Event
 from robot.outcomes import CAUSES
 from sim.backend import SimTipCamera
-from sim.harvest import SCENARIOS, Harvester, get_scenario, placements_for, run_experiment
+from sim.harvest import SCENARIOS, Harvester, get_scenario, placements_for, run_experiment, target_noise
 
 
 def test_placements_follow_the_papers_split() -> None:
@@ -25,6 +25,23 @@ def test_unknown_scenario_names_the_known_ones() -> None:
     with pytest.raises(ValueError, match="base_depth_only"):
         get_scenario("nope")
     assert {"base", "base_depth_only", "corrupted_depth"} <= set(SCENARIOS)
+
+
+def test_depth_only_noise_is_the_per_axis_noise_along_the_line_of_sight() -> None:
+    """``corrupted_depth_ray`` keeps the per-axis draw's component along the camera's ray to the berry: parallel
+    to the ray, the same draws (so its trials compare one by one with ``corrupted_depth``'s), 7.5 cm of spread."""
+    camera, berry = np.array([0.05, 0.02, 0.6]), np.array([0.35, 0.45, 0.5])
+    ray = (berry - camera) / np.linalg.norm(berry - camera)
+    along = []
+    for i in range(2000):
+        full = target_noise(np.random.default_rng(i), 0.075, berry)
+        depth = target_noise(np.random.default_rng(i), 0.075, berry, camera)
+        assert np.allclose(np.cross(depth, ray), 0.0, atol=1e-12)  # on the line of sight
+        assert float(depth @ ray) == pytest.approx(float(full @ ray))
+        along.append(float(depth @ ray))
+    assert np.std(along) == pytest.approx(0.075, rel=0.06) and abs(np.mean(along)) < 0.006
+    assert SCENARIOS["corrupted_depth_ray"].noise_along_ray and not SCENARIOS["corrupted_depth"].noise_along_ray
+    assert SCENARIOS["corrupted_depth_ray"].target_noise_std_m == SCENARIOS["corrupted_depth"].target_noise_std_m
 
 
 @pytest.mark.slow
