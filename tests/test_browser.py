@@ -1,7 +1,9 @@
 """The operator flow in headless Chromium: load the page, wait for the 3D scene, click a berry sphere in the
-canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag.
+canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag, and see the
+page at a phone's width.
 
-Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane).
+Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane) and
+console-phone.png.
 """
 
 from __future__ import annotations
@@ -124,6 +126,20 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             row = page.locator(f'#trials tr[data-trial="{done["id"]}"]')
             row.wait_for(timeout=30_000)
             assert "obstruction_in_gripper" in row.inner_text()
+            # On a phone the page stacks: nothing runs off to the side, STOP stays on screen as the panels scroll
+            # by, and the 3D view keeps the page's width.
+            page.set_viewport_size({"width": 390, "height": 844})
+            time.sleep(1.0)
+            assert page.evaluate("document.documentElement.scrollWidth") <= 390
+            scene = page.get_by_test_id("scene").bounding_box()
+            assert scene is not None and scene["width"] >= 380 and scene["height"] >= 280
+            for y in (0, 2000):
+                page.evaluate(f"window.scrollTo(0, {y})")
+                time.sleep(0.3)
+                stop = page.get_by_test_id("stop").bounding_box()
+                assert stop is not None and stop["x"] >= 0 and stop["x"] + stop["width"] <= 390, stop
+                assert 0 <= stop["y"] and stop["y"] + stop["height"] <= 844, (y, stop)
+            page.screenshot(path=str(ARTIFACTS / "console-phone.png"))
             page.close()
         browser.close()
     assert not errors, errors
