@@ -138,7 +138,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 time.sleep(0.3)
                 stop = page.get_by_test_id("stop").bounding_box()
                 assert stop is not None and stop["x"] >= 0 and stop["x"] + stop["width"] <= 390, stop
-                assert 0 <= stop["y"] and stop["y"] + stop["height"] <= 844, (y, stop)
+                assert stop["y"] >= 0 and stop["y"] + stop["height"] <= 844, (y, stop)
             page.screenshot(path=str(ARTIFACTS / "console-phone.png"))
             page.close()
         browser.close()
