@@ -85,12 +85,20 @@ class TipStream:
 
 
 def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int = 80) -> bytes:
-    """The tip image with its detection boxes drawn (ripe red, unripe yellow), as JPEG."""
+    """The tip image with its detection boxes drawn (ripe red, unripe yellow), as JPEG. Each score is written above
+    its box, or below it when the box touches the image's top, outlined in black to read on the pale film."""
     bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    h, w = bgr.shape[:2]
+    font, scale = cv2.FONT_HERSHEY_PLAIN, 0.8
     for x1, y1, x2, y2, score, label in detections:
         color = (60, 60, 255) if label == "ripe" else (40, 220, 240)
         cv2.rectangle(bgr, (int(x1), int(y1)), (int(x2), int(y2)), color, 1)
-        cv2.putText(bgr, f"{score:.2f}", (int(x1), max(int(y1) - 2, 8)), cv2.FONT_HERSHEY_PLAIN, 0.8, color, 1)
+        text = f"{score:.2f}"
+        (tw, th), _ = cv2.getTextSize(text, font, scale, 1)
+        y = int(y1) - 3 if y1 >= th + 4 else min(int(y2) + th + 3, h - 2)
+        x = int(np.clip(x1, 0, max(w - tw - 1, 0)))
+        for ink, thickness in (((0, 0, 0), 3), (color, 1)):
+            cv2.putText(bgr, text, (x, y), font, scale, ink, thickness, cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     return buf.tobytes() if ok else b""
 

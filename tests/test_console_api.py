@@ -162,3 +162,28 @@ def test_events_stream_reports_the_scan(tmp_path: Path) -> None:
         with pytest.raises(websockets.exceptions.InvalidStatus) as err:
             asyncio.run(websockets.connect(ws_url).__aenter__())
         assert err.value.response.status_code == 401
+
+
+def test_tip_overlay_writes_each_score_where_it_can_be_read() -> None:
+    """A box away from the top gets its score above it; one touching the top (or the right edge) below it, inside
+    the image; the text is outlined in black, so it reads on the pale film behind the fruit."""
+    import cv2
+
+    from server.service import encode_tip_jpeg
+
+    grey = np.full((240, 320, 3), 200, np.uint8)
+
+    def drawn(box: list[float]) -> np.ndarray:
+        jpeg = encode_tip_jpeg(grey, [[*box, 0.87, "ripe"]], quality=100)
+        bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        return np.abs(bgr.astype(int) - 200).sum(axis=2) > 120  # ink: the box, the score and its outline
+
+    middle = drawn([100, 100, 130, 130])
+    assert middle[88:99, 100:130].any() and not middle[131:145, 100:130].any()  # above, none below
+    top = drawn([100, 0, 130, 20])
+    assert top[21:36, 100:130].any()  # below the box
+    right = drawn([300, 0, 320, 20])
+    assert right[21:36, 280:320].any() and not right[:, :270].any()  # pulled in from the right edge
+    outlined = encode_tip_jpeg(grey, [[100, 100, 130, 130, 0.87, "ripe"]], quality=100)
+    bgr = cv2.imdecode(np.frombuffer(outlined, np.uint8), cv2.IMREAD_COLOR)
+    assert (bgr[85:99, 95:140].max(axis=2) < 60).any()  # black outline pixels around the score
