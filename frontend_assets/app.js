@@ -24,7 +24,7 @@ function renderBerries(berries) {
   for (const b of berries) {
     const tr = document.createElement("tr");
     tr.dataset.berry = b.id;
-    if (b.state === "selected") tr.className = "selected";
+    tr.className = [b.state === "selected" ? "selected" : "", b.ripe ? "" : "unripe"].join(" ").trim();
     tr.innerHTML = `<td>${b.id}</td><td>${fmt(b.confidence)}</td><td>${b.n_views ?? "–"}</td><td>${b.ripe ? "yes" : "no"}</td>` +
       `<td class="s-${b.state}">${b.state}</td><td><button class="small" data-focus="${b.id}" title="Point the 3D view at it">view</button></td>`;
     tr.addEventListener("click", (e) => {
@@ -48,6 +48,15 @@ function renderPlan(plan) {
   }
   const proposed = plan && plan.status === "proposed";
   $("approve").disabled = !proposed; $("reject").disabled = !proposed; $("replan").disabled = !plan || plan.status === "executed";
+  if (plan && plan.status !== "executed") revealInPanel($("plan-panel"));
+}
+
+// Scroll the side panel (not the page: the stacked layout of a phone keeps its own scroll) to show a section.
+function revealInPanel(el) {
+  const aside = el.closest("aside");
+  if (!aside || aside.scrollHeight <= aside.clientHeight) return;
+  const a = aside.getBoundingClientRect(), r = el.getBoundingClientRect();
+  if (r.top < a.top || r.bottom > a.bottom) aside.scrollTop += r.top - a.top - 8;
 }
 
 function renderTrials(trials) {

@@ -102,6 +102,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.screenshot(path=str(ARTIFACTS / "console.png"))
             # Approve from the page and watch the trial finish.
             until(lambda: page.get_by_test_id("approve").is_enabled(), 30, "the approve button")
+            # Approve is in view as the plan arrives, below a scan's twenty-odd berries, without scrolling.
+            approve = page.get_by_test_id("approve").bounding_box()
+            assert approve is not None and approve["y"] >= 48 and approve["y"] + approve["height"] <= 860, approve
             page.get_by_test_id("approve").click()
             trial = until(lambda: api.get("/api/trials").json(), 10, "a trial")[-1]
             done = until(
