@@ -119,7 +119,9 @@ $("approve").addEventListener("click", async () => { const r = await api("POST",
 $("reject").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/reject`)));
 $("replan").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/replan`, {})));
 $("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
-$("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState));
+$("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {
+  if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
+}));
 $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag").addEventListener("submit", async (e) => {
@@ -141,10 +143,21 @@ function connectEvents() {
   ws.onclose = () => setTimeout(connectEvents, 1000);
 }
 
+// In a tunnel the wifi drops: say so when the robot has not answered for a while, rather than show a stale state.
+const STALE_S = 3;
+let lastAnswer = Date.now();
+function showConnection() {
+  const age = (Date.now() - lastAnswer) / 1000, stale = age > STALE_S;
+  $("offline").hidden = !stale;
+  document.body.classList.toggle("stale", stale);
+  if (stale) $("offline").textContent = `No answer from the robot for ${age.toFixed(0)} s: this page may be out of date and STOP may not reach it. Retrying…`;
+}
+
 (async () => {
   CAUSES = await api("GET", "/api/causes");
   $("tag-cause").innerHTML = CAUSES.map((c) => `<option value="${c}">${c}</option>`).join("");
   await refresh();
   connectEvents();
-  setInterval(() => api("GET", "/api/state").then(showState).catch(() => {}), 1000);
+  setInterval(() => api("GET", "/api/state").then((st) => { lastAnswer = Date.now(); showState(st); }).catch(() => {}), 1000);
+  setInterval(showConnection, 500);
 })();

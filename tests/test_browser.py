@@ -121,6 +121,14 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 lambda: (api.get(f"/api/trials/{done['id']}").json()["failure"] or {}).get("source") == "operator",
                 10, "the tag to be stored",
             )  # fmt: skip
+            # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
+            offline = page.get_by_test_id("offline")
+            assert offline.is_hidden()
+            page.route("**/api/**", lambda route: route.abort("internetdisconnected"))
+            offline.wait_for(state="visible", timeout=10_000)
+            assert "No answer from the robot" in offline.inner_text()
+            page.unroute("**/api/**")
+            offline.wait_for(state="hidden", timeout=10_000)
             page.close()
         # Restart: the tag is still there, on the page too.
         with live_server(settings) as url:
