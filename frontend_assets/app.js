@@ -122,6 +122,8 @@ $("overview").addEventListener("click", () => api("POST", "/api/view/overview"))
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
 }));
+// Escape stops the arm from anywhere on the page, as the button does (a form's field included: stopping is safe).
+document.addEventListener("keydown", (e) => { if (e.key === "Escape" && !e.repeat) $("stop").click(); });
 $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag").addEventListener("submit", async (e) => {

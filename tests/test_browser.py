@@ -121,6 +121,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 lambda: (api.get(f"/api/trials/{done['id']}").json()["failure"] or {}).get("source") == "operator",
                 10, "the tag to be stored",
             )  # fmt: skip
+            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
+                page.keyboard.press("Escape")  # Esc is STOP, wherever the focus is
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
             offline = page.get_by_test_id("offline")
             assert offline.is_hidden()
