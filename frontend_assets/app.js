@@ -122,8 +122,13 @@ $("overview").addEventListener("click", () => api("POST", "/api/view/overview"))
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
 }));
-// Escape stops the arm from anywhere on the page, as the button does (a form's field included: stopping is safe).
-document.addEventListener("keydown", (e) => { if (e.key === "Escape" && !e.repeat) $("stop").click(); });
+// Escape stops the arm from anywhere on the page, as the button does (a form's field included: stopping is safe),
+// and from the 3D view, whose frame is served from this origin and so can be listened to.
+const escapeStops = (e) => { if (e.key === "Escape" && !e.repeat) $("stop").click(); };
+document.addEventListener("keydown", escapeStops);
+$("scene").addEventListener("load", () => {
+  try { $("scene").contentWindow.document.addEventListener("keydown", escapeStops); } catch { /* another origin */ }
+});
 $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag").addEventListener("submit", async (e) => {

@@ -123,6 +123,11 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             )  # fmt: skip
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
                 page.keyboard.press("Escape")  # Esc is STOP, wherever the focus is
+            box = canvas.bounding_box()
+            assert box is not None
+            canvas.click(position={"x": box["width"] - 30, "y": 30}, force=True)  # the 3D view takes the focus
+            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
+                page.keyboard.press("Escape")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
             offline = page.get_by_test_id("offline")
             assert offline.is_hidden()
