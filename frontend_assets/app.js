@@ -122,9 +122,14 @@ $("overview").addEventListener("click", () => api("POST", "/api/view/overview"))
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
 }));
-// Escape stops the arm from anywhere on the page, as the button does (a form's field included: stopping is safe),
-// and from the 3D view, whose frame is served from this origin and so can be listened to.
-const escapeStops = (e) => { if (e.key === "Escape" && !e.repeat) $("stop").click(); };
+// Escape stops the arm, as the button does, from anywhere on the page and from the 3D view (its frame is served from
+// this origin, so it can be listened to); inside the tag form it means what it means in a form, cancel, so that
+// someone labelling an earlier trial does not stop the one running.
+const escapeStops = (e) => {
+  if (e.key !== "Escape" || e.repeat) return;
+  if (!$("tag").hidden && e.target instanceof Element && e.target.closest("#tag")) { $("tag").hidden = true; return; }
+  $("stop").click();
+};
 document.addEventListener("keydown", escapeStops);
 $("scene").addEventListener("load", () => {
   try { $("scene").contentWindow.document.addEventListener("keydown", escapeStops); } catch { /* another origin */ }

@@ -62,6 +62,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page = browser.new_page(viewport={"width": 1400, "height": 860})
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.on("console", lambda m: errors.extend(_unloaded_file(m)))
+            stops: list[str] = []
+            page.on("request", lambda r: stops.append(r.url) if r.url.endswith("/api/stop") else None)
             page.goto(f"{url}/?token={TOKEN}")  # the token becomes a cookie; the iframe and websockets use it
             canvas = page.frame_locator("#scene").locator("canvas").first
             canvas.wait_for(state="visible", timeout=60_000)
@@ -116,13 +118,20 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
+            page.get_by_test_id("tag-note").press("Escape")  # in the form Esc cancels, and stops nothing
+            assert page.get_by_test_id("tag-form").is_hidden()
+            page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
+            page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
+            page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
             page.get_by_test_id("tag-save").click()
+            assert not stops  # nothing so far asked for a stop
             until(
                 lambda: (api.get(f"/api/trials/{done['id']}").json()["failure"] or {}).get("source") == "operator",
                 10, "the tag to be stored",
             )  # fmt: skip
+            page.get_by_test_id("tag-form").wait_for(state="hidden", timeout=10_000)  # saved and closed
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
-                page.keyboard.press("Escape")  # Esc is STOP, wherever the focus is
+                page.keyboard.press("Escape")  # outside the tag form Esc is STOP
             box = canvas.bounding_box()
             assert box is not None
             canvas.click(position={"x": box["width"] - 30, "y": 30}, force=True)  # the 3D view takes the focus
