@@ -158,6 +158,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.set_viewport_size({"width": 390, "height": 844})
             time.sleep(1.0)
             assert page.evaluate("document.documentElement.scrollWidth") <= 390
+            for button in ("stop", "overview", "approve"):  # targets a finger can hit
+                b = page.get_by_test_id(button).bounding_box()
+                assert b is not None and b["height"] >= 40, (button, b)
             scene = page.get_by_test_id("scene").bounding_box()
             assert scene is not None and scene["width"] >= 380 and scene["height"] >= 280
             for y in (0, 2000):
