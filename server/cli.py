@@ -98,11 +98,39 @@ def serve(
         weights=weights,
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
-    typer.echo(f"    http://{host}:{port}/?token={token}")
+    for url in console_urls(host, port, token):
+        typer.echo(f"    {url}")
     # The simulation, the tip publisher and the scene thread keep the GIL busy; handing it over every 1 ms
     # rather than every 5 ms keeps request latency low (bench/console.py measures it).
     sys.setswitchinterval(0.001)
     make_server(settings).run()  # live tip views are told to end at shutdown; anything else open gets 3 s
+
+
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+def console_urls(host: str, port: int, token: str) -> list[str]:
+    """The URLs to open the console at. Listening on every interface (``--host 0.0.0.0``, so a tablet on the tunnel's
+    wifi can reach it), that is this machine's own address and then each of its network addresses, since a browser
+    cannot open 0.0.0.0 from another machine."""
+    if host not in WILDCARD_HOSTS:
+        return [f"http://{'[' + host + ']' if ':' in host else host}:{port}/?token={token}"]
+    return [f"http://{address}:{port}/?token={token}" for address in ["127.0.0.1", *_network_addresses()]]
+
+
+def _network_addresses() -> list[str]:
+    """This machine's IPv4 addresses other than loopback: its host name's, and the one its default route leaves by
+    (a UDP socket's connect picks it and sends nothing)."""
+    import socket
+    from contextlib import suppress
+
+    found: list[str] = []
+    with suppress(OSError):
+        found += [str(info[4][0]) for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)]
+    with suppress(OSError), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.connect(("10.254.254.254", 1))
+        found.append(str(s.getsockname()[0]))
+    return list(dict.fromkeys(a for a in found if not a.startswith("127.") and a != "0.0.0.0"))
 
 
 export_app = typer.Typer(help="Export what the console recorded.", no_args_is_help=True)

@@ -63,3 +63,20 @@ def test_harvest_names_a_missing_weights_file(tmp_path: Path) -> None:
     assert result.exit_code != 0
     assert "no weights file" in result.output
     assert not (tmp_path / "results.json").exists()
+
+
+def test_the_console_prints_urls_a_browser_can_open() -> None:
+    """On one address, that address; on every interface (``--host 0.0.0.0``, for a tablet on the tunnel's wifi),
+    this machine's own and its network addresses, never 0.0.0.0, which no browser elsewhere can open."""
+    import ipaddress
+
+    from server.cli import console_urls
+
+    assert console_urls("127.0.0.1", 8000, "tok") == ["http://127.0.0.1:8000/?token=tok"]
+    assert console_urls("::1", 8080, "tok") == ["http://[::1]:8080/?token=tok"]
+    urls = console_urls("0.0.0.0", 8000, "tok")
+    assert urls[0] == "http://127.0.0.1:8000/?token=tok" and len(set(urls)) == len(urls)
+    for url in urls[1:]:
+        address = url.removeprefix("http://").split(":")[0]
+        assert not ipaddress.ip_address(address).is_loopback and not ipaddress.ip_address(address).is_unspecified
+        assert url.endswith(":8000/?token=tok")
