@@ -47,7 +47,11 @@ def serve(
     scenario: Annotated[str, typer.Option("--scenario", "--scene", help="Simulated scene to load.")] = "base",
     seed: Annotated[int, typer.Option(help="Seed of the simulated world.")] = 1,
     host: Annotated[
-        str, typer.Option(help="Address to listen on; keep 127.0.0.1 unless others must reach it.")
+        str,
+        typer.Option(
+            help="Address to listen on; keep 127.0.0.1 unless others must reach it (0.0.0.0: every interface, and "
+            "a URL is printed for each of this machine's addresses)."
+        ),
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="The one port for the page, the API and the 3D scene.")] = 8000,
     data_dir: Annotated[
