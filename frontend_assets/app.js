@@ -4,7 +4,7 @@ const wsScheme = location.protocol === "https:" ? "wss" : "ws";
 $("scene").src = `/viser/?websocket=${encodeURIComponent(`${wsScheme}://${location.host}/viser/ws`)}`;
 $("tip").src = "/api/tip.mjpg";
 let CAUSES = [];
-let current = { plan: null, berries: [], trials: [], tagging: null };
+let current = { plan: null, berries: [], trials: [], tagging: null, keyframes: [] };
 
 async function api(method, path, body) {
   const r = await fetch(path, {
@@ -81,8 +81,33 @@ function openTag(id) {
   $("tag-trial").textContent = `#${id}`;
   $("tag-cause").value = (t.failure && t.failure.cause) || t.auto_cause || CAUSES[0];
   $("tag-note").value = (t.failure && t.failure.source === "operator" && t.failure.note) || "";
-  $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}`;
+  $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}` + (t.detail ? ` – ${t.detail}` : "");
   $("tag").hidden = false;
+  showKeyframes(id);
+}
+
+// What the tip camera saw during the trial being tagged, with the detector's boxes: it opens on the last kept frame
+// (the last the detector saw: at the servo's stop, what lay between the fingers) and the slider steps back through
+// the rest.
+async function showKeyframes(id) {
+  const img = $("tag-frame"), scrub = $("tag-scrub"), info = $("tag-frame-info");
+  img.hidden = true; scrub.hidden = true; info.textContent = "loading the trial's tip frames…";
+  let frames;
+  try { frames = await api("GET", `/api/trials/${id}/keyframes`); } catch { info.textContent = "the trial's tip frames could not be loaded"; return; }
+  if (current.tagging !== id) return;  // another trial's form was opened meanwhile
+  current.keyframes = frames;
+  if (!frames.length) { info.textContent = "No tip frames were kept: the trial ended before the tip camera's detector ran."; return; }
+  scrub.max = String(frames.length - 1); scrub.value = scrub.max;
+  img.hidden = false; scrub.hidden = frames.length < 2;
+  showKeyframe(frames.length - 1);
+}
+function showKeyframe(i) {
+  const frames = current.keyframes, f = frames[i];
+  $("tag-frame").src = f.url;
+  const ripe = f.boxes.filter((b) => b[5] === "ripe").length;
+  const boxes = f.boxes.length ? `${f.boxes.length} box${f.boxes.length === 1 ? "" : "es"}, ${ripe} ripe` : "no boxes";
+  $("tag-frame-info").textContent = `frame ${i + 1} of ${frames.length}${i === frames.length - 1 ? " (the last)" : ""}, ` +
+    `+${f.since_first_s.toFixed(1)} s: ${boxes}`;
 }
 
 function renderSummary(s) {
@@ -136,6 +161,7 @@ $("scene").addEventListener("load", () => {
 });
 $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
+$("tag-scrub").addEventListener("input", () => showKeyframe(Number($("tag-scrub").value)));
 $("tag").addEventListener("submit", async (e) => {
   e.preventDefault();
   await api("PUT", `/api/trials/${current.tagging}/failure`, { cause: $("tag-cause").value, note: $("tag-note").value });

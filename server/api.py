@@ -109,6 +109,22 @@ def put_failure(trial_id: int, body: FailureIn, request: Request) -> dict[str, A
     return service(request).tag_failure(trial_id, body.cause, body.note)
 
 
+@router.get("/trials/{trial_id}/keyframes", summary="A trial's kept tip-camera frames, with the servo's boxes")
+def get_keyframes(trial_id: int, request: Request) -> list[dict[str, Any]]:
+    return service(request).keyframes(trial_id)
+
+
+@router.get(
+    "/trials/{trial_id}/keyframes/{idx}.jpg",
+    summary="One kept tip-camera frame as JPEG, with the servo's boxes drawn (boxes=false: the image as stored)",
+    response_class=Response,
+)
+def get_keyframe(trial_id: int, idx: int, request: Request, boxes: bool = True) -> Response:
+    jpeg = service(request).keyframe_jpeg(trial_id, idx, boxes)
+    # A kept frame never changes, but a console started on another data directory reuses trial ids: keep it short.
+    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=60"})
+
+
 @router.get("/causes", summary="The failure taxonomy a tag may use")
 def get_causes() -> list[str]:
     return list(CAUSES)

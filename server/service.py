@@ -36,7 +36,8 @@ from server.store import FINISHED, Store
 
 log = logging.getLogger(__name__)
 KEYFRAME_EVERY = 5
-"""Keep every fifth tip frame of a trial (6 per second) as a JPEG keyframe."""
+"""Keep every fifth tip frame of a trial (6 per second) as a JPEG keyframe where the detector ran on it, and the
+last frame it ran on."""
 
 
 STOP_SETTLE_S = 1.0
@@ -229,6 +230,10 @@ class ConsoleService:
         self._worker: threading.Thread | None = None
         self._trial_id: int | None = None
         self._frame_count = 0
+        self._last_trial_frame: _Keyframe | None = None
+        """The newest tip frame of the running trial that carries boxes, and whether it was kept as a keyframe:
+        a trial's last servo frame shows what ended it (what lay between the fingers at the stop)."""
+        self._last_trial_frame_kept = False
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self._async_queues: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue[dict[str, Any]]]] = []
         self.pipeline.events.subscribe(self._on_event)
@@ -270,8 +275,11 @@ class ConsoleService:
             self.publisher.submit(image, [] if detections is None else detections, index)
             self._frame_count += 1
             # Keyframes are training data with the detector's boxes: frames seen while moving have none.
-            if self._trial_id is not None and detections is not None and self._frame_count % KEYFRAME_EVERY == 0:
-                self.publisher.keyframe(_Keyframe(self._trial_id, index, event.time_s, image, detections))
+            if self._trial_id is not None and detections is not None:
+                self._last_trial_frame = _Keyframe(self._trial_id, index, event.time_s, image, detections)
+                self._last_trial_frame_kept = self._frame_count % KEYFRAME_EVERY == 0
+                if self._last_trial_frame_kept:
+                    self.publisher.keyframe(self._last_trial_frame)
             self._emit("tip_frame", {"index": index, "detections": detections})
         elif event.kind == "berries":  # the pipeline's own list lacks the console's berry states
             self._emit("berries", {"berries": self.berries()})
@@ -343,6 +351,42 @@ class ConsoleService:
         except KeyError:
             raise NotFoundError(f"no trial {trial_id}") from None
 
+    def keyframes(self, trial_id: int) -> list[dict[str, Any]]:
+        """A trial's kept tip frames, oldest first: frame index, time (and seconds since the first kept frame),
+        the boxes the servo saw on it, and the URL of its image."""
+        self.trial(trial_id)  # an unknown trial is a 404, not an empty list
+        frames = self.store.keyframes(trial_id)
+        t0 = frames[0]["time_s"] if frames else 0.0
+        return [
+            {
+                "idx": f["idx"],
+                "time_s": f["time_s"],
+                "since_first_s": f["time_s"] - t0,
+                "boxes": f["boxes"],
+                "url": f"/api/trials/{trial_id}/keyframes/{f['idx']}.jpg",
+            }
+            for f in frames
+        ]
+
+    def keyframe_jpeg(self, trial_id: int, idx: int, boxes: bool = True) -> bytes:
+        """One keyframe's JPEG: as stored (the plain image, training data), or with the servo's boxes drawn."""
+        frame = self.store.keyframe(trial_id, idx)
+        if frame is None:
+            self.trial(trial_id)
+            raise NotFoundError(f"trial {trial_id} has no keyframe {idx}; /api/trials/{trial_id}/keyframes lists them")
+        try:
+            jpeg = frame["path"].read_bytes()
+        except FileNotFoundError:
+            raise NotFoundError(
+                f"keyframe {idx} of trial {trial_id} is in the store, but not {frame['path']}"
+            ) from None
+        if not boxes:
+            return jpeg
+        bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise NotFoundError(f"keyframe {idx} of trial {trial_id}: {frame['path']} is not a readable JPEG")
+        return encode_tip_jpeg(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), frame["boxes"], quality=90)
+
     def summary(self) -> dict[str, Any]:
         return self.store.summary()
 
@@ -405,6 +449,7 @@ class ConsoleService:
             trial_id = self.store.start_trial(self.run_id, plan.berry_id, plan.id, self.settings.scene)
             self._trial_id = trial_id
             self._frame_count = 0
+            self._last_trial_frame, self._last_trial_frame_kept = None, False
             t_selected = self.session.backend.clock.now()
             self._worker = threading.Thread(
                 target=self._run_trial, args=(trial_id, plan_id, t_selected), name=f"trial-{trial_id}", daemon=True
@@ -430,6 +475,9 @@ class ConsoleService:
                 detail = f"internal error: {exc!r}"
         status = "succeeded" if cause is None else ("aborted" if cause == FailureCause.ABORTED.value else "failed")
         ttr = outcome.time_to_reach_s if outcome is not None else None
+        last = self._last_trial_frame  # the trial's frames come from this thread, so the pipeline has sent them all
+        if last is not None and last.trial_id == trial_id and not self._last_trial_frame_kept:
+            self.publisher.keyframe(last)
         self.publisher.flush()  # the trial's keyframes are in the store before it reads as finished
         self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
         self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"

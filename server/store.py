@@ -220,16 +220,22 @@ class Store:
                 + " ORDER BY trial_id, idx"
             )
             rows = db.execute(q, () if trial_id is None else (trial_id,)).fetchall()
-        return [
-            {
-                "trial_id": r["trial_id"],
-                "idx": r["idx"],
-                "path": self.data_dir / r["path"],
-                "time_s": r["time_s"],
-                "boxes": json.loads(r["boxes"]),
-            }
-            for r in rows
-        ]
+        return [self._keyframe_row(r) for r in rows]
+
+    def keyframe(self, trial_id: int, idx: int) -> dict[str, Any] | None:
+        """One keyframe of a trial (as ``keyframes`` lists them), None if the store has no such frame."""
+        with self._connect() as db:
+            r = db.execute("SELECT * FROM keyframes WHERE trial_id=? AND idx=?", (trial_id, idx)).fetchone()
+        return None if r is None else self._keyframe_row(r)
+
+    def _keyframe_row(self, r: sqlite3.Row) -> dict[str, Any]:
+        return {
+            "trial_id": r["trial_id"],
+            "idx": r["idx"],
+            "path": self.data_dir / r["path"],
+            "time_s": r["time_s"],
+            "boxes": json.loads(r["boxes"]),
+        }
 
     def summary(self) -> dict[str, Any]:
         """Table I of the paper for the trials in this store: per scene, success rate, time to reach and the

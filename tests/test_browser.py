@@ -2,8 +2,8 @@
 canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag, and see the
 page at a phone's width.
 
-Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane) and
-console-phone.png.
+Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane),
+console-tag.png (the tag form with the trial's tip frames) and console-phone.png.
 """
 
 from __future__ import annotations
@@ -121,6 +121,23 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.get_by_test_id("tag-note").press("Escape")  # in the form Esc cancels, and stops nothing
             assert page.get_by_test_id("tag-form").is_hidden()
             page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
+            # The form shows what the tip camera saw: it opens on the trial's last kept frame, and the slider steps
+            # back to the first.
+            kept = api.get(f"/api/trials/{done['id']}/keyframes").json()
+            assert len(kept) > 1, f"trial {done['id']} kept {len(kept)} tip frames"
+            frame, info = page.get_by_test_id("tag-frame"), page.get_by_test_id("tag-frame-info")
+            loaded = "i => i.complete && i.naturalWidth"
+            until(lambda: frame.evaluate(loaded) == 320, 20, "the trial's last tip frame")
+            assert (
+                frame.get_attribute("src") == kept[-1]["url"]
+                and f"frame {len(kept)} of {len(kept)}" in info.inner_text()
+            )
+            page.get_by_test_id("tag-form").screenshot(path=str(ARTIFACTS / "console-tag.png"))
+            page.get_by_test_id("tag-scrub").fill("0")
+            until(
+                lambda: frame.get_attribute("src") == kept[0]["url"] and frame.evaluate(loaded) == 320, 20, "the first"
+            )
+            assert info.inner_text().startswith(f"frame 1 of {len(kept)}")
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
             page.get_by_test_id("tag-save").click()

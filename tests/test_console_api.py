@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 
@@ -139,29 +140,80 @@ def test_retreat_on_request_when_the_console_leaves_the_arm_in_place(tmp_path: P
 
 
 @pytest.mark.slow
-def test_events_stream_reports_the_scan(tmp_path: Path) -> None:
+def test_events_stream_reports_the_scan_and_a_trials_frames_are_kept(tmp_path: Path) -> None:
+    """The events socket carries the scan and the trial's tip frames; of those, every fifth frame that has boxes is
+    kept, and the trial's last frame with boxes too, each served as the stored JPEG or with its boxes drawn."""
     import asyncio
+    import json
 
+    import cv2
     import websockets
 
+    from server.service import KEYFRAME_EVERY
+
     settings = Settings(seed=3, realtime=False, data_dir=tmp_path, token=TOKEN)
-    with live_server(settings) as url:
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
         ws_url = url.replace("http", "ws") + "/api/events"
 
-        async def run() -> list[str]:
+        async def run() -> tuple[list[str], int, list[dict]]:
             async with websockets.connect(ws_url, additional_headers=AUTH) as ws:
-                kinds = [__import__("json").loads(await ws.recv())["kind"]]
-                scan = asyncio.create_task(asyncio.to_thread(httpx.post, url + "/api/scan", headers=AUTH, timeout=60))
+                kinds = [json.loads(await ws.recv())["kind"]]
+                scan = asyncio.create_task(asyncio.to_thread(c.post, "/api/scan"))
                 while "berries" not in kinds:
-                    kinds.append(__import__("json").loads(await asyncio.wait_for(ws.recv(), 30))["kind"])
-                await scan
-                return kinds
+                    kinds.append(json.loads(await asyncio.wait_for(ws.recv(), 30))["kind"])
+                berries = (await scan).json()["berries"]
+                plan = await asyncio.to_thread(first_proposed_plan, c, berries)
+                trial_id = (await asyncio.to_thread(c.post, f"/api/plans/{plan['id']}/approve")).json()["trial_id"]
+                frames: list[dict] = []  # the trial's tip frames, from its start to its end
+                started = False
+                while True:
+                    ev = json.loads(await asyncio.wait_for(ws.recv(), 90))
+                    if ev["kind"] == "trial" and ev["data"]["id"] == trial_id:
+                        if ev["data"]["status"] != "running":
+                            return kinds, trial_id, frames
+                        started = True
+                    elif ev["kind"] == "tip_frame" and started:
+                        frames.append(ev["data"])
 
-        kinds = asyncio.run(run())
+        kinds, trial_id, frames = asyncio.run(run())
         assert kinds[0] == "hello" and "state" in kinds and "scan_view" in kinds and "berries" in kinds
         with pytest.raises(websockets.exceptions.InvalidStatus) as err:
             asyncio.run(websockets.connect(ws_url).__aenter__())
         assert err.value.response.status_code == 401
+
+        with_boxes = [f["index"] for f in frames if f["detections"] is not None]
+        assert with_boxes, "the trial's tip camera saw no frame with boxes"
+        every_fifth = [
+            f["index"] for n, f in enumerate(frames, 1) if f["detections"] is not None and n % KEYFRAME_EVERY == 0
+        ]
+        kept = c.get(f"/api/trials/{trial_id}/keyframes").json()
+        assert [k["idx"] for k in kept] == sorted({*every_fifth, with_boxes[-1]})
+        assert c.get(f"/api/trials/{trial_id}").json()["keyframes"] == len(kept)
+        assert kept[0]["since_first_s"] == 0.0 and all(a["time_s"] <= b["time_s"] for a, b in itertools.pairwise(kept))
+        last = kept[-1]
+        assert last["boxes"] == next(f["detections"] for f in frames if f["index"] == last["idx"])
+        plain = c.get(last["url"], params={"boxes": "false"})
+        assert plain.status_code == 200 and plain.headers["content-type"] == "image/jpeg"
+        stored = next(tmp_path.glob(f"keyframes/{trial_id}/{last['idx']:05d}.jpg")).read_bytes()
+        assert plain.content == stored  # the training image, as kept
+        drawn = c.get(last["url"])
+        a, b = (cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR) for r in (plain, drawn))
+        assert a.shape == b.shape == (240, 320, 3)
+        diff = np.abs(a.astype(int) - b.astype(int)).sum(axis=2)
+        outline = np.zeros(diff.shape, bool)
+        for x1, y1, x2, y2 in (
+            np.clip(np.array(box[:4], float), 0, [319, 239, 319, 239]).astype(int) for box in last["boxes"]
+        ):
+            outline[[y1, y2], x1 : x2 + 1] = outline[y1 : y2 + 1, [x1, x2]] = True
+        if last["boxes"]:  # the boxes are drawn: along their outlines the images differ far more than elsewhere
+            assert diff[outline].mean() > 5 * diff[~outline].mean() + 20, (diff[outline].mean(), diff[~outline].mean())
+        else:
+            assert diff.mean() < 5  # only the second JPEG encoding
+        missing = c.get(f"/api/trials/{trial_id}/keyframes/999999.jpg")
+        assert missing.status_code == 404 and "lists them" in missing.json()["detail"]
+        assert c.get("/api/trials/999/keyframes").status_code == 404
+        assert c.get("/api/trials/999/keyframes/0.jpg").status_code == 404
+        assert httpx.get(url + last["url"]).status_code == 401  # no token, no image
 
 
 def test_tip_overlay_writes_each_score_where_it_can_be_read() -> None:
