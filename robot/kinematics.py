@@ -386,6 +386,14 @@ class ArmKinematics:
             return math.inf
         return float(np.linalg.norm(inv[:, :3], 2))
 
+    def tip_speed_along(self, q_from: FloatArray, q_to: FloatArray, samples: int = 21) -> float:
+        """The most the tip moves (m) per unit of path on the straight joint-space path from ``q_from`` to ``q_to``
+        (sampled): times the path's peak rate (1/s) it is the tip's peak speed, so a joint motion can be slowed to
+        keep the tip within its speed limit."""
+        q0 = np.asarray(q_from, float)
+        delta = np.asarray(q_to, float) - q0
+        return max(float(np.linalg.norm(self.jacobian(q0 + s * delta)[:3] @ delta)) for s in np.linspace(0, 1, samples))
+
     def tool_twist_to_joint_velocity(self, q: FloatArray, twist_tool: FloatArray, damping: float = 1e-3) -> FloatArray:
         """Joint velocities that realise a tool-frame twist (vx, vy, vz, wx, wy, wz), damped near singularities."""
         J = self.jacobian_tool(q)

@@ -152,13 +152,8 @@ class ArmController:
         self._twist = None
         q = np.clip(np.asarray(q, float), self.joints.lower, self.joints.upper)
         plan = plan_trapezoidal(self.joints.q, q, self.joints.max_velocity * speed_scale, self.joints.max_acceleration)
-        delta = q - self.joints.q
         if plan.duration_s > 0:
-            tip_per_s = max(
-                float(np.linalg.norm(self.kinematics.jacobian(self.joints.q + s * delta)[:3] @ delta))
-                for s in np.linspace(0.0, 1.0, 21)
-            )
-            peak_tip_speed = tip_per_s * plan.peak_speed
+            peak_tip_speed = self.kinematics.tip_speed_along(self.joints.q, q) * plan.peak_speed
             if peak_tip_speed > self.limits.tcp_speed_m_s:
                 speed_scale *= self.limits.tcp_speed_m_s / peak_tip_speed
         self.joints.move_to(q, speed_scale)
