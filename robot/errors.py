@@ -51,3 +51,7 @@ class TargetOutOfWorkspace(RobotError):
 
 class ArmFault(RobotError):
     """The arm refuses commands until its fault is cleared."""
+
+
+class HardwareUnavailable(RobotError):
+    """A device of the real robot cannot be opened: its SDK is missing, or it does not answer."""

@@ -126,3 +126,11 @@ class RobotBackend:
     tip_camera: TipCamera
     clock: Clock
     name: str = "robot"
+
+    def close(self) -> None:
+        """Release the devices: each part that has a ``close`` method is closed (the simulator's parts have none;
+        its world is closed with it)."""
+        for part in (self.arm, self.base_camera, self.tip_camera, self.pan_tilt):
+            close = getattr(part, "close", None)
+            if callable(close):
+                close()

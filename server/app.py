@@ -26,6 +26,7 @@ from starlette.responses import PlainTextResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
+from robot.errors import RobotError
 from robot.interfaces import TipFrame
 from robot.model import ARM_JOINTS
 from server import auth
@@ -247,7 +248,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        console = await asyncio.to_thread(Console.start, settings)
+        try:
+            console = await asyncio.to_thread(Console.start, settings)
+        except RobotError as exc:  # a device that does not open: `serve` ends with its message (startup_error)
+            app.state.startup_error = exc
+            raise
         app.state.console = console
         stop = threading.Event()
         joints = threading.Thread(target=console.stream_joints, args=(stop,), name="scene-joints", daemon=True)

@@ -12,6 +12,7 @@ import typer
 
 from perception.cli import app as detector_app
 from robot.cli import app as calibrate_app
+from robot.hardware.cli import app as hardware_app
 from sim.cli import app as sim_app
 from sim.cli import dataset as dataset_command
 from sim.cli import harvest as harvest_command
@@ -36,15 +37,27 @@ app.add_typer(
     sim_app, name="sim", help="The simulated world: list scenes and scenarios, write snapshots of both cameras."
 )
 app.command("harvest")(harvest_command)
+app.add_typer(hardware_app, name="hardware", help="The real robot: check its devices before the console drives them.")
 
 
 @app.command()
 def serve(
     backend: Annotated[
         str,
-        typer.Option(help="Robot backend: sim (pybullet in a process of its own) or sim-inprocess (in this one)."),
+        typer.Option(
+            help="Robot backend: sim (pybullet in a process of its own), sim-inprocess (in this one), or hardware "
+            "(the real Lite 6, RealSense and tip camera named in --hardware-config; not yet run on a real robot)."
+        ),
     ] = "sim",
-    scenario: Annotated[str, typer.Option("--scenario", "--scene", help="Simulated scene to load.")] = "base",
+    scenario: Annotated[
+        str | None,
+        typer.Option(
+            "--scenario",
+            "--scene",
+            help="Simulated scene to load (default base); with --backend hardware, the label its trials are filed "
+            "under in the Table I summary (default real).",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the simulated world.")] = 1,
     host: Annotated[
         str,
@@ -74,6 +87,13 @@ def serve(
             "model card lists the others)."
         ),
     ] = None,
+    hardware_config: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --backend hardware: the TOML file of the robot's devices (robot/hardware/backend.py; "
+            "check them first with `detect2grasp hardware check --config FILE`)."
+        ),
+    ] = None,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
     from server.app import serve as make_server
@@ -83,7 +103,19 @@ def serve(
 
     if backend not in BACKENDS:
         raise typer.BadParameter(f"unknown backend {backend!r}; available: {', '.join(sorted(BACKENDS))}")
-    if scenario not in SCENES:
+    if backend == "hardware":
+        if hardware_config is None:
+            raise typer.BadParameter("the hardware backend needs its devices' file", param_hint="--hardware-config")
+        from robot.hardware.backend import load_hardware_config
+
+        try:
+            load_hardware_config(hardware_config)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--hardware-config") from None
+        scenario = scenario or "real"
+    elif scenario is None:
+        scenario = "base"
+    elif scenario not in SCENES:
         raise typer.BadParameter(f"unknown scene {scenario!r}; choose one of: {', '.join(SCENES)}")
     if weights is not None and not weights.is_file():
         raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
@@ -100,6 +132,7 @@ def serve(
         token=token,
         retreat_after_trial=retreat,
         weights=weights,
+        hardware_config=hardware_config,
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     for url in console_urls(host, port, token):
@@ -107,7 +140,14 @@ def serve(
     # The simulation, the tip publisher and the scene thread keep the GIL busy; handing it over every 1 ms
     # rather than every 5 ms keeps request latency low (bench/console.py measures it).
     sys.setswitchinterval(0.001)
-    make_server(settings).run()  # live tip views are told to end at shutdown; anything else open gets 3 s
+    server = make_server(settings)
+    try:
+        server.run()  # live tip views are told to end at shutdown; anything else open gets 3 s
+    except SystemExit:  # uvicorn exits (status 3) when the app does not start
+        error = getattr(server.console_app.state, "startup_error", None)
+        if error is not None:  # uvicorn has logged the traceback; the last line says what failed
+            raise ValueError(f"the console did not start: {error}") from None
+        raise
 
 
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")

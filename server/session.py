@@ -38,11 +38,21 @@ def _sim_inprocess(settings: Settings) -> tuple[RobotBackend, Simulator | None]:
     return backend, GroundTruth(world)
 
 
+def _hardware(settings: Settings) -> tuple[RobotBackend, Simulator | None]:
+    """The real robot: the Lite 6, the RealSense and the tip camera named in ``settings.hardware_config``."""
+    from robot.hardware.backend import build_hardware_backend, load_hardware_config
+
+    if settings.hardware_config is None:
+        raise ValueError("the hardware backend needs a configuration file (serve --hardware-config FILE)")
+    return build_hardware_backend(load_hardware_config(settings.hardware_config)), None
+
+
 BACKENDS: dict[str, Callable[[Settings], tuple[RobotBackend, Simulator | None]]] = {
     "sim": _sim,
     "sim-inprocess": _sim_inprocess,
+    "hardware": _hardware,
 }
-"""Backends this console can drive, by name; a real-hardware adapter registers its factory here."""
+"""Backends this console can drive, by name."""
 
 
 @dataclass
@@ -66,10 +76,11 @@ class RobotSession:
         return cls(backend, simulator)
 
     def start(self) -> None:
-        """Keep simulated time flowing (the real robot's time flows by itself)."""
-        if self.simulator is None or self._thread is not None:
+        """Keep simulated time flowing between trials (the real robot's time flows by itself), and pass the tip
+        camera's new frames to the live view meanwhile."""
+        if self._thread is not None:
             return
-        self._thread = threading.Thread(target=self._run, name="sim-clock", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="idle-clock", daemon=True)
         self._thread.start()
 
     @contextlib.contextmanager
@@ -120,5 +131,6 @@ class RobotSession:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        self.backend.close()
         if self.simulator is not None:
             self.simulator.close()

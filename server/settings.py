@@ -25,3 +25,5 @@ class Settings:
     """Access token; None: a random one, kept in data_dir/token."""
     weights: Path | None = None
     """BerryNet weights for both cameras; None: the shipped default (perception/weights/berrynet.pt)."""
+    hardware_config: Path | None = None
+    """The real robot's devices (a TOML file, robot/hardware/backend.py), for the ``hardware`` backend."""

@@ -215,3 +215,135 @@ def fake_robot(
     tip_cam = FakeTipCamera(world)
     backend = RobotBackend(FakeArm(world), FakePanTilt(world), base_cam, tip_cam, FakeClock(world), name="fake")
     return backend, world, SphereDetector(world, base_cam), TipSphereDetector(world, tip_cam)
+
+
+class ManualClock:
+    """Time that moves only when a test says so."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep(self, duration_s: float) -> None:
+        self.t += max(duration_s, 0.0)
+
+
+@dataclass
+class FakeXArmAPI:
+    """A double of the calls robot/hardware/lite6.py makes on the xArm SDK's ``XArmAPI``, with the controller's
+    rules as the SDK documents them: a motion is taken only in the mode made for it, after ``set_state(0)`` since
+    the last ``set_mode`` or stop; ``set_state(4)`` stops the arm, and the motors are enabled again before the next
+    motion (the SDK's ``emergency_stop`` does stop, enable, ready); a joint velocity lapses after its ``duration``.
+    Joints move in ``advance``, and the reported state lags the command until then, as a report cycle does."""
+
+    clock: ManualClock
+    q: FloatArray
+    connected: bool = True
+    error_code: int = 0
+    warn_code: int = 0
+    refuse: int = 0
+    """A code every motion command answers with (0: take it)."""
+    enabled: bool = False
+    mode: int = 0
+    ready: bool = False
+    stopped: bool = False
+    target: FloatArray | None = None
+    speed: float = 0.0
+    qd: FloatArray = field(default_factory=lambda: np.zeros(6))
+    qd_until: float = 0.0
+    reported_moving: bool = False
+    outputs: list[tuple[str, int, int]] = field(default_factory=list)
+    calls: list[tuple[str, dict]] = field(default_factory=list)
+    NOT_READY = 9
+
+    def _record(self, name: str, **kwargs: object) -> None:
+        self.calls.append((name, kwargs))
+
+    def motion_enable(self, enable: bool = True) -> int:
+        self._record("motion_enable", enable=enable)
+        self.enabled = enable
+        return 0
+
+    def set_mode(self, mode: int = 0) -> int:
+        self._record("set_mode", mode=mode)
+        self.mode, self.ready = mode, False
+        return 0
+
+    def set_state(self, state: int = 0) -> int:
+        self._record("set_state", state=state)
+        if state == 0:
+            self.ready, self.stopped = self.enabled, False
+        elif state == 4:  # motors need enabling again after it, as the SDK's emergency_stop sequence has it
+            self.ready, self.stopped, self.target, self.reported_moving = False, True, None, False
+            self.enabled = False
+            self.qd = np.zeros(6)
+        return 0
+
+    def get_state(self) -> tuple[int, int]:
+        return 0, 1 if self.reported_moving else (4 if self.stopped else 2)
+
+    def get_joint_states(self, is_radian: bool | None = None) -> tuple[int, list[list[float]]]:
+        assert is_radian, "the adapter reads radians"
+        moving_qd = self.qd if self.clock.now() < self.qd_until else np.zeros(6)
+        return 0, [[*map(float, self.q), 0.0], [*map(float, moving_qd), 0.0], [0.0] * 7]
+
+    def set_servo_angle(self, *, angle: list[float], speed: float, mvacc: float, is_radian: bool, wait: bool) -> int:
+        self._record("set_servo_angle", angle=angle, speed=speed, mvacc=mvacc, is_radian=is_radian, wait=wait)
+        if self.refuse:
+            return self.refuse
+        if self.mode != 0 or not self.ready:
+            return self.NOT_READY
+        self.target, self.speed = np.array(angle, float), speed
+        return 0
+
+    def vc_set_joint_velocity(self, speeds: list[float], is_radian: bool, is_sync: bool, duration: float) -> int:
+        self._record("vc_set_joint_velocity", speeds=speeds, is_radian=is_radian, is_sync=is_sync, duration=duration)
+        if self.refuse:
+            return self.refuse
+        if self.mode != 4 or not self.ready:
+            return self.NOT_READY
+        self.qd = np.array(speeds, float)
+        self.qd_until = self.clock.now() + duration if duration > 0 else math.inf
+        return 0
+
+    def set_cgpio_digital(self, ionum: int, value: int) -> int:
+        self.outputs.append(("cgpio", ionum, value))
+        return 0
+
+    def set_tgpio_digital(self, ionum: int, value: int) -> int:
+        self.outputs.append(("tgpio", ionum, value))
+        return 0
+
+    def open_lite6_gripper(self) -> int:
+        self.outputs.append(("lite6", 0, 0))
+        return 0
+
+    def close_lite6_gripper(self) -> int:
+        self.outputs.append(("lite6", 0, 1))
+        return 0
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+    def advance(self, dt: float, step: float = 0.005) -> None:
+        """Let ``dt`` of the controller's time pass: a joint move runs synchronised at its speed, a velocity until
+        it lapses."""
+        end = self.clock.now() + dt
+        while self.clock.now() < end - 1e-12:
+            h = min(step, end - self.clock.now())
+            if self.target is not None:
+                delta = self.target - self.q
+                span = float(np.max(np.abs(delta)))
+                self.reported_moving = span > 1e-9
+                if span <= self.speed * h:
+                    self.q, self.target, self.reported_moving = self.target.copy(), None, False
+                else:
+                    self.q = self.q + delta * (self.speed * h / span)
+            elif self.clock.now() < self.qd_until:
+                self.q = self.q + self.qd * min(h, self.qd_until - self.clock.now())
+                self.reported_moving = bool(np.any(self.qd != 0))
+            else:
+                self.reported_moving = False
+            self.clock.t += h
