@@ -160,7 +160,12 @@ class Lite6Arm:
 
     @classmethod
     def connect(cls, config: Lite6Config, clock: Clock) -> Lite6Arm:
-        return cls(connect_xarm(config.ip), config, clock)
+        api = connect_xarm(config.ip)
+        try:
+            return cls(api, config, clock)
+        except ArmFault:  # its motors would not enable: let go of the connection, say why
+            api.disconnect()
+            raise
 
     def close(self) -> None:
         self.stop()
