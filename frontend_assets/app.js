@@ -14,7 +14,11 @@ async function api(method, path, body) {
   if (!r.ok) { flash(data.detail || data); throw new Error(data.detail || r.status); }
   return data;
 }
-function flash(msg) { $("status").textContent = typeof msg === "string" ? msg : JSON.stringify(msg); }
+// A message (an answer, a refusal) stays in the header for a few seconds before the state line comes back: the
+// state is polled every second and used to overwrite it at once.
+const FLASH_MS = 6000;
+let flashUntil = 0;
+function flash(msg) { $("status").textContent = typeof msg === "string" ? msg : JSON.stringify(msg); flashUntil = Date.now() + FLASH_MS; }
 const fmt = (x, d = 2) => (x === null || x === undefined ? "–" : Number(x).toFixed(d));
 
 function renderBerries(berries) {
@@ -59,8 +63,13 @@ function revealInPanel(el) {
   if (r.top < a.top || r.bottom > a.bottom) aside.scrollTop += r.top - a.top - 8;
 }
 
+// Failed (or stopped) trials whose cause only the robot has given: what someone labelling failures goes through.
+const toReview = (trials) => trials.filter((t) => ["failed", "aborted"].includes(t.status) && !(t.failure && t.failure.source === "operator"));
+
 function renderTrials(trials) {
   current.trials = trials;
+  const n = toReview(trials).length;
+  $("to-review").textContent = n ? `${n} failure${n === 1 ? "" : "s"} to review` : "";
   const tb = $("trials").querySelector("tbody");
   tb.innerHTML = "";
   for (const t of trials.slice().reverse()) {
@@ -136,7 +145,7 @@ const AFTER_TRIAL = ["done", "failed"];
 function showState(s) {
   $("state").textContent = s.state;
   $("retreat").disabled = s.busy || !AFTER_TRIAL.includes(s.state);
-  $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}`;
+  if (Date.now() >= flashUntil) $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}`;
 }
 
 $("scan").addEventListener("click", async () => { $("scan").disabled = true; flash("scanning…"); try { renderBerries((await api("POST", "/api/scan")).berries); flash("scan done"); } finally { $("scan").disabled = false; } });
@@ -162,11 +171,23 @@ $("scene").addEventListener("load", () => {
 $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag-scrub").addEventListener("input", () => showKeyframe(Number($("tag-scrub").value)));
-$("tag").addEventListener("submit", async (e) => {
-  e.preventDefault();
-  await api("PUT", `/api/trials/${current.tagging}/failure`, { cause: $("tag-cause").value, note: $("tag-note").value });
-  $("tag").hidden = true; flash(`trial ${current.tagging} tagged`); refresh().catch(() => {});
-});
+// Save the tag; with "next", open the next failure to review, going down the table (older trials), then from the top.
+async function saveTag(next) {
+  const id = current.tagging;
+  await api("PUT", `/api/trials/${id}/failure`, { cause: $("tag-cause").value, note: $("tag-note").value });
+  flash(`trial ${id} tagged`);
+  const trials = await api("GET", "/api/trials");
+  renderTrials(trials);
+  if (next) {
+    const queue = toReview(trials).filter((t) => t.id !== id).sort((a, b) => b.id - a.id);
+    const following = queue.find((t) => t.id < id) || queue[0];
+    if (following) { openTag(following.id); return; }
+    flash(`trial ${id} tagged; no other failure to review`);
+  }
+  $("tag").hidden = true; refresh().catch(() => {});
+}
+$("tag").addEventListener("submit", (e) => { e.preventDefault(); saveTag(false); });
+$("tag-next").addEventListener("click", () => saveTag(true));
 
 function connectEvents() {
   const ws = new WebSocket(`${wsScheme}://${location.host}/api/events`);

@@ -54,6 +54,14 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
 
     assert shutil.which(CHROMIUM), "Debian's chromium is needed (make test installs it: apt-get install chromium)"
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    # Two failed trials of an earlier run in the store, for the review queue (trials 1 and 2; this run's is 3).
+    from server.store import Store
+
+    store = Store(tmp_path)
+    run_id = store.new_run("sim", "base", 1)
+    for berry, cause in (("b7", "occlusion"), ("b9", "collision")):
+        store.finish_trial(store.start_trial(run_id, berry, "p1", "base"), "failed", None, None, "earlier", cause)
+    earlier = 2
     ARTIFACTS.mkdir(exist_ok=True)
     errors: list[str] = []
     with sync_playwright() as pw:
@@ -108,7 +116,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             approve = page.get_by_test_id("approve").bounding_box()
             assert approve is not None and approve["y"] >= 48 and approve["y"] + approve["height"] <= 860, approve
             page.get_by_test_id("approve").click()
-            trial = until(lambda: api.get("/api/trials").json(), 10, "a trial")[-1]
+            trial = until(lambda: [t for t in api.get("/api/trials").json() if t["id"] > earlier], 10, "a trial")[-1]
             done = until(
                 lambda: (t := api.get(f"/api/trials/{trial['id']}").json())["status"] != "running" and t, 120,
                 "the trial to finish",
@@ -138,15 +146,28 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 lambda: frame.get_attribute("src") == kept[0]["url"] and frame.evaluate(loaded) == 320, 20, "the first"
             )
             assert info.inner_text().startswith(f"frame 1 of {len(kept)}")
+            review = [t for t in api.get("/api/trials").json() if t["status"] in ("failed", "aborted")]
+            assert page.get_by_test_id("to-review").inner_text() == f"{len(review)} failures to review"
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
-            page.get_by_test_id("tag-save").click()
+            # Save, next: the tag is stored and the next failure no one has reviewed opens, down the table.
+            title = page.locator("#tag-trial")
+            for following in (2, 1):
+                page.get_by_test_id("tag-next").click()
+                until(lambda f=following: title.inner_text() == f"#{f}", 10, f"trial {following} in the tag form")
+                until(lambda: "No tip frames were kept" in info.inner_text(), 10, "the note that it kept no frames")
+                assert page.get_by_test_id("tag-cause").input_value() == ("collision", "occlusion")[2 - following]
+            page.get_by_test_id("tag-next").click()  # the last: saved, and the form closes
             assert not stops  # nothing so far asked for a stop
             until(
                 lambda: (api.get(f"/api/trials/{done['id']}").json()["failure"] or {}).get("source") == "operator",
                 10, "the tag to be stored",
             )  # fmt: skip
             page.get_by_test_id("tag-form").wait_for(state="hidden", timeout=10_000)  # saved and closed
+            assert "no other failure to review" in page.locator("#status").inner_text()
+            assert page.get_by_test_id("to-review").inner_text() == ""
+            tags = [(t["id"], t["failure"]["cause"], t["failure"]["source"]) for t in api.get("/api/trials").json()]
+            assert tags[:2] == [(1, "occlusion", "operator"), (2, "collision", "operator")]  # confirmed as given
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
             box = canvas.bounding_box()
