@@ -239,3 +239,21 @@ def test_tip_overlay_writes_each_score_where_it_can_be_read() -> None:
     outlined = encode_tip_jpeg(grey, [[100, 100, 130, 130, 0.87, "ripe"]], quality=100)
     bgr = cv2.imdecode(np.frombuffer(outlined, np.uint8), cv2.IMREAD_COLOR)
     assert (bgr[85:99, 95:140].max(axis=2) < 60).any()  # black outline pixels around the score
+
+
+def test_scores_in_a_dense_cluster_do_not_cover_one_another() -> None:
+    """Boxes side by side, closer than a score is wide: the surest keeps its score above it, the next takes the spot
+    below its own box, and a score with no free spot is left out; no two written scores overlap."""
+    from server.service import score_label_positions
+
+    text, image = (26, 9), (320, 240)
+    boxes = [(100.0 + 12 * i, 100.0, 110.0 + 12 * i, 110.0) for i in range(4)]  # 10 px boxes, 2 px apart
+    spots = score_label_positions(boxes, text, image)
+    assert spots[0] == (100, 97) and spots[1] == (112, 122)  # above, then below its box
+    placed = [(x - 1, y - text[1] - 1, x + text[0] + 1, y + 2) for x, y in (s for s in spots if s is not None)]
+    assert len(placed) < len(boxes)  # not every score fits
+    for i, a in enumerate(placed):
+        for b in placed[i + 1 :]:
+            assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
+    apart = score_label_positions([(10.0, 50.0, 20.0, 60.0), (200.0, 50.0, 210.0, 60.0)], text, image)
+    assert apart == [(10, 47), (200, 47)]  # boxes far apart: each score above its own box
