@@ -312,3 +312,50 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
         scan = c.post("/api/scan", timeout=30)
         assert scan.status_code == 200 and scan.json()["berries"] == []  # a camera that sees nothing
     assert opened and opened[0].closed
+
+
+def _board_views(folder: Path, K: np.ndarray, n: int, size: tuple[int, int] = (640, 480)) -> list[Path]:
+    """Pictures of a 10x7-square board (9x6 inner corners, 25 mm squares) seen by a pinhole camera ``K`` from ``n``
+    poses, each the board's texture warped by the plane's homography."""
+    from scipy.spatial.transform import Rotation
+
+    s_px, margin, square_m = 40, 40, 0.025
+    texture = np.full(((7 + 2) * s_px, (10 + 2) * s_px), 255, np.uint8)
+    for j in range(7):
+        for i in range(10):
+            if (i + j) % 2 == 0:
+                y, x = margin + j * s_px, margin + i * s_px
+                texture[y : y + s_px, x : x + s_px] = 0
+    k, o = square_m / s_px, margin + s_px  # texture pixels -> metres from the first inner corner
+    A = np.array([[k, 0, -o * k], [0, k, -o * k], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    paths = []
+    for v in range(n):
+        R = Rotation.from_euler("xyz", rng.uniform(-0.45, 0.45, 3)).as_matrix()
+        centre = np.array([0.1, 0.0625, 0.0])  # the board's middle, in its own frame
+        t = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.26, 0.36)]) - R @ centre
+        H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+        image = cv2.warpPerspective(texture, H, size, flags=cv2.INTER_AREA, borderValue=150)
+        paths.append(folder / f"board_{v:02d}.png")
+        cv2.imwrite(str(paths[-1]), image)
+    return paths
+
+
+def test_the_tip_camera_calibration_recovers_a_known_camera_at_the_robots_frame_size(tmp_path: Path) -> None:
+    from robot.hardware.calibrate import calibrate_tip_camera
+    from server.cli import app
+
+    K = np.array([[300.0, 0, 322.0], [0, 300.0, 236.0], [0, 0, 1]])  # at 640x480; the robot uses 320x240
+    paths = _board_views(tmp_path, K, 12)
+    (tmp_path / "notes.txt").write_text("not an image")
+    cv2.imwrite(str(tmp_path / "blank.png"), np.full((480, 640), 200, np.uint8))  # no board in it
+    result = calibrate_tip_camera([*paths, tmp_path / "blank.png"], (9, 6), 0.025, (320, 240))
+    assert len(result.used) == 12 and result.skipped == ("blank.png",)
+    assert result.fx_px == pytest.approx(150.0, rel=0.02) and result.fy_px == pytest.approx(150.0, rel=0.02)
+    assert result.cx_px == pytest.approx(160.75, abs=2.0) and result.cy_px == pytest.approx(117.75, abs=2.0)
+    assert result.rms_px < 0.5 and result.distortion_shift_px < 1.0  # a pinhole: hardly any distortion fitted
+    out = CliRunner().invoke(app, ["hardware", "calibrate-tip", "--images", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    assert "board found in 12 of 13 images" in out.output and "intrinsics_px = [" in out.output
+    with pytest.raises(ValueError, match="found the 9x6 board in 1 of 2 images"):
+        calibrate_tip_camera([paths[0], tmp_path / "blank.png"])

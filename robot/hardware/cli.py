@@ -107,3 +107,46 @@ def check(
     typer.echo(f"pan-tilt: fixed at pan {pan_tilt.pan_rad:.2f}, tilt {pan_tilt.tilt_rad:.2f} rad (no driver moves it)")
     if failed:
         raise typer.Exit(1)
+
+
+@app.command("calibrate-tip")
+def calibrate_tip(
+    images: Annotated[Path, typer.Option(help="A folder of tip-camera photos of a printed chessboard (jpg or png).")],
+    board: Annotated[str, typer.Option(help="The board's inner corners, across x down.")] = "9x6",
+    square_mm: Annotated[float, typer.Option(help="The side of one square, in millimetres.")] = 25.0,
+    width: Annotated[int, typer.Option(help="The width the robot uses the frames at.")] = 320,
+    height: Annotated[int, typer.Option(help="The height the robot uses the frames at.")] = 240,
+) -> None:
+    """Fit the tip camera's intrinsics from chessboard photos (15-30, the board tilted and moved about the view),
+    and print the line for [tip_camera] in the hardware file."""
+    from tqdm import tqdm
+
+    from robot.hardware.calibrate import calibrate_tip_camera
+
+    if not images.is_dir():
+        raise typer.BadParameter(f"no folder {images}", param_hint="--images")
+    paths = sorted(p for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    if not paths:
+        raise typer.BadParameter(f"no .jpg or .png images in {images}", param_hint="--images")
+    try:
+        cols, rows = (int(v) for v in board.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"--board is COLSxROWS of inner corners, such as 9x6; got {board!r}") from None
+    with tqdm(total=len(paths), desc="finding the board", unit="image") as bar:
+        result = calibrate_tip_camera(paths, (cols, rows), square_mm / 1000.0, (width, height), bar.update)
+    typer.echo(
+        f"board found in {len(result.used)} of {len(paths)} images; RMS reprojection error {result.rms_px:.2f} px"
+    )
+    typer.echo(
+        f"fx {result.fx_px:.1f}, fy {result.fy_px:.1f}, cx {result.cx_px:.1f}, cy {result.cy_px:.1f} px "
+        f"at {width}x{height}"
+    )
+    k = ", ".join(f"{v:.3f}" for v in result.distortion)
+    typer.echo(
+        f"distortion (k1, k2, p1, p2, k3): {k}; it moves the board's corners seen by up to "
+        f"{result.distortion_shift_px:.1f} px"
+    )
+    if result.distortion_shift_px > 3:
+        typer.echo("  the pipeline models the tip camera as a pinhole: a lens this wide bends boxes near the edges")
+    typer.echo("For [tip_camera] in the hardware file:")
+    typer.echo(f"    {result.toml_line()}")
