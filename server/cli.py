@@ -12,6 +12,7 @@ import typer
 
 from perception.cli import app as detector_app
 from robot.cli import app as calibrate_app
+from robot.errors import HardwareUnavailable
 from robot.hardware.cli import app as hardware_app
 from sim.cli import app as sim_app
 from sim.cli import dataset as dataset_command
@@ -209,14 +210,15 @@ def _show_warning(
 
 
 def main() -> None:
-    """Run the command line; bad input (a missing file, an empty folder, a checkpoint that does not fit) ends with
-    its message and exit status 2 instead of a traceback, unless DETECT2GRASP_TRACEBACK=1; a warning (say, some
-    images without a label file) is one line, "Warning: ...", without the line of code that raised it."""
+    """Run the command line; bad input (a missing file, an empty folder, a checkpoint that does not fit, a device
+    of the robot that does not open) ends with its message and exit status 2 instead of a traceback, unless
+    DETECT2GRASP_TRACEBACK=1; a warning (say, some images without a label file) is one line, "Warning: ...",
+    without the line of code that raised it."""
     if os.environ.get(TRACEBACK_ENV) != "1":
         warnings.showwarning = _show_warning
     try:
         app()
-    except (FileNotFoundError, NotADirectoryError, ValueError) as e:
+    except (FileNotFoundError, NotADirectoryError, ValueError, HardwareUnavailable) as e:
         if os.environ.get(TRACEBACK_ENV) == "1":
             raise
         print(f"Error: {e}", file=sys.stderr)

@@ -359,3 +359,41 @@ def test_the_tip_camera_calibration_recovers_a_known_camera_at_the_robots_frame_
     assert "board found in 12 of 13 images" in out.output and "intrinsics_px = [" in out.output
     with pytest.raises(ValueError, match="found the 9x6 board in 1 of 2 images"):
         calibrate_tip_camera([paths[0], tmp_path / "blank.png"])
+
+
+def test_snapshots_of_the_tip_camera_count_up(tmp_path: Path) -> None:
+    from server.cli import app
+
+    video = _video(tmp_path / "tip.avi", 10)
+    config = tmp_path / "robot.toml"
+    config.write_text(f'[tip_camera]\nsource = "{video}"\n')
+    out = tmp_path / "shots"
+    for _ in range(2):
+        result = CliRunner().invoke(
+            app, ["hardware", "snapshot", "--config", str(config), "--out", str(out), "--tip-only"]
+        )
+        assert result.exit_code == 0, result.output
+    shots = sorted(p.name for p in out.iterdir())
+    assert shots == ["tip_000.png", "tip_001.png"]
+    image = cv2.imread(str(out / shots[0]))
+    assert image.shape == (240, 320, 3) and image[5, 5, 2] > 180  # the video's red, as OpenCV writes it
+    both = CliRunner().invoke(app, ["hardware", "snapshot", "--config", str(config), "--out", str(out)])
+    assert isinstance(both.exception, HardwareUnavailable)  # no RealSense here (or no SDK): said, not hidden
+    assert sorted(p.name for p in out.iterdir()) == ["tip_000.png", "tip_001.png", "tip_002.png"]
+
+
+def test_a_device_that_does_not_open_ends_the_command_with_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli import TRACEBACK_ENV, main
+
+    config = tmp_path / "robot.toml"
+    config.write_text(f'[tip_camera]\nsource = "{tmp_path / "no-such-camera.avi"}"\n')
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    monkeypatch.setattr(
+        sys, "argv", ["detect2grasp", "hardware", "snapshot", "--config", str(config), "--out", str(tmp_path)]
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "Error: the tip camera" in err and "Traceback" not in err

@@ -150,3 +150,53 @@ def calibrate_tip(
         typer.echo("  the pipeline models the tip camera as a pinhole: a lens this wide bends boxes near the edges")
     typer.echo("For [tip_camera] in the hardware file:")
     typer.echo(f"    {result.toml_line()}")
+
+
+def _next_index(out: Path, stem: str) -> int:
+    taken = [int(p.stem.rsplit("_", 1)[1]) for p in out.glob(f"{stem}_*.png") if p.stem.rsplit("_", 1)[1].isdigit()]
+    return max(taken, default=-1) + 1
+
+
+@app.command()
+def snapshot(
+    config: Annotated[Path, typer.Option("--config", help="The hardware TOML file (robot/hardware/backend.py).")],
+    out: Annotated[Path, typer.Option(help="Folder to write into (made if missing).")],
+    tip_only: Annotated[bool, typer.Option(help="Only the tip camera (chessboard photos for calibrate-tip).")] = False,
+) -> None:
+    """Write what the cameras see now, moving nothing: tip_NNN.png, and unless --tip-only base_rgb_NNN.png and
+    base_depth_NNN.png (16-bit, millimetres). NNN counts up from the files already there, so that repeated runs
+    collect a series (to calibrate the tip camera, or to run `detector predict` on real frames)."""
+    import cv2
+
+    from robot.hardware.backend import base_camera_pose, load_hardware_config
+    from robot.hardware.cameras import RealSenseCamera, VideoTipCamera
+    from robot.hardware.clock import WallClock
+    from robot.hardware.pan_tilt import FixedPanTilt
+    from robot.model import RobotModel
+
+    try:
+        hardware = load_hardware_config(config)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--config") from None
+    out.mkdir(parents=True, exist_ok=True)
+    tip = VideoTipCamera(hardware.tip_camera, WallClock())
+    try:
+        path = out / f"tip_{_next_index(out, 'tip'):03d}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(tip.latest().image, cv2.COLOR_RGB2BGR))
+        typer.echo(f"tip camera -> {path}")
+    finally:
+        tip.close()
+    if tip_only:
+        return
+    pan_tilt = FixedPanTilt(hardware.pan_tilt.pan_rad, hardware.pan_tilt.tilt_rad)
+    pose = base_camera_pose(RobotModel.from_urdf(), pan_tilt, np.asarray(hardware.T_camera_correction, float))
+    camera = RealSenseCamera(hardware.base_camera, pose, WallClock())
+    try:
+        frame = camera.capture()
+    finally:
+        camera.close()
+    n = _next_index(out, "base_rgb")
+    cv2.imwrite(str(out / f"base_rgb_{n:03d}.png"), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
+    depth_mm = np.clip(np.round(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+    cv2.imwrite(str(out / f"base_depth_{n:03d}.png"), depth_mm)
+    typer.echo(f"base camera -> {out / f'base_rgb_{n:03d}.png'}, {out / f'base_depth_{n:03d}.png'}")
