@@ -223,9 +223,10 @@ def test_the_configuration_file_loads_and_names_what_it_does_not_know(tmp_path: 
     bad.write_text("[wheels]\n")
     with pytest.raises(ValueError, match="no section wheels"):
         load_hardware_config(bad)
-    bad.write_text("[extrinsics]\nT_camera_correction = [[1, 0], [0, 1]]\n")
-    with pytest.raises(ValueError, match="4x4"):
-        load_hardware_config(bad)
+    for matrix in ("[[1, 0], [0, 1]]", "[[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]"):
+        bad.write_text(f"[extrinsics]\nT_camera_correction = {matrix}\n")  # not 4x4; a scale, not a rotation
+        with pytest.raises(ValueError, match="4x4 rigid transform"):
+            load_hardware_config(bad)
     bad.write_text("[arm\n")
     with pytest.raises(ValueError, match="not valid TOML"):
         load_hardware_config(bad)

@@ -94,7 +94,8 @@ def load_hardware_config(path: Path) -> HardwareConfig:
         if bad:
             raise ValueError(f"[extrinsics] has no key {', '.join(bad)}; it takes: T_camera_correction")
         T = np.asarray(extrinsics.get("T_camera_correction", np.eye(4)), float)
-        if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        rigid = T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+        if not (rigid and np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-6) and np.linalg.det(T[:3, :3]) > 0):
             raise ValueError(f"[extrinsics] T_camera_correction must be a 4x4 rigid transform, got {T.tolist()}")
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc}") from None
