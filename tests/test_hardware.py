@@ -352,8 +352,10 @@ def test_the_tip_camera_calibration_recovers_a_known_camera_at_the_robots_frame_
     cv2.imwrite(str(tmp_path / "blank.png"), np.full((480, 640), 200, np.uint8))  # no board in it
     result = calibrate_tip_camera([*paths, tmp_path / "blank.png"], (9, 6), 0.025, (320, 240))
     assert len(result.used) == 12 and result.skipped == ("blank.png",)
-    assert result.fx_px == pytest.approx(150.0, rel=0.02) and result.fy_px == pytest.approx(150.0, rel=0.02)
-    assert result.cx_px == pytest.approx(160.75, abs=2.0) and result.cy_px == pytest.approx(117.75, abs=2.0)
+    fitted = result.intrinsics
+    assert (fitted.width_px, fitted.height_px) == (320, 240)
+    assert fitted.fx_px == pytest.approx(150.0, rel=0.02) and fitted.fy_px == pytest.approx(150.0, rel=0.02)
+    assert fitted.cx_px == pytest.approx(160.75, abs=2.0) and fitted.cy_px == pytest.approx(117.75, abs=2.0)
     assert result.rms_px < 0.5 and result.distortion_shift_px < 1.0  # a pinhole: hardly any distortion fitted
     out = CliRunner().invoke(app, ["hardware", "calibrate-tip", "--images", str(tmp_path)])
     assert out.exit_code == 0, out.output

@@ -14,15 +14,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.camera import Intrinsics
+
 
 @dataclass(frozen=True)
 class TipCalibration:
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
+    intrinsics: Intrinsics
     distortion: tuple[float, ...]
     """OpenCV's k1, k2, p1, p2, k3 (k3 held at 0)."""
     rms_px: float
@@ -35,8 +32,9 @@ class TipCalibration:
     skipped: tuple[str, ...]
 
     def toml_line(self) -> str:
-        values = ", ".join(f"{v:.2f}" for v in (self.fx_px, self.fy_px, self.cx_px, self.cy_px))
-        return f"intrinsics_px = [{values}]  # at {self.width_px}x{self.height_px}, RMS {self.rms_px:.2f} px"
+        K = self.intrinsics
+        values = ", ".join(f"{v:.2f}" for v in (K.fx_px, K.fy_px, K.cx_px, K.cy_px))
+        return f"intrinsics_px = [{values}]  # at {K.width_px}x{K.height_px}, RMS {self.rms_px:.2f} px"
 
 
 MIN_VIEWS = 5
@@ -85,7 +83,6 @@ def calibrate_tip_camera(
     seen = np.concatenate(image_points).reshape(-1, 1, 2).astype(np.float64)
     pinhole = cv2.undistortPoints(seen, K, dist, P=K)
     shift = float(np.max(np.linalg.norm((seen - pinhole).reshape(-1, 2), axis=1)))
-    return TipCalibration(
-        size_px[0], size_px[1], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-        tuple(float(v) for v in np.ravel(dist)[:5]), float(rms), shift, tuple(used), tuple(skipped),
-    )  # fmt: skip
+    intrinsics = Intrinsics(size_px[0], size_px[1], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    distortion = tuple(float(v) for v in np.ravel(dist)[:5])
+    return TipCalibration(intrinsics, distortion, float(rms), shift, tuple(used), tuple(skipped))

@@ -134,13 +134,11 @@ def calibrate_tip(
         raise typer.BadParameter(f"--board is COLSxROWS of inner corners, such as 9x6; got {board!r}") from None
     with tqdm(total=len(paths), desc="finding the board", unit="image") as bar:
         result = calibrate_tip_camera(paths, (cols, rows), square_mm / 1000.0, (width, height), bar.update)
+    K = result.intrinsics
     typer.echo(
         f"board found in {len(result.used)} of {len(paths)} images; RMS reprojection error {result.rms_px:.2f} px"
     )
-    typer.echo(
-        f"fx {result.fx_px:.1f}, fy {result.fy_px:.1f}, cx {result.cx_px:.1f}, cy {result.cy_px:.1f} px "
-        f"at {width}x{height}"
-    )
+    typer.echo(f"fx {K.fx_px:.1f}, fy {K.fy_px:.1f}, cx {K.cx_px:.1f}, cy {K.cy_px:.1f} px at {width}x{height}")
     k = ", ".join(f"{v:.3f}" for v in result.distortion)
     typer.echo(
         f"distortion (k1, k2, p1, p2, k3): {k}; it moves the board's corners seen by up to "
