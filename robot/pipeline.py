@@ -22,6 +22,7 @@ from perception.detection import Detection, Detector
 from perception.localize import DEFAULT_RADIUS_M
 from perception.refine import refine_to_disc
 from robot.clearance import ObstacleCloud
+from robot.errors import ArmFault
 from robot.events import Event, EventBus
 from robot.interfaces import RobotBackend
 from robot.outcomes import FailureCause
@@ -371,6 +372,10 @@ class Pipeline:
             self.backend.arm.stop()
             outcome.cause, outcome.detail = failure.cause.value, failure.detail
             self._enter(State.FAILED, f"{failure.cause.value}: {failure.detail}")
+        except ArmFault as fault:  # a real arm refused a command: named like a fault seen on the way to a pose
+            self.backend.arm.stop()
+            outcome.cause, outcome.detail = FailureCause.COLLISION.value, f"arm fault: {fault}"
+            self._enter(State.FAILED, f"{outcome.cause}: {outcome.detail}")
         self._publish("outcome", outcome.as_dict())
         return outcome
 
@@ -418,6 +423,10 @@ class Pipeline:
         except TrialFailed as failure:
             self.backend.arm.stop()
             self._enter(State.FAILED, f"retreat: {failure.detail}")
+            return False
+        except ArmFault as fault:
+            self.backend.arm.stop()
+            self._enter(State.FAILED, f"retreat: arm fault: {fault}")
             return False
         self.current_plan = None  # executed and left behind: nothing is pending (``plans`` keeps it)
         released = ", fingers opened over the bin" if holding else ""

@@ -390,3 +390,33 @@ def test_a_known_neighbour_covers_its_radius_plus_the_estimate_margin(kin: ArmKi
     pipe.config = replace(pipe.config, servo=replace(pipe.config.servo, neighbour_margin_m=0.0))
     [bare] = pipe._projected_neighbours(plan, K)  # type: ignore[arg-type]
     assert bare.center_px == disc.center_px and bare.radius_px == pytest.approx(K.fx_px * 0.012 / z)
+
+
+def test_an_arm_that_refuses_a_command_ends_the_trial_and_the_retreat_cleanly(
+    kin: ArmKinematics, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A real arm's adapter raises ArmFault when its controller refuses a command (robot/hardware/lite6.py): the
+    trial ends FAILED with the fault named, and the console can still back the arm out."""
+    from robot.errors import ArmFault
+
+    pipe, world = make(kin)
+    (berry,) = pipe.scan()
+    arm = pipe.backend.arm
+    twist = arm.set_tip_velocity
+
+    def refuse(_: np.ndarray) -> None:
+        raise ArmFault("the Lite 6 refused to take a joint velocity (SDK code 9)")
+
+    monkeypatch.setattr(arm, "set_tip_velocity", refuse)
+    outcome = pipe.harvest(berry.id)
+    assert not outcome.reached and outcome.cause == "collision" and "arm fault: the Lite 6 refused" in outcome.detail
+    assert pipe.state == State.FAILED and world.stop_calls
+    monkeypatch.setattr(arm, "set_tip_velocity", twist)
+    move = arm.move_to_joints
+    monkeypatch.setattr(arm, "move_to_joints", lambda q, speed_scale=1.0: refuse(q))
+    events: list[Event] = []
+    pipe.events.subscribe(events.append)
+    assert not pipe.retreat() and pipe.state == State.FAILED  # the way back refused too: it says so and stays put
+    assert any(e.kind == "state" and "retreat: arm fault" in str(e.data) for e in events)
+    monkeypatch.setattr(arm, "move_to_joints", move)
+    assert pipe.retreat(despite_stop=True) and pipe.state == State.SELECT
