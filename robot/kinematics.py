@@ -13,6 +13,7 @@ from functools import cached_property
 
 import numpy as np
 
+from robot.errors import JointLimitViolation
 from robot.model import ARM_JOINTS, RobotModel
 from robot.transforms import FloatArray, axis_angle_to_matrices, axis_angle_to_matrix, rotation_log
 
@@ -169,6 +170,17 @@ class ArmKinematics:
             if not improved:
                 step /= 2
         return d_best
+
+    def joint_targets(self, q_rad: FloatArray) -> FloatArray:
+        """``q_rad`` as a joint target the arm takes: six values within the joint limits (a ``ValueError`` for
+        another shape, ``JointLimitViolation`` naming the first joint outside its limits)."""
+        q = np.asarray(q_rad, float)
+        if q.shape != (6,):
+            raise ValueError(f"the Lite 6 takes 6 joint targets, got shape {q.shape}")
+        for name, v, lo, hi in zip(ARM_JOINTS, q, self.lower, self.upper, strict=True):
+            if not lo <= v <= hi:
+                raise JointLimitViolation(name, float(v), float(lo), float(hi))
+        return q
 
     def within_limits(self, q: FloatArray, margin: float = 0.0) -> bool:
         q = np.asarray(q, float)

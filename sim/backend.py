@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.camera import Intrinsics
-from robot.errors import JointLimitViolation
 from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.model import ARM_JOINTS
 from robot.transforms import FloatArray
@@ -71,13 +70,7 @@ class SimArm:
         return JointState(ARM_JOINTS, j.q.copy(), j.qd.copy(), self.world.time_s)
 
     def move_to_joints(self, q_rad: FloatArray, speed_scale: float = 1.0) -> None:
-        q = np.asarray(q_rad, float)
-        if q.shape != (6,):
-            raise ValueError(f"the Lite 6 takes 6 joint targets, got shape {q.shape}")
-        kin = self.world.kinematics
-        for name, v, lo, hi in zip(ARM_JOINTS, q, kin.lower, kin.upper, strict=True):
-            if not lo <= v <= hi:
-                raise JointLimitViolation(name, float(v), float(lo), float(hi))
+        q = self.world.kinematics.joint_targets(q_rad)
         with self.lock:
             self.world.arm.move_to(q, speed_scale)
 

@@ -136,14 +136,7 @@ class ArmController:
     _twist: FloatArray | None = field(init=False, default=None)
 
     def set_tip_twist(self, twist_tip: FloatArray) -> None:
-        twist = np.asarray(twist_tip, float).copy()
-        if twist.shape != (6,):
-            raise ValueError(f"a tip twist has 6 components (vx, vy, vz, wx, wy, wz), got shape {twist.shape}")
-        v, w = np.linalg.norm(twist[:3]), np.linalg.norm(twist[3:])
-        if v > self.limits.tcp_speed_m_s:
-            twist[:3] *= self.limits.tcp_speed_m_s / v
-        if w > self.limits.tcp_angular_speed_rad_s:
-            twist[3:] *= self.limits.tcp_angular_speed_rad_s / w
+        twist = self.limits.clamp_twist(twist_tip)
         self._twist = twist
         self.joints.set_velocity(self.kinematics.tool_twist_to_joint_velocity(self.joints.q, twist))
 

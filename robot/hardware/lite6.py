@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from robot.errors import ArmFault, HardwareUnavailable, JointLimitViolation
+from robot.errors import ArmFault, HardwareUnavailable
 from robot.interfaces import Clock, JointState
 from robot.kinematics import ArmKinematics
 from robot.limits import LITE6_LIMITS, ArmLimits
@@ -203,13 +203,8 @@ class Lite6Arm:
         )
 
     def move_to_joints(self, q_rad: FloatArray, speed_scale: float = 1.0) -> None:
-        q = np.asarray(q_rad, float)
-        if q.shape != (6,):
-            raise ValueError(f"the Lite 6 takes 6 joint targets, got shape {q.shape}")
         kin = self.kinematics
-        for name, v, lo, hi in zip(ARM_JOINTS, q, kin.lower, kin.upper, strict=True):
-            if not lo <= v <= hi:
-                raise JointLimitViolation(name, float(v), float(lo), float(hi))
+        q = kin.joint_targets(q_rad)
         q_now = self.joint_state().positions_rad
         scale = min(max(speed_scale, 0.0), 1.0) * self.config.max_speed_scale
         speed = scale * float(np.min(kin.velocity_limits))  # of the joint that moves farthest: the move is synchronised
@@ -232,17 +227,8 @@ class Lite6Arm:
             self._target = q
 
     def set_tip_velocity(self, twist_tip: FloatArray) -> None:
-        twist = np.asarray(twist_tip, float).copy()
-        if twist.shape != (6,):
-            raise ValueError(f"a tip twist has 6 components (vx, vy, vz, wx, wy, wz), got shape {twist.shape}")
         cap = self.config.max_speed_scale
-        for part, limit in (
-            (slice(0, 3), self.limits.tcp_speed_m_s),
-            (slice(3, 6), self.limits.tcp_angular_speed_rad_s),
-        ):
-            norm = float(np.linalg.norm(twist[part]))
-            if norm > cap * limit:
-                twist[part] *= cap * limit / norm
+        twist = self.limits.clamp_twist(twist_tip, cap)
         qd = self.kinematics.tool_twist_to_joint_velocity(self.joint_state().positions_rad, twist)
         over = float(np.max(np.abs(qd) / (cap * self.kinematics.velocity_limits)))
         if over > 1:
