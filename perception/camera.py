@@ -83,3 +83,9 @@ def depth_to_points(
     uv = np.stack([us.ravel() + 0.5, vs.ravel() + 0.5], axis=1)
     pts = deproject(K, uv, d.ravel())
     return pts, d.ravel() > 0
+
+
+def depth_millimetres(depth_m: NDArray[np.floating]) -> NDArray[np.uint16]:
+    """Depth in metres as whole millimetres in 16 bits, as depth images are written (0, no depth, stays 0; beyond
+    65.535 m saturates)."""
+    return np.clip(np.round(np.asarray(depth_m) * 1000.0), 0, 65535).astype(np.uint16)

@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.camera import depth_millimetres
 from robot.transforms import look_at
 from sim.backend import SimBaseCamera, SimTipCamera, make_sim_backend
 from sim.truth import BerryView, berry_views
@@ -108,8 +109,7 @@ def write_snapshot(snap: Snapshot, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "base_rgb.png", out / "base_depth.png", out / "tip_rgb.png", out / "truth.json"]
     cv2.imwrite(str(paths[0]), cv2.cvtColor(snap.base_rgb, cv2.COLOR_RGB2BGR))
-    depth_mm = np.clip(np.round(snap.base_depth_m * 1000.0), 0, 65535).astype(np.uint16)
-    cv2.imwrite(str(paths[1]), depth_mm)
+    cv2.imwrite(str(paths[1]), depth_millimetres(snap.base_depth_m))
     cv2.imwrite(str(paths[2]), cv2.cvtColor(snap.tip_rgb, cv2.COLOR_RGB2BGR))
     paths[3].write_text(json.dumps(snap.truth, indent=1))
     for camera, image in (("base", snap.base_rgb), ("tip", snap.tip_rgb)):

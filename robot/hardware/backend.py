@@ -34,7 +34,7 @@ from robot.hardware.cameras import RealSenseCamera, RealSenseConfig, TipCameraCo
 from robot.hardware.clock import WallClock
 from robot.hardware.lite6 import Lite6Arm, Lite6Config
 from robot.hardware.pan_tilt import FixedPanTilt
-from robot.interfaces import PanTilt, RobotBackend
+from robot.interfaces import Clock, PanTilt, RobotBackend
 from robot.model import RobotModel
 from robot.transforms import FloatArray
 
@@ -112,16 +112,25 @@ def base_camera_pose(model: RobotModel, pan_tilt: PanTilt, T_correction: FloatAr
     return pose
 
 
+def fixed_pan_tilt(config: HardwareConfig) -> FixedPanTilt:
+    return FixedPanTilt(config.pan_tilt.pan_rad, config.pan_tilt.tilt_rad)
+
+
+def open_base_camera(config: HardwareConfig, pan_tilt: PanTilt, clock: Clock) -> RealSenseCamera:
+    """The RealSense, its pose from ``pan_tilt``'s angles, the URDF and the configured correction."""
+    pose = base_camera_pose(RobotModel.from_urdf(), pan_tilt, np.asarray(config.T_camera_correction, float))
+    return RealSenseCamera(config.base_camera, pose, clock)
+
+
 def build_hardware_backend(config: HardwareConfig) -> RobotBackend:
     """Open every device; if one fails, those already open are closed and the error says which one failed."""
     clock = WallClock()
-    pan_tilt = FixedPanTilt(config.pan_tilt.pan_rad, config.pan_tilt.tilt_rad)
+    pan_tilt = fixed_pan_tilt(config)
     opened: list[Any] = []
     try:
         arm = Lite6Arm.connect(config.arm, clock)
         opened.append(arm)
-        pose = base_camera_pose(RobotModel.from_urdf(), pan_tilt, np.asarray(config.T_camera_correction, float))
-        base_camera = RealSenseCamera(config.base_camera, pose, clock)
+        base_camera = open_base_camera(config, pan_tilt, clock)
         opened.append(base_camera)
         tip_camera = VideoTipCamera(config.tip_camera, clock)
     except Exception:

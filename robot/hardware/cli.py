@@ -4,20 +4,31 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 import typer
 
+if TYPE_CHECKING:
+    from robot.hardware.backend import HardwareConfig
+
 app = typer.Typer(help="The real robot's devices.", no_args_is_help=True)
 
 
-def _arm(config_path: Path) -> list[str]:
+def _load(path: Path) -> HardwareConfig:
     from robot.hardware.backend import load_hardware_config
+
+    try:
+        return load_hardware_config(path)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--config") from None
+
+
+def _arm(hardware: HardwareConfig) -> list[str]:
     from robot.hardware.lite6 import connect_xarm, sdk_code
     from robot.kinematics import ArmKinematics
 
-    config = load_hardware_config(config_path).arm
+    config = hardware.arm
     api = connect_xarm(config.ip)  # reads only: no motion_enable, no mode or state change
     try:
         answer = api.get_joint_states(is_radian=True)
@@ -39,17 +50,11 @@ def _arm(config_path: Path) -> list[str]:
         api.disconnect()
 
 
-def _base_camera(config_path: Path) -> list[str]:
-    from robot.hardware.backend import base_camera_pose, load_hardware_config
-    from robot.hardware.cameras import RealSenseCamera
+def _base_camera(hardware: HardwareConfig) -> list[str]:
+    from robot.hardware.backend import fixed_pan_tilt, open_base_camera
     from robot.hardware.clock import WallClock
-    from robot.hardware.pan_tilt import FixedPanTilt
-    from robot.model import RobotModel
 
-    config = load_hardware_config(config_path)
-    pan_tilt = FixedPanTilt(config.pan_tilt.pan_rad, config.pan_tilt.tilt_rad)
-    pose = base_camera_pose(RobotModel.from_urdf(), pan_tilt, np.asarray(config.T_camera_correction, float))
-    camera = RealSenseCamera(config.base_camera, pose, WallClock())
+    camera = open_base_camera(hardware, fixed_pan_tilt(hardware), WallClock())
     try:
         frame = camera.capture()
         valid = frame.depth_m > 0
@@ -62,12 +67,11 @@ def _base_camera(config_path: Path) -> list[str]:
         camera.close()
 
 
-def _tip_camera(config_path: Path) -> list[str]:
-    from robot.hardware.backend import load_hardware_config
+def _tip_camera(hardware: HardwareConfig) -> list[str]:
     from robot.hardware.cameras import VideoTipCamera
     from robot.hardware.clock import WallClock
 
-    config = load_hardware_config(config_path).tip_camera
+    config = hardware.tip_camera
     camera = VideoTipCamera(config, WallClock())
     try:
         first = camera.latest()
@@ -86,16 +90,11 @@ def check(
 ) -> None:
     """Open each device named in CONFIG and report what it says, moving nothing: the arm's joints and faults, one
     base-camera frame (size, depth coverage), a second of tip-camera frames (rate). Exits 1 if any device fails."""
-    from robot.hardware.backend import load_hardware_config
-
-    try:
-        load_hardware_config(config)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--config") from None
+    hardware = _load(config)
     failed = 0
     for name, probe in (("arm", _arm), ("base camera", _base_camera), ("tip camera", _tip_camera)):
         try:
-            lines = probe(config)
+            lines = probe(hardware)
         except Exception as exc:  # each device is reported, whatever its SDK raises, and the others still checked
             failed += 1
             typer.echo(f"{name}: FAILED: {exc}")
@@ -103,7 +102,7 @@ def check(
         typer.echo(f"{name}: ok")
         for line in lines:
             typer.echo(f"    {line}")
-    pan_tilt = load_hardware_config(config).pan_tilt
+    pan_tilt = hardware.pan_tilt
     typer.echo(f"pan-tilt: fixed at pan {pan_tilt.pan_rad:.2f}, tilt {pan_tilt.tilt_rad:.2f} rad (no driver moves it)")
     if failed:
         raise typer.Exit(1)
@@ -166,16 +165,12 @@ def snapshot(
     collect a series (to calibrate the tip camera, or to run `detector predict` on real frames)."""
     import cv2
 
-    from robot.hardware.backend import base_camera_pose, load_hardware_config
-    from robot.hardware.cameras import RealSenseCamera, VideoTipCamera
+    from perception.camera import depth_millimetres
+    from robot.hardware.backend import fixed_pan_tilt, open_base_camera
+    from robot.hardware.cameras import VideoTipCamera
     from robot.hardware.clock import WallClock
-    from robot.hardware.pan_tilt import FixedPanTilt
-    from robot.model import RobotModel
 
-    try:
-        hardware = load_hardware_config(config)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--config") from None
+    hardware = _load(config)
     out.mkdir(parents=True, exist_ok=True)
     tip = VideoTipCamera(hardware.tip_camera, WallClock())
     try:
@@ -186,15 +181,12 @@ def snapshot(
         tip.close()
     if tip_only:
         return
-    pan_tilt = FixedPanTilt(hardware.pan_tilt.pan_rad, hardware.pan_tilt.tilt_rad)
-    pose = base_camera_pose(RobotModel.from_urdf(), pan_tilt, np.asarray(hardware.T_camera_correction, float))
-    camera = RealSenseCamera(hardware.base_camera, pose, WallClock())
+    camera = open_base_camera(hardware, fixed_pan_tilt(hardware), WallClock())
     try:
         frame = camera.capture()
     finally:
         camera.close()
     n = _next_index(out, "base_rgb")
     cv2.imwrite(str(out / f"base_rgb_{n:03d}.png"), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
-    depth_mm = np.clip(np.round(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-    cv2.imwrite(str(out / f"base_depth_{n:03d}.png"), depth_mm)
+    cv2.imwrite(str(out / f"base_depth_{n:03d}.png"), depth_millimetres(frame.depth_m))
     typer.echo(f"base camera -> {out / f'base_rgb_{n:03d}.png'}, {out / f'base_depth_{n:03d}.png'}")
