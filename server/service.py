@@ -118,15 +118,15 @@ def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int
     h, w = bgr.shape[:2]
     font, scale = cv2.FONT_HERSHEY_PLAIN, 0.8
     ordered = sorted(detections, key=lambda d: -float(d[4]))
-    for x1, y1, x2, y2, _, label in ordered:
-        color = (60, 60, 255) if label == "ripe" else (40, 220, 240)
+    colors = [(60, 60, 255) if d[5] == "ripe" else (40, 220, 240) for d in ordered]
+    for (x1, y1, x2, y2, *_), color in zip(ordered, colors, strict=True):
         cv2.rectangle(bgr, (int(x1), int(y1)), (int(x2), int(y2)), color, 1)
     (tw, th), _ = cv2.getTextSize("0.00", font, scale, 1)
     spots = score_label_positions([(d[0], d[1], d[2], d[3]) for d in ordered], (tw, th), (w, h))
-    for (_, _, _, _, score, label), spot in zip(ordered, spots, strict=True):
+    for d, color, spot in zip(ordered, colors, spots, strict=True):
         if spot is None:
             continue
-        color = (60, 60, 255) if label == "ripe" else (40, 220, 240)
+        score = d[4]
         for ink, thickness in (((0, 0, 0), 3), (color, 1)):
             cv2.putText(bgr, f"{score:.2f}", spot, font, scale, ink, thickness, cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
