@@ -211,6 +211,17 @@ class GroundTruth:
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
         return score(self.world, target_id, since_s, pipeline_cause)
 
+    def hold_ball(self, radius_m: float = 0.0125) -> None:
+        """A person puts a red ball between the fingers (for ``detect2grasp calibrate base-camera``)."""
+        self.world.hold_ball(radius_m)
+
+    def drop_ball(self) -> None:
+        self.world.drop_ball()
+
+    def T_base_camera_true(self) -> FloatArray:
+        """Where the base camera really is now, to judge a calibration by."""
+        return self.world.T_base_camera_true()
+
     def close(self) -> None:
         self.world.close()
 

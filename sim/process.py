@@ -202,6 +202,15 @@ class SimProcess:
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
         return self.call("world", "score", target_id, since_s, pipeline_cause)
 
+    def hold_ball(self, radius_m: float = 0.0125) -> None:
+        self.call("world", "hold_ball", radius_m)
+
+    def drop_ball(self) -> None:
+        self.call("world", "drop_ball")
+
+    def T_base_camera_true(self) -> np.ndarray:
+        return self.call("world", "T_base_camera_true")
+
     def close(self) -> None:
         with self._lock:
             if self._closed:

@@ -51,6 +51,8 @@ class Contact:
     """How far the robot reaches into the object (the arm is driven kinematically, so it can pass through)."""
 
 
+BALL_RED = (0.80, 0.16, 0.10)
+"""The calibration ball's colour: a ripe cherry tomato's red."""
 CONTACT_HORIZON_S = 600.0
 """Contacts are kept for this long in simulated time, far longer than any trial (the scorer reads back to the
 selection): a grazing arm records thousands a trial, and a day in the console would keep them all."""
@@ -157,6 +159,8 @@ class SimWorld:
         """In time order; those older than ``CONTACT_HORIZON_S`` are dropped once there are many (a long session)."""
         self.held: tuple[int, FloatArray] | None = None
         """The plucked berry the closed fingers carry: its body and its pose in the gripper_base frame."""
+        self.ball: tuple[int, FloatArray] | None = None
+        """A calibration ball between the fingers (``hold_ball``): its body and its pose in the gripper_base frame."""
         self.on_fingers_closed: Callable[[], None] | None = None
         """Called once each time the fingers finish closing (the backend decides there whether they pluck)."""
         self._fingers_were_closed = False
@@ -399,14 +403,30 @@ class SimWorld:
         self._at_rest = False
         return berry_id
 
+    def hold_ball(self, radius_m: float = 0.0125, color: tuple[float, float, float] = BALL_RED) -> None:
+        """Put a ball between the closed fingers, centred on ``grasp_center``, as a person would for the base
+        camera's calibration. It is drawn only: it pushes no leaf, and the fingers do not close on it."""
+        self.drop_ball()
+        vis = self._visual(pb.GEOM_SPHERE, color, radius=radius_m, specularColor=[0.6, 0.6, 0.6])
+        body = pb.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=self.client)
+        self.ball = (body, self.model.relative(self.joint_positions(), "gripper_base", "grasp_center"))
+        self._at_rest = False
+        self._carry_held()
+
+    def drop_ball(self) -> None:
+        if self.ball is not None:
+            pb.removeBody(self.ball[0], physicsClientId=self.client)
+            self.ball = None
+
     def _carry_held(self) -> None:
-        if self.held is None:
-            return
-        body, T_grip_berry = self.held
-        T = self.T_base_frame("gripper_base") @ T_grip_berry
-        pb.resetBasePositionAndOrientation(
-            body, T[:3, 3].tolist(), quaternion_xyzw(T[:3, :3]), physicsClientId=self.client
-        )
+        for carried in (self.held, self.ball):
+            if carried is None:
+                continue
+            body, T_grip_body = carried
+            T = self.T_base_frame("gripper_base") @ T_grip_body
+            pb.resetBasePositionAndOrientation(
+                body, T[:3, 3].tolist(), quaternion_xyzw(T[:3, :3]), physicsClientId=self.client
+            )
 
     def advance(self, duration_s: float) -> None:
         self.step(max(0, round(duration_s / self.dt)))
