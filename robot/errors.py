@@ -55,3 +55,7 @@ class ArmFault(RobotError):
 
 class HardwareUnavailable(RobotError):
     """A device of the real robot cannot be opened: its SDK is missing, or it does not answer."""
+
+
+class CalibrationFailed(RobotError):
+    """Too few usable views of the calibration ball to fit a correction; the message says what went wrong where."""

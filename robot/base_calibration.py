@@ -1,0 +1,418 @@
+"""The base camera's pose from a ball between the fingers: a hand-eye calibration with the robot's own detector.
+
+The pose the robot computes for the base camera (the URDF at the pan-tilt's reported angles, and the configured
+mount) is off by a few millimetres and a fraction of a degree: the pan encoder's zero, and the camera's seat on its
+bracket. Both put a berry's estimate off by about a centimetre at 40 cm, which is what the tip camera's search then
+has to make up.
+
+The fix needs nothing but a red ball (or a ripe cherry tomato) between the closed fingers. The arm holds it at poses
+spread over the views the scan uses; at each the base camera sees it, the pipeline's detector boxes it and the
+pipeline's localiser puts its centre in the camera frame, while the arm's kinematics put it at ``grasp_center`` in
+the base frame. The calibration is the two rigid corrections that bring the one onto the other::
+
+    T_base_camera = T_base_correction @ T_base_camera_believed @ T_camera_correction
+
+``T_base_correction`` turns about the pan axis (the pan encoder's offset, ``pan_offset_rad``); ``T_camera_correction``
+is a full rigid transform in the camera frame (the mount, and the tilt encoder's offset, which turns about an axis
+fixed to the camera and so cannot be told apart from it). The pan offset is only seen from more than one tilt: the
+views span two.
+
+Geometry and fitting are pure functions; ``collect_observations`` drives a ``RobotBackend``. ``CalibrationFailed``
+(robot/errors.py) says why too few views were usable.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from perception.camera import Intrinsics, deproject, project
+from perception.detection import Detector
+from perception.localize import LocalizationConfig, localize
+from robot.collision import CollisionModel, segment_distances
+from robot.errors import CalibrationFailed
+from robot.interfaces import RGBDCamera, RGBDFrame, RobotBackend
+from robot.kinematics import GRASP_FRAME, ArmKinematics, IKOptions
+from robot.model import RobotModel
+from robot.transforms import FloatArray, axis_angle_to_matrix, invert, make_transform, rotation_log
+
+PAN_JOINT = "camera_pan"
+IK = IKOptions(restarts=4, diagnose=False)
+
+
+@dataclass(frozen=True)
+class BaseCameraCalibration:
+    """What ``fit_base_camera`` found; ``apply`` turns a believed camera pose into the calibrated one."""
+
+    T_base_correction: FloatArray = field(default_factory=lambda: np.eye(4))
+    T_camera_correction: FloatArray = field(default_factory=lambda: np.eye(4))
+    pan_offset_rad: float = 0.0
+    rms_m: float | None = None
+    """Root mean square of the ball's residuals after the fit, over the observations it used."""
+    rms_before_m: float | None = None
+    """The same residuals with no correction, over the same observations."""
+    n_used: int = 0
+
+    def apply(self, T_base_camera_believed: FloatArray) -> FloatArray:
+        return self.T_base_correction @ np.asarray(T_base_camera_believed, float) @ self.T_camera_correction
+
+    def as_dict(self) -> dict:
+        return {
+            "T_base_correction": np.round(self.T_base_correction, 9).tolist(),
+            "T_camera_correction": np.round(self.T_camera_correction, 9).tolist(),
+            "pan_offset_rad": self.pan_offset_rad,
+            "camera_rotation_rad": float(np.linalg.norm(rotation_log(self.T_camera_correction[:3, :3]))),
+            "camera_translation_m": float(np.linalg.norm(self.T_camera_correction[:3, 3])),
+            "rms_m": self.rms_m,
+            "rms_before_m": self.rms_before_m,
+            "n_used": self.n_used,
+        }
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.as_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> BaseCameraCalibration:
+        """Read a file ``save`` wrote; a missing file or a bad matrix is a ``ValueError`` that names the file."""
+        try:
+            raw = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such file (make one with `detect2grasp calibrate base-camera`)") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not JSON ({exc})") from None
+        matrices = {}
+        for key in ("T_base_correction", "T_camera_correction"):
+            T = np.asarray(raw.get(key, np.eye(4)), float)
+            if T.shape != (4, 4) or not _is_rigid(T):
+                raise ValueError(f"{path}: {key} must be a 4x4 rigid transform")
+            matrices[key] = T
+        return cls(
+            matrices["T_base_correction"],
+            matrices["T_camera_correction"],
+            float(raw.get("pan_offset_rad", 0.0)),
+            raw.get("rms_m"),
+            raw.get("rms_before_m"),
+            int(raw.get("n_used", 0)),
+        )
+
+
+def _is_rigid(T: FloatArray) -> bool:
+    R = T[:3, :3]
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.isclose(np.linalg.det(R), 1.0, atol=1e-6)) and bool(
+        np.allclose(T[3], [0, 0, 0, 1])
+    )
+
+
+@dataclass
+class CalibratedBaseCamera:
+    """A base camera whose frames carry the calibrated pose (for any backend's ``RGBDCamera``)."""
+
+    camera: RGBDCamera
+    calibration: BaseCameraCalibration
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self.camera.intrinsics
+
+    def capture(self) -> RGBDFrame:
+        frame = self.camera.capture()
+        return replace(frame, T_base_camera=self.calibration.apply(frame.T_base_camera))
+
+    def close(self) -> None:
+        close = getattr(self.camera, "close", None)
+        if callable(close):
+            close()
+
+
+def calibrated_backend(backend: RobotBackend, calibration: BaseCameraCalibration) -> RobotBackend:
+    return replace(backend, base_camera=CalibratedBaseCamera(backend.base_camera, calibration))
+
+
+# ---------------------------------------------------------------------------------------------------- the fit
+@dataclass(frozen=True)
+class BallObservation:
+    """One view of the ball: where the camera put it and where the arm holds it."""
+
+    T_base_camera_believed: FloatArray
+    p_camera_ball_m: FloatArray
+    p_base_ball_m: FloatArray
+    label: str = ""
+
+
+def pan_axis(model: RobotModel) -> tuple[FloatArray, FloatArray]:
+    """The pan joint's axis in the base frame: a point on it and its direction."""
+    joint = model.joints[PAN_JOINT]
+    T = model.forward({PAN_JOINT: 0.0}, joint.child)
+    return T[:3, 3].copy(), T[:3, :3] @ np.asarray(joint.axis, float)
+
+
+def pan_rotation(model: RobotModel, angle_rad: float) -> FloatArray:
+    """A turn of ``angle_rad`` about the pan axis, as a transform of the base frame."""
+    point, axis = pan_axis(model)
+    R = axis_angle_to_matrix(axis, angle_rad)
+    return make_transform(R, point - R @ point)
+
+
+def _calibration_from(params: FloatArray, model: RobotModel) -> BaseCameraCalibration:
+    rotvec, t, dp = params[:3], params[3:6], float(params[6])
+    angle = float(np.linalg.norm(rotvec))
+    R = np.eye(3) if angle < 1e-12 else axis_angle_to_matrix(rotvec / angle, angle)
+    return BaseCameraCalibration(pan_rotation(model, dp), make_transform(R, t), dp)
+
+
+def ball_residuals(observations: Sequence[BallObservation], calibration: BaseCameraCalibration) -> FloatArray:
+    """(N, 3): where the calibrated camera puts each ball, less where the arm holds it."""
+    return np.array(
+        [
+            (calibration.apply(o.T_base_camera_believed) @ np.append(o.p_camera_ball_m, 1.0))[:3] - o.p_base_ball_m
+            for o in observations
+        ]
+    ).reshape(-1, 3)
+
+
+def fit_base_camera(
+    observations: Sequence[BallObservation],
+    model: RobotModel | None = None,
+    outlier_m: float = 0.008,
+    min_observations: int = 6,
+) -> tuple[BaseCameraCalibration, list[bool]]:
+    """Least squares over the pan offset and the camera's rigid correction (robust loss, 3 mm scale); then the
+    observations whose residual exceeds ``outlier_m`` and three times the median are dropped and the fit is run
+    again. Returns the calibration and which observations it kept."""
+    model = model or RobotModel.from_urdf()
+    used = [True] * len(observations)
+    if len(observations) < min_observations:
+        raise CalibrationFailed(f"{len(observations)} views of the ball, need at least {min_observations}")
+    params = np.zeros(7)
+    for _ in range(2):
+        kept = [o for o, u in zip(observations, used, strict=True) if u]
+        if len(kept) < min_observations:
+            raise CalibrationFailed(f"{len(kept)} consistent views of the ball, need at least {min_observations}")
+
+        def residuals(x: FloatArray, obs: list[BallObservation] = kept) -> FloatArray:
+            return ball_residuals(obs, _calibration_from(x, model)).ravel()
+
+        params = least_squares(residuals, params, loss="soft_l1", f_scale=0.003, x_scale=0.01).x
+        errors = np.linalg.norm(ball_residuals(observations, _calibration_from(params, model)), axis=1)
+        limit = max(outlier_m, 3.0 * float(np.median(errors[np.array(used)])))
+        new_used = [bool(e <= limit) for e in errors]
+        if new_used == used:
+            break
+        used = new_used
+    kept = [o for o, u in zip(observations, used, strict=True) if u]
+    calibration = _calibration_from(params, model)
+    after = np.linalg.norm(ball_residuals(kept, calibration), axis=1)
+    before = np.linalg.norm(ball_residuals(kept, BaseCameraCalibration()), axis=1)
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    return replace(calibration, rms_m=rms(after), rms_before_m=rms(before), n_used=len(kept)), used
+
+
+# ------------------------------------------------------------------------------------------- where to hold it
+@dataclass(frozen=True)
+class BaseCalibrationConfig:
+    views_rad: tuple[tuple[float, float], ...] = (
+        (-0.45, 0.30), (0.0, 0.30), (0.45, 0.30), (0.45, -0.15), (0.0, -0.15), (-0.45, -0.15),
+    )  # fmt: skip
+    """(pan, tilt) of each view: the scan's, so the correction fits where the robot looks."""
+    image_points: tuple[tuple[float, float, float], ...] = (
+        (0.50, 0.50, 0.30), (0.30, 0.35, 0.26), (0.70, 0.35, 0.32), (0.30, 0.65, 0.32), (0.70, 0.65, 0.26),
+    )  # fmt: skip
+    """Where the ball goes in each view: image position (shares of the width and height) and range (m). Nearer
+    than the plants (the stems stand about 43 cm from the camera), within the localiser's range."""
+    rolls: int = 12
+    """Turns of the gripper about the camera's line of sight tried for each point (the fingers stay across it)."""
+    speed_scale: float = 0.3
+    settle_s: float = 0.3
+    move_timeout_s: float = 10.0
+    gate_px: float = 60.0
+    """The ball is the ripe detection nearest where it should appear, within this many pixels."""
+    gate_m: float = 0.04
+    """... and the localised centre must lie within this of where the arm holds it."""
+    sight_clearance_m: float = 0.01
+    """The line from the camera to the ball keeps this far from the arm's links."""
+    min_score: float = 0.3
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+
+
+@dataclass(frozen=True)
+class PoseReport:
+    """What became of one ball position (for the progress bar and the report)."""
+
+    view: int
+    point: int
+    observation: BallObservation | None
+    skipped: str = ""
+
+
+def ball_orientations(ray: FloatArray, n: int) -> list[FloatArray]:
+    """Rotations of ``grasp_center`` with the fingers' closing axis (x) and the approach (z) across the camera's
+    line of sight, the palm's normal (y) along it or against it: the ball shows between the fingers."""
+    y = ray / np.linalg.norm(ray)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(y, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(y, e1)
+    out = []
+    for sign in (1.0, -1.0):
+        for k in range(n):
+            a = 2 * math.pi * k / n
+            z = math.cos(a) * e1 + math.sin(a) * e2
+            yy = sign * y
+            x = np.cross(yy, z)
+            out.append(np.column_stack([x, yy, z]))
+    return out
+
+
+def _sight_clear(
+    collisions: CollisionModel, q: FloatArray, q_other: dict[str, float], p_camera: FloatArray, p_ball: FloatArray,
+    ball_radius_m: float, clearance_m: float,
+) -> bool:  # fmt: skip
+    """The segment from the camera to the ball's near side misses every link of the arm (fingers included)."""
+    d = p_ball - p_camera
+    end = p_ball - d / np.linalg.norm(d) * (ball_radius_m + 0.002)
+    for capsule, a, b in collisions.capsule_ends_many(q[None], q_other):
+        if capsule.link in ("link_base", "link1"):
+            continue
+        gap = float(segment_distances(p_camera[None], end[None], a, b)[0]) - capsule.radius_m
+        if gap < clearance_m:
+            return False
+    return True
+
+
+def collect_observations(
+    backend: RobotBackend,
+    detector: Detector,
+    config: BaseCalibrationConfig = BaseCalibrationConfig(),
+    on_pose: Callable[[PoseReport], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+    ball_radius_m: float = 0.0125,
+) -> list[PoseReport]:
+    """Move the ball (already between the fingers) through the configured points, one view after another, and
+    see it with the base camera each time; the arm returns to where it started. Each motion is a joint-space
+    path kept clear of the robot itself; nothing here knows about the plants, so clear the space in front."""
+    model = RobotModel.from_urdf()
+    kinematics = ArmKinematics(model, tool_frame=GRASP_FRAME)
+    collisions = CollisionModel.from_urdf(model)
+    arm, pan_tilt, camera, clock = backend.arm, backend.pan_tilt, backend.base_camera, backend.clock
+    q_start = arm.joint_state().positions_rad.copy()
+    q_now = q_start.copy()
+    reports: list[PoseReport] = []
+
+    def wait(moving: Callable[[], bool], what: str) -> None:
+        t0 = clock.now()
+        clock.sleep(0.02)
+        while moving():
+            if clock.now() - t0 > config.move_timeout_s:
+                raise CalibrationFailed(f"the {what} did not stop within {config.move_timeout_s:.0f} s")
+            fault = arm.fault()
+            if fault:
+                raise CalibrationFailed(f"arm fault: {fault}")
+            clock.sleep(0.02)
+
+    def move_arm(q: FloatArray) -> None:
+        arm.move_to_joints(q, config.speed_scale)
+        wait(arm.is_moving, "arm")
+
+    try:
+        for v, (pan, tilt) in enumerate(config.views_rad):
+            if should_stop():
+                break
+            pan_tilt.move_to(pan, tilt)
+            wait(pan_tilt.is_moving, "pan-tilt unit")
+            clock.sleep(config.settle_s)
+            reported_pan, reported_tilt = pan_tilt.angles()
+            q_other = {PAN_JOINT: reported_pan, "camera_tilt": reported_tilt}
+            first = camera.capture()
+            K, T_view = first.intrinsics, first.T_base_camera
+            for i, (fu, fv, range_m) in enumerate(config.image_points):
+                if should_stop():
+                    break
+                uv = np.array([[fu * K.width_px, fv * K.height_px]])
+                ray_camera = deproject(K, uv, np.array([1.0]))[0]
+                p_camera = ray_camera / np.linalg.norm(ray_camera) * range_m
+                p_target = (T_view @ np.append(p_camera, 1.0))[:3]
+                ray_base = T_view[:3, :3] @ p_camera
+                chosen, why = None, "no joint solution holds the ball there with the fingers across the view"
+                rotations = ball_orientations(ray_base, config.rolls)
+                targets = np.array([make_transform(R, p_target) for R in rotations])
+                solved = [ik.q for ik in kinematics.ik_many(targets, q_now, IK) if ik.ok]
+                for q in sorted(solved, key=lambda q: float(np.max(np.abs(q - q_now)))):  # the shortest motion first
+                    if not collisions.check_path(q_now, q, q_other).free:
+                        why = "every path there would bring the arm against itself or the base"
+                        continue
+                    if not _sight_clear(
+                        collisions, q, q_other, T_view[:3, 3], p_target, ball_radius_m, config.sight_clearance_m
+                    ):
+                        why = "the arm would hide the ball from the camera"
+                        continue
+                    chosen = q
+                    break
+                if chosen is None:
+                    report = PoseReport(v, i, None, why)
+                else:
+                    move_arm(chosen)
+                    q_now = arm.joint_state().positions_rad.copy()
+                    clock.sleep(config.settle_s)
+                    report = _observe(camera.capture(), detector, kinematics.fk(q_now)[:3, 3], config, v, i)
+                reports.append(report)
+                if on_pose is not None:
+                    on_pose(report)
+    finally:
+        arm.stop()
+        if not collisions.check_path(q_now, q_start).free:
+            raise CalibrationFailed("the way back to the starting pose would bring the arm against itself")
+        move_arm(q_start)
+    return reports
+
+
+def _observe(
+    frame: RGBDFrame, detector: Detector, p_base_ball: FloatArray, config: BaseCalibrationConfig, view: int, point: int
+) -> PoseReport:
+    K, T = frame.intrinsics, frame.T_base_camera
+    p_camera_expected = (invert(T) @ np.append(p_base_ball, 1.0))[:3]
+    uv_expected = project(K, p_camera_expected[None])[0]
+    ripe = [d for d in detector.detect(frame.color) if d.label == "ripe" and d.score >= config.min_score]
+    if not ripe:
+        return PoseReport(view, point, None, "no ripe detection in the image")
+    gaps = [float(np.hypot(*(np.asarray(d.center_px) - uv_expected))) for d in ripe]
+    k = int(np.argmin(gaps))
+    if gaps[k] > config.gate_px:
+        return PoseReport(view, point, None, f"no ripe detection within {config.gate_px:.0f} px of the ball")
+    loc = localize(ripe[k], frame.depth_m, K, T, config.localization)
+    if loc.p_camera_m is None:
+        return PoseReport(view, point, None, f"localisation failed: {loc.detail}")
+    off = float(np.linalg.norm(loc.p_camera_m - p_camera_expected))
+    if off > config.gate_m:
+        return PoseReport(view, point, None, f"the ball's centre came out {off * 100:.1f} cm from the arm's")
+    label = f"view {view} point {point}"
+    return PoseReport(view, point, BallObservation(T.copy(), loc.p_camera_m.copy(), p_base_ball.copy(), label))
+
+
+def calibrate_base_camera(
+    backend: RobotBackend,
+    detector: Detector,
+    config: BaseCalibrationConfig = BaseCalibrationConfig(),
+    on_pose: Callable[[PoseReport], None] | None = None,
+) -> tuple[BaseCameraCalibration, list[PoseReport]]:
+    """Collect the ball's views and fit; ``CalibrationFailed`` says why when too few are usable."""
+    reports = collect_observations(backend, detector, config, on_pose)
+    observations = [r.observation for r in reports if r.observation is not None]
+    if len(observations) < 6:
+        reasons: dict[str, int] = {}
+        for r in reports:
+            if r.observation is None:
+                reasons[r.skipped] = reasons.get(r.skipped, 0) + 1
+        detail = "; ".join(f"{n} x {why}" for why, n in reasons.items())
+        raise CalibrationFailed(
+            f"the ball was seen at {len(observations)} of {len(reports)} poses, need at least 6 ({detail}). "
+            "Is it between the fingers, red, and in the base camera's view?"
+        )
+    calibration, _ = fit_base_camera(observations)
+    return calibration, reports
