@@ -12,8 +12,9 @@ import typer
 
 from perception.cli import app as detector_app
 from robot.cli import app as calibrate_app
-from robot.errors import HardwareUnavailable
+from robot.errors import CalibrationFailed, HardwareUnavailable
 from robot.hardware.cli import app as hardware_app
+from server.calibrate_base import base_camera as base_camera_command
 from sim.cli import app as sim_app
 from sim.cli import dataset as dataset_command
 from sim.cli import harvest as harvest_command
@@ -33,7 +34,10 @@ detector_app.command("dataset")(dataset_command)
 app.add_typer(
     detector_app, name="detector", help="The berry detector: synthetic data, training, prediction, evaluation."
 )
-app.add_typer(calibrate_app, name="calibrate", help="Robot calibrations: the approach-angle workspace analysis.")
+calibrate_app.command("base-camera")(base_camera_command)  # builds a backend by name, as `serve` does
+app.add_typer(
+    calibrate_app, name="calibrate", help="Robot calibrations: the approach-angle workspace analysis, the base camera."
+)
 app.add_typer(
     sim_app, name="sim", help="The simulated world: list scenes and scenarios, write snapshots of both cameras."
 )
@@ -95,6 +99,13 @@ def serve(
             "check them first with `detect2grasp hardware check --config FILE`)."
         ),
     ] = None,
+    base_calibration: Annotated[
+        Path | None,
+        typer.Option(
+            help="The base camera's calibration from `detect2grasp calibrate base-camera` (made on this robot, or "
+            "in the simulator on this seed), applied to every base-camera frame."
+        ),
+    ] = None,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
     from server.app import serve as make_server
@@ -120,6 +131,13 @@ def serve(
         raise typer.BadParameter(f"unknown scene {scenario!r}; choose one of: {', '.join(SCENES)}")
     if weights is not None and not weights.is_file():
         raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
+    if base_calibration is not None:
+        from robot.base_calibration import BaseCameraCalibration
+
+        try:
+            BaseCameraCalibration.load(base_calibration)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--base-calibration") from None
     from server.auth import load_or_create_token
 
     token = load_or_create_token(data_dir, token)
@@ -134,6 +152,7 @@ def serve(
         retreat_after_trial=retreat,
         weights=weights,
         hardware_config=hardware_config,
+        base_calibration=base_calibration,
     )
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     for url in console_urls(host, port, token):
@@ -218,7 +237,7 @@ def main() -> None:
         warnings.showwarning = _show_warning
     try:
         app()
-    except (FileNotFoundError, NotADirectoryError, ValueError, HardwareUnavailable) as e:
+    except (FileNotFoundError, NotADirectoryError, ValueError, HardwareUnavailable, CalibrationFailed) as e:
         if os.environ.get(TRACEBACK_ENV) == "1":
             raise
         print(f"Error: {e}", file=sys.stderr)

@@ -9,6 +9,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from robot.base_calibration import BaseCameraCalibration, calibrated_backend
 from robot.interfaces import RGBDFrame, RobotBackend, TipFrame
 from server.settings import Settings
 from sim.backend import GroundTruth, make_sim_backend
@@ -72,7 +73,12 @@ class RobotSession:
     def create(cls, settings: Settings) -> RobotSession:
         if settings.backend not in BACKENDS:
             raise ValueError(f"unknown backend {settings.backend!r}; available: {', '.join(sorted(BACKENDS))}")
+        calibration = None
+        if settings.base_calibration is not None:  # read first: a bad file leaves no device open
+            calibration = BaseCameraCalibration.load(settings.base_calibration)
         backend, simulator = BACKENDS[settings.backend](settings)
+        if calibration is not None:
+            backend = calibrated_backend(backend, calibration)
         return cls(backend, simulator)
 
     def start(self) -> None:

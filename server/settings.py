@@ -27,3 +27,6 @@ class Settings:
     """BerryNet weights for both cameras; None: the shipped default (perception/weights/berrynet.pt)."""
     hardware_config: Path | None = None
     """The real robot's devices (a TOML file, robot/hardware/backend.py), for the ``hardware`` backend."""
+    base_calibration: Path | None = None
+    """The base camera's calibration (``detect2grasp calibrate base-camera``), applied to every base-camera frame;
+    None: the pose the backend computes."""

@@ -1,0 +1,143 @@
+"""``detect2grasp calibrate base-camera``: the base camera's pose from a ball between the fingers, on any backend.
+
+It lives on the top floor because it builds a backend by name, as ``serve`` does (``server.session.BACKENDS``);
+the method is ``robot.base_calibration``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+JUDGE_RANGE_M = 0.40
+"""In the simulator, the calibration is judged by points this far in front of the camera (the fruit zone)."""
+
+
+def base_camera(
+    backend: Annotated[
+        str, typer.Option(help="sim (pybullet in a process of its own), sim-inprocess, or hardware.")
+    ] = "sim",
+    scenario: Annotated[str, typer.Option("--scene", help="With a simulator: the scene.")] = "base",
+    seed: Annotated[
+        int, typer.Option(help="With a simulator: the world's seed (its calibration error comes with it).")
+    ] = 1,
+    hardware_config: Annotated[
+        Path | None, typer.Option(help="With --backend hardware: the TOML file of the robot's devices.")
+    ] = None,
+    weights: Annotated[
+        Path | None, typer.Option(help="BerryNet weights that find the ball (default: the shipped ones).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Where to write the calibration (JSON).")] = Path("data/base_camera.json"),
+    yes: Annotated[bool, typer.Option("--yes", help="On the real robot: do not ask before the arm moves.")] = False,
+) -> None:
+    """Calibrate the base camera's pose with a red ball (about 25 mm, or a ripe cherry tomato) between the fingers.
+
+    The arm holds the ball at up to 30 poses across the scan's six views, 26-32 cm in front of the camera; the
+    detector and the localiser find it in each image, and a least-squares fit corrects the pan encoder's zero and
+    the camera's mount. Clear the space in front of the robot first: the arm's paths are checked against the robot
+    itself only. The simulator puts the ball there itself and reports how far the camera's pose was off before and
+    after, from its ground truth. Use the result with `detect2grasp serve --base-calibration OUT`.
+    """
+    from tqdm import tqdm
+
+    from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
+    from robot.base_calibration import BaseCalibrationConfig, PoseReport, calibrate_base_camera
+    from server.session import BACKENDS
+    from server.settings import Settings
+    from sim.config import SCENES
+
+    if backend not in BACKENDS:
+        raise typer.BadParameter(f"unknown backend {backend!r}; available: {', '.join(sorted(BACKENDS))}")
+    if backend == "hardware" and hardware_config is None:
+        raise typer.BadParameter("the hardware backend needs its devices' file", param_hint="--hardware-config")
+    if backend != "hardware" and scenario not in SCENES:
+        raise typer.BadParameter(f"unknown scene {scenario!r}; choose one of: {', '.join(SCENES)}")
+    if weights is not None and not weights.is_file():
+        raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
+    detector = LearnedDetector(weights or DEFAULT_WEIGHTS)
+    settings = Settings(
+        backend=backend, scene=scenario, seed=seed, realtime=False, hardware_config=hardware_config
+    )  # fmt: skip
+    config = BaseCalibrationConfig()
+    if backend == "hardware" and not yes:
+        typer.confirm(
+            "Put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers; they close on it. "
+            f"The arm then moves it through up to {len(config.views_rad) * len(config.image_points)} poses in front "
+            "of the base camera, checked only against the robot itself. Is the space in front clear?",
+            abort=True,
+        )
+    robot, simulator = BACKENDS[backend](settings)
+    sim: Any = simulator
+    try:
+        if sim is not None:
+            sim.hold_ball()
+        else:
+            robot.arm.close_gripper()
+            robot.clock.sleep(1.0)
+        total = len(config.views_rad) * len(config.image_points)
+        with tqdm(total=total, unit="pose", desc="ball poses") as bar:
+            seen = 0
+
+            def advance(report: PoseReport) -> None:
+                nonlocal seen
+                seen += report.observation is not None
+                bar.set_postfix(seen=seen)
+                bar.update(1)
+
+            calibration, reports = calibrate_base_camera(robot, detector, config, advance)
+        calibration.save(out)
+        skipped: dict[str, int] = {}
+        for r in reports:
+            if r.observation is None:
+                skipped[r.skipped] = skipped.get(r.skipped, 0) + 1
+        d = calibration.as_dict()
+        typer.echo(
+            f"ball seen at {len([r for r in reports if r.observation])} of {len(reports)} poses, "
+            f"{calibration.n_used} used in the fit"
+        )
+        for why, n in skipped.items():
+            typer.echo(f"    skipped {n}: {why}")
+        assert calibration.rms_before_m is not None and calibration.rms_m is not None
+        typer.echo(
+            f"ball residual RMS {calibration.rms_before_m * 1000:.1f} mm uncorrected, "
+            f"{calibration.rms_m * 1000:.1f} mm calibrated; pan zero {np.degrees(calibration.pan_offset_rad):+.2f} "
+            f"deg, camera mount {np.degrees(d['camera_rotation_rad']):.2f} deg and "
+            f"{d['camera_translation_m'] * 1000:.1f} mm"
+        )
+        if sim is not None:
+            sim.drop_ball()
+            before, after = _judge_in_simulator(robot, sim, calibration)
+            typer.echo(
+                f"in the simulator, points {JUDGE_RANGE_M * 100:.0f} cm in front of the camera over the scan's views "
+                f"were off by {before * 1000:.1f} mm on average before, {after * 1000:.1f} mm after"
+            )
+        hint = f" --seed {seed}" + ("" if scenario == "base" else f" --scenario {scenario}") if sim is not None else ""
+        typer.echo(f"wrote {out}; use it: detect2grasp serve --backend {backend}{hint} --base-calibration {out}")
+    finally:
+        robot.close()
+        if sim is not None:
+            sim.close()
+
+
+def _judge_in_simulator(robot: Any, sim: Any, calibration: Any) -> tuple[float, float]:
+    """Mean distance between where the believed and the calibrated pose put points at ``JUDGE_RANGE_M`` (the image's
+    centre and four points near its corners) and where they really are, over the scan's views."""
+    from perception.camera import deproject
+    from robot.scan import ScanConfig
+
+    K = robot.base_camera.intrinsics
+    uv = np.array([[0.5, 0.5], [0.1, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]]) * [K.width_px, K.height_px]
+    points = np.c_[deproject(K, uv, np.full(len(uv), JUDGE_RANGE_M)), np.ones(len(uv))].T
+    before, after = [], []
+    for pan, tilt in ScanConfig().views_rad:
+        robot.pan_tilt.move_to(pan, tilt)
+        while robot.pan_tilt.is_moving():
+            robot.clock.sleep(0.02)
+        T_believed = robot.base_camera.capture().T_base_camera
+        T_true = sim.T_base_camera_true()
+        before += list(np.linalg.norm((T_believed @ points - T_true @ points)[:3], axis=0))
+        after += list(np.linalg.norm((calibration.apply(T_believed) @ points - T_true @ points)[:3], axis=0))
+    return float(np.mean(before)), float(np.mean(after))

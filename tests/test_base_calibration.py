@@ -1,0 +1,216 @@
+"""The base camera's calibration from a ball between the fingers: the fit on views made up with a known answer, the
+file, and the whole procedure in the simulator, judged by its ground truth."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from perception.camera import Intrinsics, deproject
+from perception.learned import LearnedDetector
+from robot.base_calibration import (
+    BallObservation,
+    BaseCalibrationConfig,
+    BaseCameraCalibration,
+    CalibratedBaseCamera,
+    calibrate_base_camera,
+    fit_base_camera,
+    pan_rotation,
+)
+from robot.errors import CalibrationFailed
+from robot.interfaces import RobotBackend
+from robot.model import RobotModel
+from robot.scan import ScanConfig
+from robot.transforms import axis_angle_to_matrix, invert, make_transform
+from server.cli import app
+from server.session import RobotSession
+from server.settings import Settings
+from sim.backend import GroundTruth, make_sim_backend
+
+MODEL = RobotModel.from_urdf()
+K_WIDTH, K_HEIGHT = 640, 480
+
+
+def _believed(pan: float, tilt: float) -> np.ndarray:
+    return MODEL.forward({"camera_pan": pan, "camera_tilt": tilt}, "base_camera_color_optical")
+
+
+def _camera_points(K: Intrinsics, range_m: float = 0.4) -> np.ndarray:
+    """(4, 5) homogeneous points at ``range_m`` through the image's centre and near its corners, camera frame."""
+    uv = np.array([[0.5, 0.5], [0.1, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]]) * [K.width_px, K.height_px]
+    return np.c_[deproject(K, uv, np.full(len(uv), range_m)), np.ones(len(uv))].T
+
+
+def _gaps(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """How far apart two camera poses put the same camera-frame points."""
+    return np.linalg.norm((T_a @ points - T_b @ points)[:3], axis=0)
+
+
+def _shifted(o: BallObservation, dp_m: list[float]) -> BallObservation:
+    return BallObservation(o.T_base_camera_believed, o.p_camera_ball_m + np.array(dp_m), o.p_base_ball_m)
+
+
+def _true_calibration() -> BaseCameraCalibration:
+    axis = np.array([0.4, -0.5, 0.77])
+    R = axis_angle_to_matrix(axis / np.linalg.norm(axis), 0.02)
+    return BaseCameraCalibration(pan_rotation(MODEL, 0.012), make_transform(R, np.array([0.002, -0.003, 0.001])))
+
+
+def _ball_views(truth: BaseCameraCalibration, noise_m: float) -> tuple[Intrinsics, list[BallObservation]]:
+    """The ball where the default configuration puts it in each of the scan's views, seen through ``truth`` with
+    ``noise_m`` of localisation noise on each axis."""
+    K = Intrinsics.from_vertical_fov(K_WIDTH, K_HEIGHT, np.radians(42.5))
+    rng = np.random.default_rng(0)
+    observations = []
+    for pan, tilt in ScanConfig().views_rad:
+        T_believed = _believed(pan, tilt)
+        T_true = truth.apply(T_believed)
+        for fu, fv, r in BaseCalibrationConfig().image_points:
+            p_camera = deproject(K, np.array([[fu * K_WIDTH, fv * K_HEIGHT]]), np.array([r]))[0]
+            p_base = (T_true @ np.append(p_camera, 1.0))[:3]
+            observations.append(BallObservation(T_believed, p_camera + rng.normal(0.0, noise_m, 3), p_base))
+    return K, observations
+
+
+def test_two_tilts_tell_the_pan_zero_from_the_mount() -> None:
+    truth = _true_calibration()
+    _, observations = _ball_views(truth, noise_m=0.0)
+    fitted, used = fit_base_camera(observations, MODEL)
+    assert all(used)
+    assert fitted.pan_offset_rad == pytest.approx(0.012, abs=1e-5)
+    assert np.allclose(fitted.T_camera_correction, truth.T_camera_correction, atol=1e-5)
+
+
+def test_the_fit_puts_the_camera_within_a_millimetre_and_drops_the_views_that_disagree() -> None:
+    """With half a millimetre of noise the split between the pan zero and the mount is loose (two tilts 0.45 rad
+    apart), but the pose they make together holds, in the views fitted and in one never seen."""
+    truth = _true_calibration()
+    K, observations = _ball_views(truth, noise_m=0.0005)
+    observations[3] = _shifted(observations[3], [0.0, 0.0, 0.03])  # a leaf's depth, say
+    observations[17] = _shifted(observations[17], [0.02, 0.0, 0.0])  # a neighbour's box
+
+    fitted, used = fit_base_camera(observations, MODEL)
+
+    assert [i for i, u in enumerate(used) if not u] == [3, 17]
+    assert fitted.n_used == 28
+    assert fitted.rms_m is not None and fitted.rms_before_m is not None
+    assert fitted.rms_m < 0.0012 < 0.005 < fitted.rms_before_m
+    for pan, tilt in [*ScanConfig().views_rad, (0.2, 0.1)]:
+        T = _believed(pan, tilt)
+        gap = _gaps(fitted.apply(T), truth.apply(T), _camera_points(K))
+        assert gap.max() < 0.001, (pan, tilt, gap)
+
+
+def test_too_few_views_of_the_ball_is_an_error_that_says_so() -> None:
+    T = _believed(0.0, 0.3)
+    with pytest.raises(CalibrationFailed, match="3 views of the ball, need at least 6"):
+        fit_base_camera([BallObservation(T, np.array([0.0, 0.0, 0.3]), np.zeros(3))] * 3, MODEL)
+
+
+def test_a_calibration_file_round_trips_and_a_bad_one_names_itself(tmp_path: Path) -> None:
+    calibration = _true_calibration()
+    path = tmp_path / "cal.json"
+    calibration.save(path)
+    loaded = BaseCameraCalibration.load(path)
+    T = _believed(0.3, -0.1)
+    assert np.allclose(loaded.apply(T), calibration.apply(T), atol=1e-8)
+    assert loaded.pan_offset_rad == calibration.pan_offset_rad
+
+    raw = json.loads(path.read_text())
+    raw["T_camera_correction"][0][0] = 2.0
+    path.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match=r"cal\.json: T_camera_correction must be a 4x4 rigid transform"):
+        BaseCameraCalibration.load(path)
+    with pytest.raises(ValueError, match="calibrate base-camera"):
+        BaseCameraCalibration.load(tmp_path / "none.json")
+    result = CliRunner().invoke(app, ["serve", "--base-calibration", str(path)])
+    assert result.exit_code == 2
+    assert "rigid transform" in result.output
+
+
+def _pose_error_at_40cm(
+    backend: RobotBackend, truth: GroundTruth, calibration: BaseCameraCalibration
+) -> tuple[float, float]:
+    """Mean distance from the truth of points 40 cm ahead, by the believed and by the calibrated pose."""
+    points = _camera_points(backend.base_camera.intrinsics)
+    before, after = [], []
+    for pan, tilt in ScanConfig().views_rad:
+        backend.pan_tilt.move_to(pan, tilt)
+        backend.clock.sleep(1.0)
+        T_believed = backend.base_camera.capture().T_base_camera
+        T_true = truth.T_base_camera_true()
+        before.append(_gaps(T_believed, T_true, points).mean())
+        after.append(_gaps(calibration.apply(T_believed), T_true, points).mean())
+    return float(np.mean(before)), float(np.mean(after))
+
+
+@pytest.mark.slow
+def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> None:
+    """Seed 1's world has its pan-tilt and mount errors; four of the scan's views, three ball positions each."""
+    backend, world = make_sim_backend("base", 1)
+    truth = GroundTruth(world)
+    try:
+        truth.hold_ball()
+        q_start = backend.arm.joint_state().positions_rad.copy()
+        config = BaseCalibrationConfig(
+            views_rad=((0.0, 0.30), (0.45, 0.30), (0.45, -0.15), (0.0, -0.15)),
+            image_points=BaseCalibrationConfig().image_points[:3],
+        )
+        seen: list[str] = []
+        calibration, reports = calibrate_base_camera(
+            backend, LearnedDetector(), config, lambda r: seen.append(r.skipped or "ok")
+        )
+        assert len(reports) == len(seen) == 12
+        assert calibration.n_used >= 9
+        assert np.allclose(backend.arm.joint_state().positions_rad, q_start, atol=1e-3)  # back where it started
+        world.drop_ball()
+        before, after = _pose_error_at_40cm(backend, truth, calibration)
+        assert before > 0.010  # this world's camera is off by over a centimetre at 40 cm ...
+        assert after < 0.003, (before, after)  # ... and the calibration takes most of it away
+
+        camera = CalibratedBaseCamera(backend.base_camera, calibration)
+        frame = camera.capture()
+        assert np.allclose(frame.T_base_camera, calibration.apply(backend.base_camera.capture().T_base_camera))
+        assert np.allclose(invert(frame.T_base_camera) @ frame.T_base_camera, np.eye(4))
+    finally:
+        world.close()
+
+
+@pytest.mark.slow
+def test_without_a_ball_the_calibration_fails_and_says_what_it_saw() -> None:
+    backend, world = make_sim_backend("base", 1)
+    try:
+        config = BaseCalibrationConfig(views_rad=((0.0, 0.30),), image_points=BaseCalibrationConfig().image_points[:3])
+        with pytest.raises(CalibrationFailed, match=r"the ball was seen at 0 of 3 poses.*between the fingers"):
+            calibrate_base_camera(backend, LearnedDetector(), config)
+    finally:
+        world.close()
+
+
+@pytest.mark.slow
+def test_the_command_calibrates_the_simulator_and_the_console_uses_the_file(tmp_path: Path) -> None:
+    out = tmp_path / "base_camera.json"
+    result = CliRunner().invoke(app, ["calibrate", "base-camera", "--seed", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    found = re.search(r"were off by ([\d.]+) mm on average before, ([\d.]+) mm after", result.output)
+    assert found is not None, result.output
+    before_mm, after_mm = map(float, found.groups())
+    assert before_mm > 5.0 and after_mm < 3.0
+    assert f"--seed 2 --base-calibration {out}" in result.output
+    calibration = BaseCameraCalibration.load(out)
+
+    session = RobotSession.create(Settings(backend="sim", seed=2, realtime=False, base_calibration=out))
+    try:
+        camera = session.backend.base_camera
+        assert isinstance(camera, CalibratedBaseCamera)
+        frame = camera.capture()
+        assert np.allclose(frame.T_base_camera, calibration.apply(camera.camera.capture().T_base_camera))
+    finally:
+        session.backend.close()
+        assert session.simulator is not None
+        session.simulator.close()
