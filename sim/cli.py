@@ -123,9 +123,17 @@ def harvest(
     weights: Annotated[
         Path | None, typer.Option(help="BerryNet weights for both cameras (default: the shipped ones).")
     ] = None,
+    calibrate_base_camera: Annotated[
+        bool,
+        typer.Option(
+            "--calibrate-base-camera",
+            help="Calibrate the base camera in each row first, with a ball between the fingers (about 30 s a row; "
+            "`detect2grasp calibrate base-camera`).",
+        ),
+    ] = False,
 ) -> None:
     """Run autonomous Detect2Grasp trials on the simulated robot and write DIR/results.json (Table I style)."""
-    from sim.harvest import SCENARIOS, run_experiment
+    from sim.harvest import SCENARIOS, HarvestConfig, run_experiment
 
     if scenario not in SCENARIOS:
         raise typer.BadParameter(
@@ -138,7 +146,10 @@ def harvest(
         if not weights.is_file():
             raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
         detector, tip_detector = LearnedDetector(weights), LearnedDetector.for_tip_camera(weights)
-    result = run_experiment(scenario, trials, seed, out, detector, tip_detector, targets_per_row=targets_per_row)
+    cfg = HarvestConfig(calibrate_base_camera=calibrate_base_camera)
+    result = run_experiment(
+        scenario, trials, seed, out, detector, tip_detector, cfg=cfg, targets_per_row=targets_per_row
+    )
     s = result["summary"]
     time_text = "n/a" if s["time_mean_s"] is None else f"{s['time_mean_s']:.2f} +- {s['time_std_s']:.2f} s"
     typer.echo(

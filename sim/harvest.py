@@ -27,8 +27,10 @@ from numpy.typing import NDArray
 
 from perception.camera import Intrinsics
 from perception.detection import Detector
+from robot.base_calibration import calibrate_base_camera, calibrated_backend
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
+from robot.errors import CalibrationFailed
 from robot.events import Subscriber
 from robot.interfaces import RobotBackend
 from robot.kinematics import GRASP_FRAME, ArmKinematics
@@ -117,6 +119,9 @@ class HarvestConfig:
     half the distance between neighbours on a truss, so a neighbour's estimate never stands in for the target."""
     layout_attempts: int = 20
     """Rows regrown (new sub-seeds) until one has a target of the wanted placement."""
+    calibrate_base_camera: bool = False
+    """Calibrate the base camera in each row before its scan, with a ball between the fingers
+    (``robot.base_calibration``): the row's pan-tilt and mount errors are then mostly taken out."""
     pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(mode="autonomous"))
 
 
@@ -152,6 +157,8 @@ class TrialRecord:
     peduncle reached more than the scorer's tolerance into."""
     picked: bool | None = None
     """With several targets per row: whether the target ended in the bin (plucked, carried out, dropped)."""
+    base_calibration: str | None = None
+    """With ``calibrate_base_camera``: the fit's residual and views, or why it failed (the row then ran without)."""
 
 
 def grasp_reach_m(kin: ArmKinematics) -> float:
@@ -272,6 +279,9 @@ class Harvester:
             world.close()
             wanted = ", ".join(placements)
             raise RuntimeError(f"no row with targets ({wanted}) in {self.cfg.layout_attempts} tries for row {index}")
+        calibrated = None
+        if self.cfg.calibrate_base_camera:
+            backend, calibrated = self._calibrated(backend, world)
         self.current_row = (backend, world)
         try:
             pipeline = self._pipeline(backend, world)
@@ -281,6 +291,7 @@ class Harvester:
                 wall0, sim0 = time.perf_counter(), world.time_s
                 record = self._run(pipeline, berries, backend, world, target, placement, world_seed, rng)
                 record.row = index
+                record.base_calibration = calibrated
                 record.sim_s, record.wall_s = world.time_s - sim0, time.perf_counter() - wall0
                 if len(placements) > 1:
                     self._retreat(pipeline, world, record)
@@ -292,6 +303,20 @@ class Harvester:
         finally:
             self.current_row = None
             world.close()
+
+    def _calibrated(self, backend: RobotBackend, world: SimWorld) -> tuple[RobotBackend, str]:
+        """The row's robot with its base camera calibrated (a ball held between the fingers meanwhile)."""
+        world.hold_ball()
+        try:
+            calibration, _ = calibrate_base_camera(backend, self.detector)
+        except CalibrationFailed as exc:
+            return backend, f"failed: {exc}"
+        finally:
+            world.drop_ball()
+        assert calibration.rms_m is not None
+        return calibrated_backend(backend, calibration), (
+            f"residual {calibration.rms_m * 1000:.1f} mm on {calibration.n_used} views of the ball"
+        )
 
     def _pipeline(self, backend: RobotBackend, world: SimWorld) -> Pipeline:
         planner = Planner(
@@ -452,6 +477,7 @@ def run_experiment(
         "scenario": scenario.name,
         "description": scenario.description,
         "seed": seed,
+        "calibrate_base_camera": cfg.calibrate_base_camera,
         "trials": [asdict(r) for r in records],
         "summary": summary,
     }
