@@ -1,7 +1,9 @@
 """Measure RGB-D localisation error in simulation: detected berries' centres against the truth.
 
 Run: ``.venv/bin/python bench/localization.py [--worlds 8] [--boxes detector|truth] [--weights W] [--worst N]``.
-Default depth noise, calibration error off (the issue's condition), base camera at several pan/tilt angles. With
+Default depth noise, calibration error off (the issue's condition), base camera at several pan/tilt angles.
+``--calibration-error`` keeps the simulated pan-tilt and mount errors of the harvest scenes; ``--calibrate`` then
+first calibrates the base camera in each world with a ball between the fingers (``robot/base_calibration.py``). With
 ``--boxes detector`` the learned detector's boxes are matched to true boxes (IoU >= 0.5) first. ``--flat-berries``
 renders the berries flat-lit, as the cameras did before 2026-12-18. ``--worst N`` lists the N largest errors, split
 into the part along the camera ray (depth, radius) and across it (box centre).
@@ -19,8 +21,10 @@ sys.path[:] = [p for p in sys.path if Path(p).resolve() != Path(__file__).resolv
 import numpy as np  # noqa: E402
 
 from perception.detection import Detection  # noqa: E402
+from perception.learned import LearnedDetector  # noqa: E402
 from perception.localize import Localization, localize  # noqa: E402
 from perception.metrics import iou_matrix  # noqa: E402
+from robot.base_calibration import BaseCameraCalibration, calibrate_base_camera  # noqa: E402
 from sim.backend import SimBaseCamera, make_sim_backend  # noqa: E402
 from sim.config import CalibrationError, get_scene  # noqa: E402
 from sim.truth import BerryView, berry_views  # noqa: E402
@@ -35,6 +39,8 @@ def main() -> None:
     parser.add_argument("--min-visible", type=float, default=0.5)
     parser.add_argument("--weights", type=Path, default=None, help="BerryNet weights (default: the shipped ones)")
     parser.add_argument("--worst", type=int, default=0, help="list this many of the largest errors")
+    parser.add_argument("--calibration-error", action="store_true", help="the base camera's calibration error on")
+    parser.add_argument("--calibrate", action="store_true", help="calibrate the base camera in each world first")
     parser.add_argument(
         "--flat-berries",
         action="store_true",
@@ -43,13 +49,13 @@ def main() -> None:
     args = parser.parse_args()
     detector = None
     if args.boxes == "detector":
-        from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
+        from perception.learned import DEFAULT_WEIGHTS
 
         detector = LearnedDetector(args.weights or DEFAULT_WEIGHTS)
     base = get_scene("base")
     scene = replace(
         base,
-        base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)),
+        base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=args.calibration_error)),
         berry_surfaces=not args.flat_berries,
     )
     errors, failures, missed = [], {}, 0
@@ -58,11 +64,19 @@ def main() -> None:
         backend, world = make_sim_backend(scene, seed)
         cam = backend.base_camera
         assert isinstance(cam, SimBaseCamera)
+        calibration = BaseCameraCalibration()
+        if args.calibrate:
+            world.hold_ball()
+            calibration, _ = calibrate_base_camera(backend, detector or LearnedDetector())
+            world.drop_ball()
+            rms = f"{calibration.rms_before_m * 1000:.1f} -> {calibration.rms_m * 1000:.1f} mm"
+            print(f"world {seed}: calibrated on {calibration.n_used} views of the ball, residual RMS {rms}", flush=True)
         by_id = {b.id: b for b in world.truth.layout.berries}
         for pan, tilt in VIEWS:
             backend.pan_tilt.move_to(pan, tilt)
             backend.clock.sleep(1.0)
             frame, result = cam.capture_with_render()
+            frame = replace(frame, T_base_camera=calibration.apply(frame.T_base_camera))
             views = [v for v in berry_views(world, result, world.T_base_camera_true(), frame.intrinsics)
                      if v.box_px is not None and v.visible_fraction >= args.min_visible]  # fmt: skip
             if detector is not None:
