@@ -34,13 +34,11 @@ def base_camera(
     yes: Annotated[bool, typer.Option("--yes", help="On the real robot: do not ask before the arm moves.")] = False,
 ) -> None:
     """Calibrate the base camera's pose with a red ball (about 25 mm, or a ripe cherry tomato) between the fingers.
-
-    The arm holds the ball at up to 30 poses across the scan's six views, 26-32 cm in front of the camera; the
-    detector and the localiser find it in each image, and a least-squares fit corrects the pan encoder's zero and
-    the camera's mount. Clear the space in front of the robot first: the arm's paths are checked against the robot
-    itself only. The simulator puts the ball there itself and reports how far the camera's pose was off before and
-    after, from its ground truth. Use the result with `detect2grasp serve --base-calibration OUT`.
-    """
+    The arm holds it at up to 30 poses across the scan's six views, 26-32 cm in front of the camera; the detector and
+    the localiser find it, and a least-squares fit corrects the pan encoder's zero and the camera's mount. Clear the
+    space in front first: the paths are checked against the robot itself only. The simulator holds the ball itself
+    and reports, from its truth, how far the camera's pose was off before and after. Then: `detect2grasp serve
+    --base-calibration OUT`."""
     from tqdm import tqdm
 
     from perception.learned import DEFAULT_WEIGHTS, LearnedDetector

@@ -34,7 +34,9 @@ detector_app.command("dataset")(dataset_command)
 app.add_typer(
     detector_app, name="detector", help="The berry detector: synthetic data, training, prediction, evaluation."
 )
-calibrate_app.command("base-camera")(base_camera_command)  # builds a backend by name, as `serve` does
+calibrate_app.command("base-camera", short_help="The base camera's pose from a red ball between the fingers.")(
+    base_camera_command
+)  # builds a backend by name, as `serve` does
 app.add_typer(
     calibrate_app, name="calibrate", help="Robot calibrations: the approach-angle workspace analysis, the base camera."
 )

@@ -117,7 +117,7 @@ def calibrate_tip(
     height: Annotated[int, typer.Option(help="The height the robot uses the frames at.")] = 240,
 ) -> None:
     """Fit the tip camera's intrinsics from chessboard photos (15-30, the board tilted and moved about the view),
-    and print the line for [tip_camera] in the hardware file."""
+    and print the line for \\[tip_camera] in the hardware file."""
     from tqdm import tqdm
 
     from robot.hardware.calibrate import calibrate_tip_camera
