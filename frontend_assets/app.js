@@ -145,7 +145,9 @@ const AFTER_TRIAL = ["done", "failed"];
 function showState(s) {
   $("state").textContent = s.state;
   $("retreat").disabled = s.busy || !AFTER_TRIAL.includes(s.state);
-  if (Date.now() >= flashUntil) $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}`;
+  const bc = s.base_calibration;
+  const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
+  if (Date.now() >= flashUntil) $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}${cal}`;
 }
 
 $("scan").addEventListener("click", async () => { $("scan").disabled = true; flash("scanning…"); try { renderBerries((await api("POST", "/api/scan")).berries); flash("scan done"); } finally { $("scan").disabled = false; } });

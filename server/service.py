@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from perception.detection import Detector
+from robot.base_calibration import CalibratedBaseCamera
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
 from robot.events import Event
@@ -329,6 +330,7 @@ class ConsoleService:
             "backend": s.backend.name,
             "scene": self.settings.scene,
             "detector": self.pipeline.detector.name,
+            "base_calibration": self.base_calibration(),
             "time_s": s.backend.clock.now(),
             "state": self.pipeline.state.value,
             "busy": self.busy,
@@ -340,6 +342,13 @@ class ConsoleService:
             "run_id": self.run_id,
             "viewers": self.viewer_count(),
         }
+
+    def base_calibration(self) -> dict[str, Any] | None:
+        """The base camera's calibration the frames carry (``serve --base-calibration``), or None."""
+        camera = self.session.backend.base_camera
+        if not isinstance(camera, CalibratedBaseCamera):
+            return None
+        return {"file": str(self.settings.base_calibration), **camera.calibration.as_dict()}
 
     viewer_count: Callable[[], int] = staticmethod(lambda: 0)
     """How many browsers show the 3D scene (the app plugs in the viser server's count)."""

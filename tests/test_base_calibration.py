@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -31,6 +32,7 @@ from server.cli import app
 from server.session import RobotSession
 from server.settings import Settings
 from sim.backend import GroundTruth, make_sim_backend
+from tests.live_server import live_server
 
 MODEL = RobotModel.from_urdf()
 K_WIDTH, K_HEIGHT = 640, 480
@@ -214,3 +216,9 @@ def test_the_command_calibrates_the_simulator_and_the_console_uses_the_file(tmp_
         session.backend.close()
         assert session.simulator is not None
         session.simulator.close()
+
+    settings = Settings(seed=2, data_dir=tmp_path / "console", token="cal", base_calibration=out)
+    with live_server(settings) as url:
+        state = httpx.get(f"{url}/api/state", headers={"Authorization": "Bearer cal"}, timeout=30).json()
+    assert state["base_calibration"]["file"] == str(out)
+    assert state["base_calibration"]["rms_m"] == pytest.approx(calibration.rms_m)

@@ -51,6 +51,7 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
         assert c.post("/api/targets", json={"berry_id": "b1"}).status_code == 404  # nothing scanned yet
+        assert c.get("/api/state").json()["base_calibration"] is None  # no --base-calibration
         r = c.post("/api/scan")
         assert r.status_code == 200
         berries = r.json()["berries"]
