@@ -40,7 +40,7 @@ from robot.errors import CalibrationFailed
 from robot.interfaces import RGBDCamera, RGBDFrame, RobotBackend
 from robot.kinematics import GRASP_FRAME, ArmKinematics, IKOptions
 from robot.model import RobotModel
-from robot.transforms import FloatArray, axis_angle_to_matrix, invert, make_transform, rotation_log
+from robot.transforms import FloatArray, axis_angle_to_matrix, invert, is_rigid, make_transform, rotation_log
 
 PAN_JOINT = "camera_pan"
 IK = IKOptions(restarts=4, diagnose=False)
@@ -90,7 +90,7 @@ class BaseCameraCalibration:
         matrices = {}
         for key in ("T_base_correction", "T_camera_correction"):
             T = np.asarray(raw.get(key, np.eye(4)), float)
-            if T.shape != (4, 4) or not _is_rigid(T):
+            if not is_rigid(T):
                 raise ValueError(f"{path}: {key} must be a 4x4 rigid transform")
             matrices[key] = T
         return cls(
@@ -101,13 +101,6 @@ class BaseCameraCalibration:
             raw.get("rms_before_m"),
             int(raw.get("n_used", 0)),
         )
-
-
-def _is_rigid(T: FloatArray) -> bool:
-    R = T[:3, :3]
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.isclose(np.linalg.det(R), 1.0, atol=1e-6)) and bool(
-        np.allclose(T[3], [0, 0, 0, 1])
-    )
 
 
 @dataclass

@@ -63,6 +63,15 @@ def invert(T: FloatArray) -> FloatArray:
     return out
 
 
+def is_rigid(T: FloatArray, atol: float = 1e-6) -> bool:
+    """A 4x4 with an orthonormal, right-handed rotation and a bottom row of 0, 0, 0, 1."""
+    T = np.asarray(T, float)
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        return False
+    R = T[:3, :3]
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=atol) and np.linalg.det(R) > 0)
+
+
 def transform_points(T: FloatArray, p: FloatArray) -> FloatArray:
     """Apply ``T`` to points of shape (3,) or (N, 3)."""
     p = np.asarray(p, dtype=float)

@@ -36,7 +36,7 @@ from robot.hardware.lite6 import Lite6Arm, Lite6Config
 from robot.hardware.pan_tilt import FixedPanTilt
 from robot.interfaces import Clock, PanTilt, RobotBackend
 from robot.model import RobotModel
-from robot.transforms import FloatArray
+from robot.transforms import FloatArray, is_rigid
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -94,8 +94,7 @@ def load_hardware_config(path: Path) -> HardwareConfig:
         if bad:
             raise ValueError(f"[extrinsics] has no key {', '.join(bad)}; it takes: T_camera_correction")
         T = np.asarray(extrinsics.get("T_camera_correction", np.eye(4)), float)
-        rigid = T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
-        if not (rigid and np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-6) and np.linalg.det(T[:3, :3]) > 0):
+        if not is_rigid(T):
             raise ValueError(f"[extrinsics] T_camera_correction must be a 4x4 rigid transform, got {T.tolist()}")
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc}") from None
