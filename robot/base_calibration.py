@@ -53,6 +53,9 @@ class BaseCameraCalibration:
     T_base_correction: FloatArray = field(default_factory=lambda: np.eye(4))
     T_camera_correction: FloatArray = field(default_factory=lambda: np.eye(4))
     pan_offset_rad: float = 0.0
+    ball_offset_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    """Where the ball's centre sat in the ``grasp_center`` frame (fitted too: a hand puts it roughly there). Not
+    part of the correction; a large one says the ball was not between the fingers' middles."""
     rms_m: float | None = None
     """Root mean square of the ball's residuals after the fit, over the observations it used."""
     rms_before_m: float | None = None
@@ -67,6 +70,7 @@ class BaseCameraCalibration:
             "T_base_correction": np.round(self.T_base_correction, 9).tolist(),
             "T_camera_correction": np.round(self.T_camera_correction, 9).tolist(),
             "pan_offset_rad": self.pan_offset_rad,
+            "ball_offset_m": np.round(self.ball_offset_m, 6).tolist(),
             "camera_rotation_rad": float(np.linalg.norm(rotation_log(self.T_camera_correction[:3, :3]))),
             "camera_translation_m": float(np.linalg.norm(self.T_camera_correction[:3, 3])),
             "rms_m": self.rms_m,
@@ -97,6 +101,7 @@ class BaseCameraCalibration:
             matrices["T_base_correction"],
             matrices["T_camera_correction"],
             float(raw.get("pan_offset_rad", 0.0)),
+            np.asarray(raw.get("ball_offset_m", np.zeros(3)), float).reshape(3),
             raw.get("rms_m"),
             raw.get("rms_before_m"),
             int(raw.get("n_used", 0)),
@@ -131,11 +136,11 @@ def calibrated_backend(backend: RobotBackend, calibration: BaseCameraCalibration
 # ---------------------------------------------------------------------------------------------------- the fit
 @dataclass(frozen=True)
 class BallObservation:
-    """One view of the ball: where the camera put it and where the arm holds it."""
+    """One view of the ball: where the camera put it, and the pose of the ``grasp_center`` that holds it."""
 
     T_base_camera_believed: FloatArray
     p_camera_ball_m: FloatArray
-    p_base_ball_m: FloatArray
+    T_base_grasp: FloatArray
     label: str = ""
 
 
@@ -154,20 +159,18 @@ def pan_rotation(model: RobotModel, angle_rad: float) -> FloatArray:
 
 
 def _calibration_from(params: FloatArray, model: RobotModel) -> BaseCameraCalibration:
-    rotvec, t, dp = params[:3], params[3:6], float(params[6])
+    rotvec, t, dp, ball = params[:3], params[3:6], float(params[6]), params[7:10]
     angle = float(np.linalg.norm(rotvec))
     R = np.eye(3) if angle < 1e-12 else axis_angle_to_matrix(rotvec / angle, angle)
-    return BaseCameraCalibration(pan_rotation(model, dp), make_transform(R, t), dp)
+    return BaseCameraCalibration(pan_rotation(model, dp), make_transform(R, t), dp, np.array(ball, float))
 
 
 def ball_residuals(observations: Sequence[BallObservation], calibration: BaseCameraCalibration) -> FloatArray:
-    """(N, 3): where the calibrated camera puts each ball, less where the arm holds it."""
-    return np.array(
-        [
-            (calibration.apply(o.T_base_camera_believed) @ np.append(o.p_camera_ball_m, 1.0))[:3] - o.p_base_ball_m
-            for o in observations
-        ]
-    ).reshape(-1, 3)
+    """(N, 3): where the calibrated camera puts each ball, less where the arm holds it (at the ball's offset)."""
+    ball = np.append(calibration.ball_offset_m, 1.0)
+    seen = [calibration.apply(o.T_base_camera_believed) @ np.append(o.p_camera_ball_m, 1.0) for o in observations]
+    held = [o.T_base_grasp @ ball for o in observations]
+    return np.array([(a - b)[:3] for a, b in zip(seen, held, strict=True)]).reshape(-1, 3)
 
 
 def fit_base_camera(
@@ -176,14 +179,15 @@ def fit_base_camera(
     outlier_m: float = 0.008,
     min_observations: int = 6,
 ) -> tuple[BaseCameraCalibration, list[bool]]:
-    """Least squares over the pan offset and the camera's rigid correction (robust loss, 3 mm scale); then the
-    observations whose residual exceeds ``outlier_m`` and three times the median are dropped and the fit is run
-    again. Returns the calibration and which observations it kept."""
+    """Least squares over the pan offset, the camera's rigid correction and the ball's offset in the grasp frame
+    (robust loss, 3 mm scale); then the observations whose residual exceeds ``outlier_m`` and three times the median
+    are dropped and the fit is run again. Returns the calibration and which observations it kept. The ball's offset
+    is told from the camera's translation by the gripper's different orientations across the poses."""
     model = model or RobotModel.from_urdf()
     used = [True] * len(observations)
     if len(observations) < min_observations:
         raise CalibrationFailed(f"{len(observations)} views of the ball, need at least {min_observations}")
-    params = np.zeros(7)
+    params = np.zeros(10)
     for _ in range(2):
         kept = [o for o, u in zip(observations, used, strict=True) if u]
         if len(kept) < min_observations:
@@ -353,7 +357,7 @@ def collect_observations(
                     move_arm(chosen)
                     q_now = arm.joint_state().positions_rad.copy()
                     clock.sleep(config.settle_s)
-                    report = _observe(camera.capture(), detector, kinematics.fk(q_now)[:3, 3], config, v, i)
+                    report = _observe(camera.capture(), detector, kinematics.fk(q_now), config, v, i)
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)
@@ -366,10 +370,10 @@ def collect_observations(
 
 
 def _observe(
-    frame: RGBDFrame, detector: Detector, p_base_ball: FloatArray, config: BaseCalibrationConfig, view: int, point: int
+    frame: RGBDFrame, detector: Detector, T_base_grasp: FloatArray, config: BaseCalibrationConfig, view: int, point: int
 ) -> PoseReport:
     K, T = frame.intrinsics, frame.T_base_camera
-    p_camera_expected = (invert(T) @ np.append(p_base_ball, 1.0))[:3]
+    p_camera_expected = (invert(T) @ T_base_grasp[:, 3])[:3]
     uv_expected = project(K, p_camera_expected[None])[0]
     ripe = [d for d in detector.detect(frame.color) if d.label == "ripe" and d.score >= config.min_score]
     if not ripe:
@@ -385,7 +389,7 @@ def _observe(
     if off > config.gate_m:
         return PoseReport(view, point, None, f"the ball's centre came out {off * 100:.1f} cm from the arm's")
     label = f"view {view} point {point}"
-    return PoseReport(view, point, BallObservation(T.copy(), loc.p_camera_m.copy(), p_base_ball.copy(), label))
+    return PoseReport(view, point, BallObservation(T.copy(), loc.p_camera_m.copy(), T_base_grasp.copy(), label))
 
 
 def calibrate_base_camera(

@@ -211,9 +211,9 @@ class GroundTruth:
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
         return score(self.world, target_id, since_s, pipeline_cause)
 
-    def hold_ball(self, radius_m: float = 0.0125) -> None:
+    def hold_ball(self, radius_m: float = 0.0125, offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         """A person puts a red ball between the fingers (for ``detect2grasp calibrate base-camera``)."""
-        self.world.hold_ball(radius_m)
+        self.world.hold_ball(radius_m, offset_m)
 
     def drop_ball(self) -> None:
         self.world.drop_ball()

@@ -403,13 +403,20 @@ class SimWorld:
         self._at_rest = False
         return berry_id
 
-    def hold_ball(self, radius_m: float = 0.0125, color: tuple[float, float, float] = BALL_RED) -> None:
-        """Put a ball between the closed fingers, centred on ``grasp_center``, as a person would for the base
-        camera's calibration. It is drawn only: it pushes no leaf, and the fingers do not close on it."""
+    def hold_ball(
+        self,
+        radius_m: float = 0.0125,
+        offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        color: tuple[float, float, float] = BALL_RED,
+    ) -> None:
+        """Put a ball between the fingers, its centre ``offset_m`` from ``grasp_center`` (in that frame), as a person
+        would for the base camera's calibration. It is drawn only: it pushes no leaf, and the fingers do not close
+        on it."""
         self.drop_ball()
         vis = self._visual(pb.GEOM_SPHERE, color, radius=radius_m, specularColor=[0.6, 0.6, 0.6])
         body = pb.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=self.client)
-        self.ball = (body, self.model.relative(self.joint_positions(), "gripper_base", "grasp_center"))
+        T_grip_center = self.model.relative(self.joint_positions(), "gripper_base", "grasp_center")
+        self.ball = (body, T_grip_center @ make_transform(p=np.asarray(offset_m, float)))
         self._at_rest = False
         self._carry_held()
 

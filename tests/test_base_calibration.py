@@ -19,6 +19,7 @@ from robot.base_calibration import (
     BaseCalibrationConfig,
     BaseCameraCalibration,
     CalibratedBaseCamera,
+    ball_orientations,
     calibrate_base_camera,
     fit_base_camera,
     pan_rotation,
@@ -54,18 +55,24 @@ def _gaps(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _shifted(o: BallObservation, dp_m: list[float]) -> BallObservation:
-    return BallObservation(o.T_base_camera_believed, o.p_camera_ball_m + np.array(dp_m), o.p_base_ball_m)
+    return BallObservation(o.T_base_camera_believed, o.p_camera_ball_m + np.array(dp_m), o.T_base_grasp)
 
 
 def _true_calibration() -> BaseCameraCalibration:
     axis = np.array([0.4, -0.5, 0.77])
     R = axis_angle_to_matrix(axis / np.linalg.norm(axis), 0.02)
-    return BaseCameraCalibration(pan_rotation(MODEL, 0.012), make_transform(R, np.array([0.002, -0.003, 0.001])))
+    return BaseCameraCalibration(
+        pan_rotation(MODEL, 0.012),
+        make_transform(R, np.array([0.002, -0.003, 0.001])),
+        0.012,
+        np.array([0.0, 0.001, 0.006]),  # the ball 6 mm nearer the fingertips than the grasp centre, and 1 mm low
+    )
 
 
 def _ball_views(truth: BaseCameraCalibration, noise_m: float) -> tuple[Intrinsics, list[BallObservation]]:
-    """The ball where the default configuration puts it in each of the scan's views, seen through ``truth`` with
-    ``noise_m`` of localisation noise on each axis."""
+    """The ball where the default configuration puts it in each of the scan's views, held by a gripper turned one of
+    the ways ``ball_orientations`` offers about the line of sight (drawn at random), at ``truth.ball_offset_m`` from
+    the grasp centre, and seen through ``truth`` with ``noise_m`` of localisation noise on each axis."""
     K = Intrinsics.from_vertical_fov(K_WIDTH, K_HEIGHT, np.radians(42.5))
     rng = np.random.default_rng(0)
     observations = []
@@ -75,22 +82,27 @@ def _ball_views(truth: BaseCameraCalibration, noise_m: float) -> tuple[Intrinsic
         for fu, fv, r in BaseCalibrationConfig().image_points:
             p_camera = deproject(K, np.array([[fu * K_WIDTH, fv * K_HEIGHT]]), np.array([r]))[0]
             p_base = (T_true @ np.append(p_camera, 1.0))[:3]
-            observations.append(BallObservation(T_believed, p_camera + rng.normal(0.0, noise_m, 3), p_base))
+            rotations = ball_orientations(T_true[:3, :3] @ p_camera, 12)
+            R = rotations[int(rng.integers(len(rotations)))]
+            T_base_grasp = make_transform(R, p_base - R @ truth.ball_offset_m)
+            observations.append(BallObservation(T_believed, p_camera + rng.normal(0.0, noise_m, 3), T_base_grasp))
     return K, observations
 
 
-def test_two_tilts_tell_the_pan_zero_from_the_mount() -> None:
+def test_two_tilts_tell_the_pan_zero_from_the_mount_and_the_turns_of_the_hand_tell_where_the_ball_sits() -> None:
     truth = _true_calibration()
     _, observations = _ball_views(truth, noise_m=0.0)
     fitted, used = fit_base_camera(observations, MODEL)
     assert all(used)
     assert fitted.pan_offset_rad == pytest.approx(0.012, abs=1e-5)
     assert np.allclose(fitted.T_camera_correction, truth.T_camera_correction, atol=1e-5)
+    assert np.allclose(fitted.ball_offset_m, truth.ball_offset_m, atol=1e-5)
 
 
-def test_the_fit_puts_the_camera_within_a_millimetre_and_drops_the_views_that_disagree() -> None:
-    """With half a millimetre of noise the split between the pan zero and the mount is loose (two tilts 0.45 rad
-    apart), but the pose they make together holds, in the views fitted and in one never seen."""
+def test_the_fit_puts_the_camera_within_about_a_millimetre_and_drops_the_views_that_disagree() -> None:
+    """With half a millimetre of noise the split between the pan zero, the mount and the ball's seat is loose (two
+    tilts 0.45 rad apart), but the pose they make together holds at 40 cm, in the views fitted and in one never
+    seen: under a millimetre on average, 1.5 mm at the image's corners."""
     truth = _true_calibration()
     K, observations = _ball_views(truth, noise_m=0.0005)
     observations[3] = _shifted(observations[3], [0.0, 0.0, 0.03])  # a leaf's depth, say
@@ -105,13 +117,13 @@ def test_the_fit_puts_the_camera_within_a_millimetre_and_drops_the_views_that_di
     for pan, tilt in [*ScanConfig().views_rad, (0.2, 0.1)]:
         T = _believed(pan, tilt)
         gap = _gaps(fitted.apply(T), truth.apply(T), _camera_points(K))
-        assert gap.max() < 0.001, (pan, tilt, gap)
+        assert gap.mean() < 0.001 and gap.max() < 0.0015, (pan, tilt, gap)
 
 
 def test_too_few_views_of_the_ball_is_an_error_that_says_so() -> None:
     T = _believed(0.0, 0.3)
     with pytest.raises(CalibrationFailed, match="3 views of the ball, need at least 6"):
-        fit_base_camera([BallObservation(T, np.array([0.0, 0.0, 0.3]), np.zeros(3))] * 3, MODEL)
+        fit_base_camera([BallObservation(T, np.array([0.0, 0.0, 0.3]), np.eye(4))] * 3, MODEL)
 
 
 def test_a_calibration_file_round_trips_and_a_bad_one_names_itself(tmp_path: Path) -> None:
@@ -122,6 +134,7 @@ def test_a_calibration_file_round_trips_and_a_bad_one_names_itself(tmp_path: Pat
     T = _believed(0.3, -0.1)
     assert np.allclose(loaded.apply(T), calibration.apply(T), atol=1e-8)
     assert loaded.pan_offset_rad == calibration.pan_offset_rad
+    assert np.allclose(loaded.ball_offset_m, calibration.ball_offset_m)
 
     raw = json.loads(path.read_text())
     raw["T_camera_correction"][0][0] = 2.0
@@ -153,11 +166,12 @@ def _pose_error_at_40cm(
 
 @pytest.mark.slow
 def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> None:
-    """Seed 1's world has its pan-tilt and mount errors; four of the scan's views, three ball positions each."""
+    """Seed 1's world has its pan-tilt and mount errors; four of the scan's views, three ball positions each. The
+    ball sits 6 mm nearer the fingertips than the grasp centre, as a hand might put it."""
     backend, world = make_sim_backend("base", 1)
     truth = GroundTruth(world)
     try:
-        truth.hold_ball()
+        truth.hold_ball(offset_m=(0.0, 0.0, 0.006))
         q_start = backend.arm.joint_state().positions_rad.copy()
         config = BaseCalibrationConfig(
             views_rad=((0.0, 0.30), (0.45, 0.30), (0.45, -0.15), (0.0, -0.15)),
@@ -169,6 +183,7 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         )
         assert len(reports) == len(seen) == 12
         assert calibration.n_used >= 9
+        assert np.allclose(calibration.ball_offset_m, [0.0, 0.0, 0.006], atol=0.002)
         assert np.allclose(backend.arm.joint_state().positions_rad, q_start, atol=1e-3)  # back where it started
         world.drop_ball()
         before, after = _pose_error_at_40cm(backend, truth, calibration)
