@@ -7,8 +7,9 @@ has to make up.
 
 The fix needs nothing but a red ball (or a ripe cherry tomato) between the closed fingers. The arm holds it at poses
 spread over the views the scan uses; at each the base camera sees it, the pipeline's detector boxes it and the
-pipeline's localiser puts its centre in the camera frame, while the arm's kinematics put it at ``grasp_center`` in
-the base frame. The calibration is the two rigid corrections that bring the one onto the other::
+pipeline's localiser puts its centre in the camera frame, while the arm's kinematics put it near ``grasp_center`` in
+the base frame (where exactly is fitted too: a hand puts it there only roughly). The calibration is the two rigid
+corrections that bring the one onto the other::
 
     T_base_camera = T_base_correction @ T_base_camera_believed @ T_camera_correction
 
@@ -361,11 +362,12 @@ def collect_observations(
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)
-    finally:
+    except BaseException:  # a fault, a timeout, Ctrl-C: the arm stays where it halted
         arm.stop()
-        if not collisions.check_path(q_now, q_start).free:
-            raise CalibrationFailed("the way back to the starting pose would bring the arm against itself")
-        move_arm(q_start)
+        raise
+    if not collisions.check_path(q_now, q_start).free:
+        raise CalibrationFailed("the way back to the starting pose would bring the arm against itself")
+    move_arm(q_start)
     return reports
 
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -237,3 +239,41 @@ def test_the_command_calibrates_the_simulator_and_the_console_uses_the_file(tmp_
         state = httpx.get(f"{url}/api/state", headers={"Authorization": "Bearer cal"}, timeout=30).json()
     assert state["base_calibration"]["file"] == str(out)
     assert state["base_calibration"]["rms_m"] == pytest.approx(calibration.rms_m)
+
+
+@dataclass
+class _FaultAfter:
+    """The simulated arm, whose controller reports a fault once it has been sent ``moves`` joint moves."""
+
+    arm: Any
+    moves: int
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.arm, name)
+
+    def move_to_joints(self, q_rad: np.ndarray, speed_scale: float = 1.0) -> None:
+        self.moves -= 1
+        self.arm.move_to_joints(q_rad, speed_scale)
+
+    def fault(self) -> str | None:
+        return "C22: self-collision detected" if self.moves < 0 else None
+
+
+@pytest.mark.slow
+def test_an_arm_fault_stops_the_calibration_where_the_arm_halted() -> None:
+    backend, world = make_sim_backend("base", 1)
+    try:
+        faulty = replace(backend, arm=_FaultAfter(backend.arm, moves=1))
+        world.hold_ball()
+        q_start = backend.arm.joint_state().positions_rad.copy()
+        config = BaseCalibrationConfig(views_rad=((0.0, 0.30),), image_points=BaseCalibrationConfig().image_points[:3])
+        with pytest.raises(CalibrationFailed, match="arm fault: C22"):
+            calibrate_base_camera(faulty, LearnedDetector(), config)
+        backend.clock.sleep(1.0)  # it brakes at its acceleration limit
+        assert not backend.arm.is_moving()
+        q_halted = backend.arm.joint_state().positions_rad.copy()
+        assert np.abs(q_halted - q_start).max() > 0.1  # it halted on the way to the second pose ...
+        backend.clock.sleep(1.0)
+        assert np.allclose(backend.arm.joint_state().positions_rad, q_halted, atol=1e-6)  # ... and no way back began
+    finally:
+        world.close()
