@@ -127,8 +127,8 @@ def harvest(
         bool,
         typer.Option(
             "--calibrate-base-camera",
-            help="Calibrate the base camera in each row first, with a ball between the fingers (about 30 s a row; "
-            "`detect2grasp calibrate base-camera`).",
+            help="Calibrate the base camera in each row first, with a ball between the fingers (about 35 s a row "
+            "here; `detect2grasp calibrate base-camera`).",
         ),
     ] = False,
 ) -> None:

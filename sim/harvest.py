@@ -279,11 +279,11 @@ class Harvester:
             world.close()
             wanted = ", ".join(placements)
             raise RuntimeError(f"no row with targets ({wanted}) in {self.cfg.layout_attempts} tries for row {index}")
-        calibrated = None
-        if self.cfg.calibrate_base_camera:
-            backend, calibrated = self._calibrated(backend, world)
-        self.current_row = (backend, world)
         try:
+            calibrated = None
+            if self.cfg.calibrate_base_camera:
+                backend, calibrated = self._calibrated(backend, world)
+            self.current_row = (backend, world)
             pipeline = self._pipeline(backend, world)
             berries = pipeline.scan()
             records: list[TrialRecord] = []
