@@ -146,7 +146,9 @@ def harvest(
         if not weights.is_file():
             raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
         detector, tip_detector = LearnedDetector(weights), LearnedDetector.for_tip_camera(weights)
-    cfg = HarvestConfig(calibrate_base_camera=calibrate_base_camera)
+    from robot.base_calibration import BaseCalibrationConfig
+
+    cfg = HarvestConfig(base_calibration=BaseCalibrationConfig() if calibrate_base_camera else None)
     result = run_experiment(
         scenario, trials, seed, out, detector, tip_detector, cfg=cfg, targets_per_row=targets_per_row
     )

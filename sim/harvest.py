@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from perception.camera import Intrinsics
 from perception.detection import Detector
-from robot.base_calibration import calibrate_base_camera, calibrated_backend
+from robot.base_calibration import BaseCalibrationConfig, calibrate_base_camera, calibrated_backend
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
 from robot.errors import CalibrationFailed
@@ -119,9 +119,9 @@ class HarvestConfig:
     half the distance between neighbours on a truss, so a neighbour's estimate never stands in for the target."""
     layout_attempts: int = 20
     """Rows regrown (new sub-seeds) until one has a target of the wanted placement."""
-    calibrate_base_camera: bool = False
-    """Calibrate the base camera in each row before its scan, with a ball between the fingers
-    (``robot.base_calibration``): the row's pan-tilt and mount errors are then mostly taken out."""
+    base_calibration: BaseCalibrationConfig | None = None
+    """Calibrate the base camera in each row before its scan, with a ball between the fingers, held at these poses
+    (``robot.base_calibration``): the row's pan-tilt and mount errors are then mostly taken out. None: not."""
     pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(mode="autonomous"))
 
 
@@ -158,7 +158,8 @@ class TrialRecord:
     picked: bool | None = None
     """With several targets per row: whether the target ended in the bin (plucked, carried out, dropped)."""
     base_calibration: str | None = None
-    """With ``calibrate_base_camera``: the fit's residual and views, or why it failed (the row then ran without)."""
+    """With ``HarvestConfig.base_calibration``: the fit's residual and views, or why it failed (the row then ran
+    without)."""
 
 
 def grasp_reach_m(kin: ArmKinematics) -> float:
@@ -281,8 +282,8 @@ class Harvester:
             raise RuntimeError(f"no row with targets ({wanted}) in {self.cfg.layout_attempts} tries for row {index}")
         try:
             calibrated = None
-            if self.cfg.calibrate_base_camera:
-                backend, calibrated = self._calibrated(backend, world)
+            if self.cfg.base_calibration is not None:
+                backend, calibrated = self._calibrated(backend, world, self.cfg.base_calibration)
             self.current_row = (backend, world)
             pipeline = self._pipeline(backend, world)
             berries = pipeline.scan()
@@ -304,11 +305,13 @@ class Harvester:
             self.current_row = None
             world.close()
 
-    def _calibrated(self, backend: RobotBackend, world: SimWorld) -> tuple[RobotBackend, str]:
+    def _calibrated(
+        self, backend: RobotBackend, world: SimWorld, config: BaseCalibrationConfig
+    ) -> tuple[RobotBackend, str]:
         """The row's robot with its base camera calibrated (a ball held between the fingers meanwhile)."""
         world.hold_ball()
         try:
-            calibration, _ = calibrate_base_camera(backend, self.detector)
+            calibration, _ = calibrate_base_camera(backend, self.detector, config)
         except CalibrationFailed as exc:
             return backend, f"failed: {exc}"
         finally:
@@ -477,7 +480,7 @@ def run_experiment(
         "scenario": scenario.name,
         "description": scenario.description,
         "seed": seed,
-        "calibrate_base_camera": cfg.calibrate_base_camera,
+        "calibrate_base_camera": cfg.base_calibration is not None,
         "trials": [asdict(r) for r in records],
         "summary": summary,
     }

@@ -3,16 +3,26 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from perception.learned import LearnedDetector
+from robot.base_calibration import BaseCalibrationConfig
 from robot.events import Event
 from robot.outcomes import CAUSES
 from sim.backend import SimTipCamera
-from sim.harvest import SCENARIOS, Harvester, get_scenario, placements_for, run_experiment, target_noise
+from sim.harvest import (
+    SCENARIOS,
+    HarvestConfig,
+    Harvester,
+    get_scenario,
+    placements_for,
+    run_experiment,
+    target_noise,
+)
 
 
 def test_placements_follow_the_papers_split() -> None:
@@ -69,6 +79,23 @@ def test_two_trials_end_to_end_write_results(tmp_path: Path) -> None:
     kinds = [e.kind for e in events]
     assert kinds[0] == "state" and kinds.count("outcome") == 2 and "berries" in kinds
     assert kinds.count("servo") == sum(t["servo_frames"] for t in on_disk["trials"]) > 0
+
+
+@pytest.mark.slow
+def test_a_row_can_calibrate_its_base_camera_before_the_scan(tmp_path: Path) -> None:
+    """Four views of the ball, three points each, then one trial without the tip camera: the record says how the
+    fit went, and the berry's estimate lands within a few millimetres (seed 1's first row is off by about 1 cm
+    uncalibrated, ``bench/localization.py --calibration-error``)."""
+    short = BaseCalibrationConfig(
+        views_rad=((0.0, 0.30), (0.45, 0.30), (0.45, -0.15), (0.0, -0.15)),
+        image_points=BaseCalibrationConfig().image_points[:3],
+    )
+    cfg = HarvestConfig(base_calibration=short)
+    result = run_experiment("base_depth_only", trials=1, seed=1, out=tmp_path, progress=False, cfg=cfg)
+    assert result["calibrate_base_camera"] is True
+    (trial,) = result["trials"]
+    assert re.fullmatch(r"residual [\d.]+ mm on \d+ views of the ball", trial["base_calibration"])
+    assert trial["selected_estimate_error_m"] < 0.005
 
 
 @pytest.mark.slow
