@@ -8,8 +8,8 @@ has to make up.
 The fix needs nothing but a red ball (or a ripe cherry tomato) between the closed fingers. The arm holds it at poses
 spread over the views the scan uses; at each the base camera sees it, the pipeline's detector boxes it and the
 pipeline's localiser puts its centre in the camera frame, while the arm's kinematics put it near ``grasp_center`` in
-the base frame (where exactly is fitted too: a hand puts it there only roughly). The calibration is the two rigid
-corrections that bring the one onto the other::
+the base frame (how far along the fingers is fitted too: a hand puts it there only roughly). The calibration is the
+two rigid corrections that bring the one onto the other::
 
     T_base_camera = T_base_correction @ T_base_camera_believed @ T_camera_correction
 
@@ -55,8 +55,9 @@ class BaseCameraCalibration:
     T_camera_correction: FloatArray = field(default_factory=lambda: np.eye(4))
     pan_offset_rad: float = 0.0
     ball_offset_m: FloatArray = field(default_factory=lambda: np.zeros(3))
-    """Where the ball's centre sat in the ``grasp_center`` frame (fitted too: a hand puts it roughly there). Not
-    part of the correction; a large one says the ball was not between the fingers' middles."""
+    """Where the ball's centre sat in the ``grasp_center`` frame: along the fingers (z) it is fitted, since a hand
+    puts the ball there only roughly; across them the closed fingers centre it. Not part of the correction; a large
+    one says the ball was not between the fingers' middles."""
     rms_m: float | None = None
     """Root mean square of the ball's residuals after the fit, over the observations it used."""
     rms_before_m: float | None = None
@@ -160,10 +161,10 @@ def pan_rotation(model: RobotModel, angle_rad: float) -> FloatArray:
 
 
 def _calibration_from(params: FloatArray, model: RobotModel) -> BaseCameraCalibration:
-    rotvec, t, dp, ball = params[:3], params[3:6], float(params[6]), params[7:10]
+    rotvec, t, dp, along = params[:3], params[3:6], float(params[6]), float(params[7])
     angle = float(np.linalg.norm(rotvec))
     R = np.eye(3) if angle < 1e-12 else axis_angle_to_matrix(rotvec / angle, angle)
-    return BaseCameraCalibration(pan_rotation(model, dp), make_transform(R, t), dp, np.array(ball, float))
+    return BaseCameraCalibration(pan_rotation(model, dp), make_transform(R, t), dp, np.array([0.0, 0.0, along]))
 
 
 def ball_residuals(observations: Sequence[BallObservation], calibration: BaseCameraCalibration) -> FloatArray:
@@ -180,7 +181,7 @@ def fit_base_camera(
     outlier_m: float = 0.008,
     min_observations: int = 6,
 ) -> tuple[BaseCameraCalibration, list[bool]]:
-    """Least squares over the pan offset, the camera's rigid correction and the ball's offset in the grasp frame
+    """Least squares over the pan offset, the camera's rigid correction and the ball's offset along the fingers
     (robust loss, 3 mm scale); then the observations whose residual exceeds ``outlier_m`` and three times the median
     are dropped and the fit is run again. Returns the calibration and which observations it kept. The ball's offset
     is told from the camera's translation by the gripper's different orientations across the poses."""
@@ -188,7 +189,7 @@ def fit_base_camera(
     used = [True] * len(observations)
     if len(observations) < min_observations:
         raise CalibrationFailed(f"{len(observations)} views of the ball, need at least {min_observations}")
-    params = np.zeros(10)
+    params = np.zeros(8)
     for _ in range(2):
         kept = [o for o, u in zip(observations, used, strict=True) if u]
         if len(kept) < min_observations:

@@ -67,7 +67,7 @@ def _true_calibration() -> BaseCameraCalibration:
         pan_rotation(MODEL, 0.012),
         make_transform(R, np.array([0.002, -0.003, 0.001])),
         0.012,
-        np.array([0.0, 0.001, 0.006]),  # the ball 6 mm nearer the fingertips than the grasp centre, and 1 mm low
+        np.array([0.0, 0.0, 0.006]),  # the ball 6 mm nearer the fingertips than the grasp centre
     )
 
 
