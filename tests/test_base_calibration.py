@@ -30,7 +30,7 @@ from robot.errors import CalibrationFailed
 from robot.interfaces import RobotBackend
 from robot.model import RobotModel
 from robot.scan import ScanConfig
-from robot.transforms import axis_angle_to_matrix, invert, make_transform
+from robot.transforms import axis_angle_to_matrix, make_transform
 from server.cli import app
 from server.session import RobotSession
 from server.settings import Settings
@@ -195,7 +195,7 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         camera = CalibratedBaseCamera(backend.base_camera, calibration)
         frame = camera.capture()
         assert np.allclose(frame.T_base_camera, calibration.apply(backend.base_camera.capture().T_base_camera))
-        assert np.allclose(invert(frame.T_base_camera) @ frame.T_base_camera, np.eye(4))
+        assert _gaps(frame.T_base_camera, truth.T_base_camera_true(), _camera_points(camera.intrinsics)).mean() < 0.003
     finally:
         world.close()
 
