@@ -41,9 +41,12 @@ from robot.errors import CalibrationFailed
 from robot.interfaces import RGBDCamera, RGBDFrame, RobotBackend
 from robot.kinematics import GRASP_FRAME, ArmKinematics, IKOptions
 from robot.model import RobotModel
+from robot.scan import ScanConfig
 from robot.transforms import FloatArray, axis_angle_to_matrix, invert, is_rigid, make_transform, rotation_log
 
 PAN_JOINT = "camera_pan"
+BALL_RADIUS_M = 0.0125
+"""The calibration ball's radius: about a cherry tomato's."""
 IK = IKOptions(restarts=4, diagnose=False)
 
 
@@ -216,9 +219,7 @@ def fit_base_camera(
 # ------------------------------------------------------------------------------------------- where to hold it
 @dataclass(frozen=True)
 class BaseCalibrationConfig:
-    views_rad: tuple[tuple[float, float], ...] = (
-        (-0.45, 0.30), (0.0, 0.30), (0.45, 0.30), (0.45, -0.15), (0.0, -0.15), (-0.45, -0.15),
-    )  # fmt: skip
+    views_rad: tuple[tuple[float, float], ...] = ScanConfig.views_rad
     """(pan, tilt) of each view: the scan's, so the correction fits where the robot looks."""
     image_points: tuple[tuple[float, float, float], ...] = (
         (0.50, 0.50, 0.30), (0.30, 0.35, 0.26), (0.70, 0.35, 0.32), (0.30, 0.65, 0.32), (0.70, 0.65, 0.26),
@@ -291,7 +292,7 @@ def collect_observations(
     config: BaseCalibrationConfig = BaseCalibrationConfig(),
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
-    ball_radius_m: float = 0.0125,
+    ball_radius_m: float = BALL_RADIUS_M,
 ) -> list[PoseReport]:
     """Move the ball (already between the fingers) through the configured points, one view after another, and
     see it with the base camera each time; the arm returns to where it started. Each motion is a joint-space

@@ -202,8 +202,8 @@ class SimProcess:
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
         return self.call("world", "score", target_id, since_s, pipeline_cause)
 
-    def hold_ball(self, radius_m: float = 0.0125) -> None:
-        self.call("world", "hold_ball", radius_m)
+    def hold_ball(self, radius_m: float = 0.0125, offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        self.call("world", "hold_ball", radius_m, offset_m)
 
     def drop_ball(self) -> None:
         self.call("world", "drop_ball")
