@@ -24,8 +24,9 @@ from perception.detection import Detection  # noqa: E402
 from perception.learned import LearnedDetector  # noqa: E402
 from perception.localize import Localization, localize  # noqa: E402
 from perception.metrics import iou_matrix  # noqa: E402
-from robot.base_calibration import BaseCameraCalibration, calibrate_base_camera  # noqa: E402
+from robot.base_calibration import BaseCameraCalibration  # noqa: E402
 from sim.backend import SimBaseCamera, make_sim_backend  # noqa: E402
+from sim.calibration import calibrate_with_ball  # noqa: E402
 from sim.config import CalibrationError, get_scene  # noqa: E402
 from sim.truth import BerryView, berry_views  # noqa: E402
 
@@ -66,9 +67,7 @@ def main() -> None:
         assert isinstance(cam, SimBaseCamera)
         calibration = BaseCameraCalibration()
         if args.calibrate:
-            world.hold_ball()
-            calibration, _ = calibrate_base_camera(backend, detector or LearnedDetector())
-            world.drop_ball()
+            calibration, _ = calibrate_with_ball(backend, world, detector or LearnedDetector())
             rms = f"{calibration.rms_before_m * 1000:.1f} -> {calibration.rms_m * 1000:.1f} mm"
             print(f"world {seed}: calibrated on {calibration.n_used} views of the ball, residual RMS {rms}", flush=True)
         by_id = {b.id: b for b in world.truth.layout.berries}

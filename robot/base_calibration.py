@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -396,6 +397,11 @@ def _observe(
     return PoseReport(view, point, BallObservation(T.copy(), loc.p_camera_m.copy(), T_base_grasp.copy(), label))
 
 
+def skipped_reasons(reports: Sequence[PoseReport]) -> Counter[str]:
+    """How many poses were skipped for each reason, in the order the reasons first came up."""
+    return Counter(r.skipped for r in reports if r.observation is None)
+
+
 def calibrate_base_camera(
     backend: RobotBackend,
     detector: Detector,
@@ -406,11 +412,7 @@ def calibrate_base_camera(
     reports = collect_observations(backend, detector, config, on_pose)
     observations = [r.observation for r in reports if r.observation is not None]
     if len(observations) < 6:
-        reasons: dict[str, int] = {}
-        for r in reports:
-            if r.observation is None:
-                reasons[r.skipped] = reasons.get(r.skipped, 0) + 1
-        detail = "; ".join(f"{n} x {why}" for why, n in reasons.items())
+        detail = "; ".join(f"{n} x {why}" for why, n in skipped_reasons(reports).items())
         raise CalibrationFailed(
             f"the ball was seen at {len(observations)} of {len(reports)} poses, need at least 6 ({detail}). "
             "Is it between the fingers, red, and in the base camera's view?"

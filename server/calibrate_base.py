@@ -12,9 +12,6 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-JUDGE_RANGE_M = 0.40
-"""In the simulator, the calibration is judged by points this far in front of the camera (the fruit zone)."""
-
 
 def base_camera(
     backend: Annotated[
@@ -42,9 +39,10 @@ def base_camera(
     from tqdm import tqdm
 
     from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
-    from robot.base_calibration import BaseCalibrationConfig, PoseReport, calibrate_base_camera
+    from robot.base_calibration import BaseCalibrationConfig, PoseReport, calibrate_base_camera, skipped_reasons
     from server.session import BACKENDS
     from server.settings import Settings
+    from sim.calibration import JUDGE_RANGE_M, calibrate_with_ball, pose_error
     from sim.config import SCENES
 
     if backend not in BACKENDS:
@@ -60,22 +58,20 @@ def base_camera(
         backend=backend, scene=scenario, seed=seed, realtime=False, hardware_config=hardware_config
     )  # fmt: skip
     config = BaseCalibrationConfig()
+    total = len(config.views_rad) * len(config.image_points)
     if backend == "hardware" and not yes:
         typer.confirm(
             "Put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers; they close on it. "
-            f"The arm then moves it through up to {len(config.views_rad) * len(config.image_points)} poses in front "
+            f"The arm then moves it through up to {total} poses in front "
             "of the base camera, checked only against the robot itself. Is the space in front clear?",
             abort=True,
         )
     robot, simulator = BACKENDS[backend](settings)
     sim: Any = simulator
     try:
-        if sim is not None:
-            sim.hold_ball()
-        else:
+        if sim is None:
             robot.arm.close_gripper()
             robot.clock.sleep(1.0)
-        total = len(config.views_rad) * len(config.image_points)
         with tqdm(total=total, unit="pose", desc="ball poses") as bar:
             seen = 0
 
@@ -85,18 +81,17 @@ def base_camera(
                 bar.set_postfix(seen=seen)
                 bar.update(1)
 
-            calibration, reports = calibrate_base_camera(robot, detector, config, advance)
+            if sim is None:
+                calibration, reports = calibrate_base_camera(robot, detector, config, advance)
+            else:
+                calibration, reports = calibrate_with_ball(robot, sim, detector, config, advance)
         calibration.save(out)
-        skipped: dict[str, int] = {}
-        for r in reports:
-            if r.observation is None:
-                skipped[r.skipped] = skipped.get(r.skipped, 0) + 1
         d = calibration.as_dict()
         typer.echo(
             f"ball seen at {len([r for r in reports if r.observation])} of {len(reports)} poses, "
             f"{calibration.n_used} used in the fit"
         )
-        for why, n in skipped.items():
+        for why, n in skipped_reasons(reports).items():
             typer.echo(f"    skipped {n}: {why}")
         assert calibration.rms_before_m is not None and calibration.rms_m is not None
         typer.echo(
@@ -106,36 +101,16 @@ def base_camera(
             f"{d['camera_translation_m'] * 1000:.1f} mm"
         )
         if sim is not None:
-            sim.drop_ball()
-            before, after = _judge_in_simulator(robot, sim, calibration)
+            before, after = pose_error(robot, sim.T_base_camera_true, calibration)
             typer.echo(
                 f"in the simulator, points {JUDGE_RANGE_M * 100:.0f} cm in front of the camera over the scan's views "
                 f"were off by {before * 1000:.1f} mm on average before, {after * 1000:.1f} mm after"
             )
-        hint = f" --seed {seed}" + ("" if scenario == "base" else f" --scenario {scenario}") if sim is not None else ""
+        hint = ""
+        if sim is not None:
+            hint = f" --seed {seed}" + ("" if scenario == "base" else f" --scenario {scenario}")
         typer.echo(f"wrote {out}; use it: detect2grasp serve --backend {backend}{hint} --base-calibration {out}")
     finally:
         robot.close()
         if sim is not None:
             sim.close()
-
-
-def _judge_in_simulator(robot: Any, sim: Any, calibration: Any) -> tuple[float, float]:
-    """Mean distance between where the believed and the calibrated pose put points at ``JUDGE_RANGE_M`` (the image's
-    centre and four points near its corners) and where they really are, over the scan's views."""
-    from perception.camera import deproject
-    from robot.scan import ScanConfig
-
-    K = robot.base_camera.intrinsics
-    uv = np.array([[0.5, 0.5], [0.1, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]]) * [K.width_px, K.height_px]
-    points = np.c_[deproject(K, uv, np.full(len(uv), JUDGE_RANGE_M)), np.ones(len(uv))].T
-    before, after = [], []
-    for pan, tilt in ScanConfig().views_rad:
-        robot.pan_tilt.move_to(pan, tilt)
-        while robot.pan_tilt.is_moving():
-            robot.clock.sleep(0.02)
-        T_believed = robot.base_camera.capture().T_base_camera
-        T_true = sim.T_base_camera_true()
-        before += list(np.linalg.norm((T_believed @ points - T_true @ points)[:3], axis=0))
-        after += list(np.linalg.norm((calibration.apply(T_believed) @ points - T_true @ points)[:3], axis=0))
-    return float(np.mean(before)), float(np.mean(after))

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from perception.camera import Intrinsics
 from perception.detection import Detector
-from robot.base_calibration import BaseCalibrationConfig, calibrate_base_camera, calibrated_backend
+from robot.base_calibration import BaseCalibrationConfig, calibrated_backend
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
 from robot.errors import CalibrationFailed
@@ -40,6 +40,7 @@ from robot.planning import Planner
 from robot.scan import BerryEstimate
 from robot.states import State
 from sim.backend import make_sim_backend
+from sim.calibration import calibrate_with_ball
 from sim.config import get_scene
 from sim.plants import Berry
 from sim.render import render
@@ -309,13 +310,10 @@ class Harvester:
         self, backend: RobotBackend, world: SimWorld, config: BaseCalibrationConfig
     ) -> tuple[RobotBackend, str]:
         """The row's robot with its base camera calibrated (a ball held between the fingers meanwhile)."""
-        world.hold_ball()
         try:
-            calibration, _ = calibrate_base_camera(backend, self.detector, config)
+            calibration, _ = calibrate_with_ball(backend, world, self.detector, config)
         except CalibrationFailed as exc:
             return backend, f"failed: {exc}"
-        finally:
-            world.drop_ball()
         assert calibration.rms_m is not None
         return calibrated_backend(backend, calibration), (
             f"residual {calibration.rms_m * 1000:.1f} mm on {calibration.n_used} views of the ball"

@@ -27,7 +27,6 @@ from robot.base_calibration import (
     pan_rotation,
 )
 from robot.errors import CalibrationFailed
-from robot.interfaces import RobotBackend
 from robot.model import RobotModel
 from robot.scan import ScanConfig
 from robot.transforms import axis_angle_to_matrix, make_transform
@@ -35,6 +34,7 @@ from server.cli import app
 from server.session import RobotSession
 from server.settings import Settings
 from sim.backend import GroundTruth, make_sim_backend
+from sim.calibration import judge_points, pose_error, pose_gaps
 from tests.live_server import live_server
 
 MODEL = RobotModel.from_urdf()
@@ -43,17 +43,6 @@ K_WIDTH, K_HEIGHT = 640, 480
 
 def _believed(pan: float, tilt: float) -> np.ndarray:
     return MODEL.forward({"camera_pan": pan, "camera_tilt": tilt}, "base_camera_color_optical")
-
-
-def _camera_points(K: Intrinsics, range_m: float = 0.4) -> np.ndarray:
-    """(4, 5) homogeneous points at ``range_m`` through the image's centre and near its corners, camera frame."""
-    uv = np.array([[0.5, 0.5], [0.1, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]]) * [K.width_px, K.height_px]
-    return np.c_[deproject(K, uv, np.full(len(uv), range_m)), np.ones(len(uv))].T
-
-
-def _gaps(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """How far apart two camera poses put the same camera-frame points."""
-    return np.linalg.norm((T_a @ points - T_b @ points)[:3], axis=0)
 
 
 def _shifted(o: BallObservation, dp_m: list[float]) -> BallObservation:
@@ -118,7 +107,7 @@ def test_the_fit_puts_the_camera_within_about_a_millimetre_and_drops_the_views_t
     assert fitted.rms_m < 0.0012 < 0.005 < fitted.rms_before_m
     for pan, tilt in [*ScanConfig().views_rad, (0.2, 0.1)]:
         T = _believed(pan, tilt)
-        gap = _gaps(fitted.apply(T), truth.apply(T), _camera_points(K))
+        gap = pose_gaps(fitted.apply(T), truth.apply(T), judge_points(K))
         assert gap.mean() < 0.001 and gap.max() < 0.0015, (pan, tilt, gap)
 
 
@@ -150,22 +139,6 @@ def test_a_calibration_file_round_trips_and_a_bad_one_names_itself(tmp_path: Pat
     assert "rigid transform" in result.output
 
 
-def _pose_error_at_40cm(
-    backend: RobotBackend, truth: GroundTruth, calibration: BaseCameraCalibration
-) -> tuple[float, float]:
-    """Mean distance from the truth of points 40 cm ahead, by the believed and by the calibrated pose."""
-    points = _camera_points(backend.base_camera.intrinsics)
-    before, after = [], []
-    for pan, tilt in ScanConfig().views_rad:
-        backend.pan_tilt.move_to(pan, tilt)
-        backend.clock.sleep(1.0)
-        T_believed = backend.base_camera.capture().T_base_camera
-        T_true = truth.T_base_camera_true()
-        before.append(_gaps(T_believed, T_true, points).mean())
-        after.append(_gaps(calibration.apply(T_believed), T_true, points).mean())
-    return float(np.mean(before)), float(np.mean(after))
-
-
 @pytest.mark.slow
 def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> None:
     """Seed 1's world has its pan-tilt and mount errors; four of the scan's views, three ball positions each. The
@@ -188,14 +161,16 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         assert np.allclose(calibration.ball_offset_m, [0.0, 0.0, 0.006], atol=0.002)
         assert np.allclose(backend.arm.joint_state().positions_rad, q_start, atol=1e-3)  # back where it started
         world.drop_ball()
-        before, after = _pose_error_at_40cm(backend, truth, calibration)
+        before, after = pose_error(backend, truth.T_base_camera_true, calibration)
         assert before > 0.010  # this world's camera is off by over a centimetre at 40 cm ...
         assert after < 0.003, (before, after)  # ... and the calibration takes most of it away
 
         camera = CalibratedBaseCamera(backend.base_camera, calibration)
         frame = camera.capture()
         assert np.allclose(frame.T_base_camera, calibration.apply(backend.base_camera.capture().T_base_camera))
-        assert _gaps(frame.T_base_camera, truth.T_base_camera_true(), _camera_points(camera.intrinsics)).mean() < 0.003
+        assert (
+            pose_gaps(frame.T_base_camera, truth.T_base_camera_true(), judge_points(camera.intrinsics)).mean() < 0.003
+        )
     finally:
         world.close()
 
