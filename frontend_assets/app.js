@@ -142,13 +142,37 @@ async function refresh() {
   renderPlan(state.current_plan);
 }
 const AFTER_TRIAL = ["done", "failed"];
+// The base camera's calibration, while it runs: the pill says so (the pipeline's own state does not change).
+const calibrating = (run) => run && ["running", "returning"].includes(run.status);
+const calibrationProgress = (run) => run.status === "returning" ? "calibration: bringing the arm back"
+  : `calibrating the base camera: pose ${run.poses_done} of ${run.poses_total}, ball seen at ${run.ball_seen}`;
 function showState(s) {
-  $("state").textContent = s.state;
-  $("retreat").disabled = s.busy || !AFTER_TRIAL.includes(s.state);
+  const run = s.calibration;
+  $("state").textContent = calibrating(run) ? "calibrating" : s.state;
+  $("retreat").disabled = s.busy || !(AFTER_TRIAL.includes(s.state) || (run && run.arm_away));
+  $("calibrate").disabled = s.busy;
   const bc = s.base_calibration;
   const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
-  if (Date.now() >= flashUntil) $("status").textContent = `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}${cal}`;
+  if (Date.now() < flashUntil) return;
+  $("status").textContent = calibrating(run) ? calibrationProgress(run)
+    : `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}${cal}`;
 }
+function showCalibration(run) {
+  if (calibrating(run)) { $("state").textContent = "calibrating"; $("calibrate").disabled = true; if (Date.now() >= flashUntil) $("status").textContent = calibrationProgress(run); return; }
+  const mm = (m) => (m * 1000).toFixed(1), err = run.sim_pose_error_m;
+  const sim = err ? ` In the simulator, points 40 cm ahead were ${mm(err.before)} mm off, now ${mm(err.after)} mm.` : "";
+  if (run.status === "done") {  // the file's path and the rest are in run.detail, for API clients
+    const c = run.calibration;
+    flash(`Base camera calibrated: residual ${mm(c.rms_before_m)} → ${mm(c.rms_m)} mm (ball seen at ${run.ball_seen} of ${run.poses_done} poses); scan again.${sim}`);
+  } else flash(`${run.status === "stopped" ? "Calibration stopped" : "Calibration failed"}: ${run.detail}.`);
+  refresh().catch(() => {});
+}
+$("calibrate").addEventListener("click", async () => {
+  const info = await api("GET", "/api/calibration/base-camera");
+  if (!confirm(`${info.instructions}\n\nThe berries found so far will be forgotten: scan again afterwards. STOP halts the arm where it is.`)) return;
+  $("calibrate").disabled = true;
+  showCalibration(await api("POST", "/api/calibration/base-camera").catch((e) => { $("calibrate").disabled = false; throw e; }));
+});
 
 $("scan").addEventListener("click", async () => { $("scan").disabled = true; flash("scanning…"); try { renderBerries((await api("POST", "/api/scan")).berries); flash("scan done"); } finally { $("scan").disabled = false; } });
 $("approve").addEventListener("click", async () => { const r = await api("POST", `/api/plans/${current.plan.id}/approve`); flash(`trial ${r.trial_id} running`); $("approve").disabled = true; });
@@ -200,6 +224,7 @@ function connectEvents() {
     else if (ev.kind === "plan") renderPlan(ev.data);
     else if (ev.kind === "servo") $("servo").textContent = `servo: ${ev.data.phase}, box ${(ev.data.box_fraction * 100).toFixed(0)}% of the width`;
     else if (ev.kind === "trial") refresh().catch(() => {});
+    else if (ev.kind === "calibration") showCalibration(ev.data);
   };
   ws.onclose = () => setTimeout(connectEvents, 1000);
 }

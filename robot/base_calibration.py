@@ -38,7 +38,7 @@ from perception.camera import Intrinsics, deproject, project
 from perception.detection import Detector
 from perception.localize import LocalizationConfig, localize
 from robot.collision import CollisionModel, segment_distances
-from robot.errors import CalibrationFailed
+from robot.errors import CalibrationFailed, CalibrationStopped
 from robot.interfaces import RGBDCamera, RGBDFrame, RobotBackend
 from robot.kinematics import GRASP_FRAME, ArmKinematics, IKOptions
 from robot.model import RobotModel
@@ -287,6 +287,57 @@ def _sight_clear(
     return True
 
 
+def _check_stop(should_stop: Callable[[], bool]) -> None:
+    if should_stop():
+        raise CalibrationStopped("the calibration was stopped; the arm halted where it was")
+
+
+def _wait(
+    backend: RobotBackend,
+    moving: Callable[[], bool],
+    what: str,
+    config: BaseCalibrationConfig,
+    should_stop: Callable[[], bool],
+) -> None:
+    """Until ``moving`` says no: a stop, a fault or the configured timeout ends the wait with an error."""
+    clock = backend.clock
+    t0 = clock.now()
+    clock.sleep(0.02)
+    while moving():
+        _check_stop(should_stop)
+        if clock.now() - t0 > config.move_timeout_s:
+            raise CalibrationFailed(f"the {what} did not stop within {config.move_timeout_s:.0f} s")
+        fault = backend.arm.fault()
+        if fault:
+            raise CalibrationFailed(f"arm fault: {fault}")
+        clock.sleep(0.02)
+
+
+def return_arm(
+    backend: RobotBackend,
+    q_start: FloatArray,
+    config: BaseCalibrationConfig = BaseCalibrationConfig(),
+    should_stop: Callable[[], bool] = lambda: False,
+) -> None:
+    """Take the arm back to ``q_start`` (where a calibration began) after a stop or a fault left it among the
+    calibration's poses, by a joint path clear of the robot itself, as the calibration's own moves are. A stop
+    halts it again (``CalibrationStopped``)."""
+    collisions = CollisionModel.from_urdf(RobotModel.from_urdf())
+    arm = backend.arm
+    q_now = arm.joint_state().positions_rad.copy()
+    pan, tilt = backend.pan_tilt.angles()
+    path = collisions.check_path(q_now, np.asarray(q_start, float), {PAN_JOINT: pan, "camera_tilt": tilt})
+    if not path.free:
+        raise CalibrationFailed(f"the way back to the calibration's starting pose: {path.pair} would collide")
+    try:
+        _check_stop(should_stop)
+        arm.move_to_joints(np.asarray(q_start, float), config.speed_scale)
+        _wait(backend, arm.is_moving, "arm", config, should_stop)
+    except BaseException:
+        arm.stop()
+        raise
+
+
 def collect_observations(
     backend: RobotBackend,
     detector: Detector,
@@ -297,7 +348,9 @@ def collect_observations(
 ) -> list[PoseReport]:
     """Move the ball (already between the fingers) through the configured points, one view after another, and
     see it with the base camera each time; the arm returns to where it started. Each motion is a joint-space
-    path kept clear of the robot itself; nothing here knows about the plants, so clear the space in front."""
+    path kept clear of the robot itself; nothing here knows about the plants, so clear the space in front.
+    ``should_stop`` is asked between poses and while anything moves: once it says yes, the arm halts where it is
+    and ``CalibrationStopped`` is raised (as a fault or Ctrl-C leaves it, it does not return)."""
     model = RobotModel.from_urdf()
     kinematics = ArmKinematics(model, tool_frame=GRASP_FRAME)
     collisions = CollisionModel.from_urdf(model)
@@ -306,16 +359,11 @@ def collect_observations(
     q_now = q_start.copy()
     reports: list[PoseReport] = []
 
+    def check_stop() -> None:
+        _check_stop(should_stop)
+
     def wait(moving: Callable[[], bool], what: str) -> None:
-        t0 = clock.now()
-        clock.sleep(0.02)
-        while moving():
-            if clock.now() - t0 > config.move_timeout_s:
-                raise CalibrationFailed(f"the {what} did not stop within {config.move_timeout_s:.0f} s")
-            fault = arm.fault()
-            if fault:
-                raise CalibrationFailed(f"arm fault: {fault}")
-            clock.sleep(0.02)
+        _wait(backend, moving, what, config, should_stop)
 
     def move_arm(q: FloatArray) -> None:
         arm.move_to_joints(q, config.speed_scale)
@@ -323,8 +371,7 @@ def collect_observations(
 
     try:
         for v, (pan, tilt) in enumerate(config.views_rad):
-            if should_stop():
-                break
+            check_stop()
             pan_tilt.move_to(pan, tilt)
             wait(pan_tilt.is_moving, "pan-tilt unit")
             clock.sleep(config.settle_s)
@@ -333,8 +380,7 @@ def collect_observations(
             first = camera.capture()
             K, T_view = first.intrinsics, first.T_base_camera
             for i, (fu, fv, range_m) in enumerate(config.image_points):
-                if should_stop():
-                    break
+                check_stop()
                 uv = np.array([[fu * K.width_px, fv * K.height_px]])
                 ray_camera = deproject(K, uv, np.array([1.0]))[0]
                 p_camera = ray_camera / np.linalg.norm(ray_camera) * range_m
@@ -365,12 +411,12 @@ def collect_observations(
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)
-    except BaseException:  # a fault, a timeout, Ctrl-C: the arm stays where it halted
+        if not collisions.check_path(q_now, q_start).free:
+            raise CalibrationFailed("the way back to the starting pose would bring the arm against itself")
+        move_arm(q_start)
+    except BaseException:  # a fault, a timeout, a stop, Ctrl-C: the arm stays where it halted
         arm.stop()
         raise
-    if not collisions.check_path(q_now, q_start).free:
-        raise CalibrationFailed("the way back to the starting pose would bring the arm against itself")
-    move_arm(q_start)
     return reports
 
 
@@ -407,9 +453,11 @@ def calibrate_base_camera(
     detector: Detector,
     config: BaseCalibrationConfig = BaseCalibrationConfig(),
     on_pose: Callable[[PoseReport], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
-    """Collect the ball's views and fit; ``CalibrationFailed`` says why when too few are usable."""
-    reports = collect_observations(backend, detector, config, on_pose)
+    """Collect the ball's views and fit; ``CalibrationFailed`` says why when too few are usable
+    (``CalibrationStopped`` when ``should_stop`` ended it)."""
+    reports = collect_observations(backend, detector, config, on_pose, should_stop)
     observations = [r.observation for r in reports if r.observation is not None]
     if len(observations) < 6:
         detail = "; ".join(f"{n} x {why}" for why, n in skipped_reasons(reports).items())

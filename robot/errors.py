@@ -59,3 +59,7 @@ class HardwareUnavailable(RobotError):
 
 class CalibrationFailed(RobotError):
     """Too few usable views of the calibration ball to fit a correction; the message says what went wrong where."""
+
+
+class CalibrationStopped(CalibrationFailed):
+    """A calibration was stopped on request; the arm halted where it was."""

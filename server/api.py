@@ -84,9 +84,38 @@ def stop(request: Request) -> dict[str, Any]:
     return service(request).stop()
 
 
-@router.post("/retreat", status_code=202, summary="After a trial: back out of the plant, then to the scan pose")
+@router.post(
+    "/retreat",
+    status_code=202,
+    summary="After a trial: back out of the plant, then to the scan pose (after a stopped calibration: to its start)",
+)
 def retreat(request: Request) -> dict[str, Any]:
     return service(request).retreat()
+
+
+@router.get(
+    "/calibration/base-camera",
+    summary="The base camera's calibration: the one applied, the last run's progress or outcome, the instructions",
+)
+def get_calibration(request: Request) -> dict[str, Any]:
+    return service(request).calibration()
+
+
+@router.post(
+    "/calibration/base-camera",
+    status_code=202,
+    summary="Calibrate the base camera with a red ball between the fingers (answers at once; poll GET or the events)",
+    description=(
+        "On the real robot, put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers first, "
+        "and clear the space in front of the base camera: the arm's paths are checked against the robot itself only. "
+        "The simulator places the ball itself. The arm holds the ball at up to 30 poses across the scan's views and "
+        "comes back; on success every later base frame carries the corrected pose, the file is written to the data "
+        "folder (`serve --base-calibration` applies it at the next start), and the berries found so far are "
+        "forgotten: scan again. POST /api/stop halts it where the arm is; POST /api/retreat then brings it back."
+    ),
+)
+def post_calibration(request: Request) -> dict[str, Any]:
+    return service(request).calibrate_base_camera()
 
 
 @router.get("/trials", summary="Every trial, newest last")

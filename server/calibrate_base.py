@@ -6,11 +6,62 @@ the method is ``robot.base_calibration``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
+
+if TYPE_CHECKING:
+    from perception.detection import Detector
+    from robot.base_calibration import BaseCalibrationConfig, BaseCameraCalibration, PoseReport
+    from robot.interfaces import RobotBackend
+
+GRIP_S = 1.0
+"""On the real robot: how long the fingers get to close on the ball before the arm moves."""
+
+
+def instructions(real_robot: bool, poses: int) -> str:
+    """What the operator is told before the arm moves (the command's question, the console's dialog)."""
+    if real_robot:
+        return (
+            "Put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers; they close on it. "
+            f"The arm then moves it through up to {poses} poses in front of the base camera, checked only against "
+            "the robot itself, and comes back to where it started, where the fingers open. Is the space in front "
+            "clear?"
+        )
+    return (
+        "The simulator puts a red ball between the fingers. The arm moves it through up to "
+        f"{poses} poses in front of the base camera and comes back to where it started."
+    )
+
+
+def calibrate_on(
+    robot: RobotBackend,
+    simulator: Any,
+    detector: Detector,
+    config: BaseCalibrationConfig,
+    on_pose: Callable[[PoseReport], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> tuple[BaseCameraCalibration, list[PoseReport]]:
+    """The calibration on any backend (the command's and the console's). A simulator puts the ball between the
+    fingers itself (``sim.calibration.calibrate_with_ball``). On the real robot the fingers close on the ball the
+    operator put there, and open again once the arm is back where it started (over the bin, where a harvest lets
+    go of its berries), also when too few views end it; a stop or a fault leaves them closed where the arm halted."""
+    from robot.base_calibration import calibrate_base_camera
+    from sim.calibration import calibrate_with_ball
+
+    if simulator is not None:
+        return calibrate_with_ball(robot, simulator, detector, config, on_pose, should_stop)
+    q_start = robot.arm.joint_state().positions_rad.copy()
+    robot.arm.close_gripper()
+    robot.clock.sleep(GRIP_S)
+    try:
+        return calibrate_base_camera(robot, detector, config, on_pose, should_stop)
+    finally:
+        if np.allclose(robot.arm.joint_state().positions_rad, q_start, atol=0.01):
+            robot.arm.open_gripper()
 
 
 def base_camera(
@@ -39,10 +90,10 @@ def base_camera(
     from tqdm import tqdm
 
     from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
-    from robot.base_calibration import BaseCalibrationConfig, PoseReport, calibrate_base_camera, skipped_reasons
+    from robot.base_calibration import BaseCalibrationConfig, skipped_reasons
     from server.session import BACKENDS
     from server.settings import Settings
-    from sim.calibration import JUDGE_RANGE_M, calibrate_with_ball, pose_error
+    from sim.calibration import JUDGE_RANGE_M, pose_error
     from sim.config import SCENES
 
     if backend not in BACKENDS:
@@ -60,18 +111,10 @@ def base_camera(
     config = BaseCalibrationConfig()
     total = len(config.views_rad) * len(config.image_points)
     if backend == "hardware" and not yes:
-        typer.confirm(
-            "Put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers; they close on it. "
-            f"The arm then moves it through up to {total} poses in front "
-            "of the base camera, checked only against the robot itself. Is the space in front clear?",
-            abort=True,
-        )
+        typer.confirm(instructions(True, total), abort=True)
     robot, simulator = BACKENDS[backend](settings)
     sim: Any = simulator
     try:
-        if sim is None:
-            robot.arm.close_gripper()
-            robot.clock.sleep(1.0)
         with tqdm(total=total, unit="pose", desc="ball poses") as bar:
             seen = 0
 
@@ -81,10 +124,7 @@ def base_camera(
                 bar.set_postfix(seen=seen)
                 bar.update(1)
 
-            if sim is None:
-                calibration, reports = calibrate_base_camera(robot, detector, config, advance)
-            else:
-                calibration, reports = calibrate_with_ball(robot, sim, detector, config, advance)
+            calibration, reports = calibrate_on(robot, sim, detector, config, advance)
         calibration.save(out)
         d = calibration.as_dict()
         typer.echo(

@@ -14,16 +14,25 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
 from perception.detection import Detector
-from robot.base_calibration import CalibratedBaseCamera
+from robot.base_calibration import (
+    BaseCalibrationConfig,
+    BaseCameraCalibration,
+    CalibratedBaseCamera,
+    PoseReport,
+    return_arm,
+    skipped_reasons,
+)
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
+from robot.errors import CalibrationFailed, CalibrationStopped
 from robot.events import Event
 from robot.interfaces import RGBDFrame
 from robot.kinematics import ArmKinematics
@@ -31,9 +40,11 @@ from robot.outcomes import CAUSES, FailureCause
 from robot.pipeline import Pipeline, PipelineConfig, TrialOutcome
 from robot.planning import Planner
 from robot.states import State
+from server.calibrate_base import calibrate_on, instructions
 from server.session import RobotSession
 from server.settings import Settings
 from server.store import FINISHED, Store
+from sim.calibration import pose_error
 
 log = logging.getLogger(__name__)
 KEYFRAME_EVERY = 5
@@ -43,6 +54,9 @@ last frame it ran on."""
 
 STOP_SETTLE_S = 1.0
 """How long a stop waits for the arm to come to rest before it answers."""
+CALIBRATION_FILE = "base_camera.json"
+"""Where in the data folder the console writes the base camera's calibration (the one it replaces is kept beside
+it as ``base_camera.previous.json``)."""
 
 
 class ConflictError(RuntimeError):
@@ -264,6 +278,13 @@ class ConsoleService:
         """The newest tip frame of the running trial that carries boxes, and whether it was kept as a keyframe:
         a trial's last servo frame shows what ended it (what lay between the fingers at the stop)."""
         self._last_trial_frame_kept = False
+        self.calibration_config = BaseCalibrationConfig()
+        self.calibration_run: dict[str, Any] | None = None
+        """The last base-camera calibration this console ran: its progress, then its outcome."""
+        self._calibration_file = settings.base_calibration
+        self._calibration_stop = threading.Event()
+        self._calibration_start_q: np.ndarray | None = None
+        """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self._async_queues: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue[dict[str, Any]]]] = []
         self.pipeline.events.subscribe(self._on_event)
@@ -331,6 +352,7 @@ class ConsoleService:
             "scene": self.settings.scene,
             "detector": self.pipeline.detector.name,
             "base_calibration": self.base_calibration(),
+            "calibration": None if self.calibration_run is None else dict(self.calibration_run),
             "time_s": s.backend.clock.now(),
             "state": self.pipeline.state.value,
             "busy": self.busy,
@@ -344,11 +366,12 @@ class ConsoleService:
         }
 
     def base_calibration(self) -> dict[str, Any] | None:
-        """The base camera's calibration the frames carry (``serve --base-calibration``), or None."""
+        """The base camera's calibration the frames carry (``serve --base-calibration``, or one this console ran),
+        or None."""
         camera = self.session.backend.base_camera
         if not isinstance(camera, CalibratedBaseCamera):
             return None
-        return {"file": str(self.settings.base_calibration), **camera.calibration.as_dict()}
+        return {"file": str(self._calibration_file), **camera.calibration.as_dict()}
 
     viewer_count: Callable[[], int] = staticmethod(lambda: 0)
     """How many browsers show the 3D scene (the app plugs in the viser server's count)."""
@@ -441,9 +464,12 @@ class ConsoleService:
     # ----------------------------------------------------------------- actions
     def _require_idle(self, action: str) -> None:
         if self.busy:
+            doing = "a trial, or the retreat after one"
+            if self.calibration_run is not None and self.calibration_run["status"] in ("running", "returning"):
+                doing = "the base camera's calibration"
             raise ConflictError(
-                f"cannot {action} while the arm is busy (state {self.pipeline.state.value}: a trial, or the retreat"
-                " after one); wait for it to finish or stop it first"
+                f"cannot {action} while the arm is busy (state {self.pipeline.state.value}: {doing}); wait for it"
+                " to finish or stop it first"
             )
 
     def scan(self) -> list[dict[str, Any]]:
@@ -484,6 +510,7 @@ class ConsoleService:
                 raise NotFoundError(f"no plan {plan_id!r}")
             if plan is not self.pipeline.current_plan or self.pipeline.state != State.AWAIT_APPROVAL:
                 raise ConflictError(f"plan {plan_id} is {plan.status}; only the current proposed plan can be approved")
+            self._calibration_start_q = None  # the trial's own path starts wherever the arm is
             trial_id = self.store.start_trial(self.run_id, plan.berry_id, plan.id, self.settings.scene)
             self._trial_id = trial_id
             self._frame_count = 0
@@ -535,6 +562,8 @@ class ConsoleService:
         with self._lock:
             self._require_idle("retreat")
             state = self.pipeline.state
+            if self._calibration_start_q is not None and state not in (State.DONE, State.FAILED):
+                return self._start_calibration_return()
             if state not in (State.DONE, State.FAILED):
                 raise ConflictError(f"the retreat follows a trial; the pipeline is {state.value}")
             self._worker = threading.Thread(target=self._run_retreat, name="retreat", daemon=True)
@@ -576,8 +605,10 @@ class ConsoleService:
             return plan
 
     def stop(self) -> dict[str, Any]:
-        """Halt the arm now (any state); a running trial ends as aborted, a retreat where the arm is. Answers once the
-        arm is at rest (it brakes at its acceleration limit: tens of milliseconds), or after ``STOP_SETTLE_S``."""
+        """Halt the arm now (any state); a running trial ends as aborted, a retreat or a calibration where the arm is.
+        Answers once the arm is at rest (it brakes at its acceleration limit: tens of milliseconds), or after
+        ``STOP_SETTLE_S``."""
+        self._calibration_stop.set()
         self.pipeline.stop()
         worker = self._worker
         if worker is not None:
@@ -602,3 +633,152 @@ class ConsoleService:
         while self.busy and time.monotonic() - t0 < timeout_s:
             time.sleep(0.02)
         return not self.busy
+
+    # ----------------------------------------------------------------- the base camera's calibration
+    def calibration(self) -> dict[str, Any]:
+        """What ``GET /api/calibration/base-camera`` answers: the calibration the frames carry, the last run, and
+        what the operator is told before one starts."""
+        config = self.calibration_config
+        poses = len(config.views_rad) * len(config.image_points)
+        return {
+            "applied": self.base_calibration(),
+            "last_run": None if self.calibration_run is None else dict(self.calibration_run),
+            "instructions": instructions(self.session.simulator is None, poses),
+        }
+
+    def calibrate_base_camera(self) -> dict[str, Any]:
+        """Start calibrating the base camera with a ball between the fingers (``robot.base_calibration``); returns
+        the run at once, which goes on in a worker (stoppable). On success the frames carry the new pose at once,
+        the file is written to the data folder, and the berries found so far are forgotten: they were placed with
+        the old pose, so the next step is a scan."""
+        with self._lock:
+            self._require_idle("calibrate the base camera")
+            if self._calibration_start_q is not None:
+                raise ConflictError(
+                    "the arm is where a stopped calibration left it; bring it back first (Back out, POST /api/retreat)"
+                )
+            state = self.pipeline.state
+            if state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
+                self.reject(self.pipeline.current_plan.id)
+            elif state not in (State.IDLE, State.SELECT):
+                raise ConflictError(
+                    f"the calibration starts from the pose the arm scans from; the pipeline is {state.value}: "
+                    "back the arm out first"
+                )
+            config = self.calibration_config
+            self._calibration_stop.clear()
+            self.calibration_run = {
+                "status": "running",
+                "poses_total": len(config.views_rad) * len(config.image_points),
+                "poses_done": 0,
+                "ball_seen": 0,
+                "detail": "moving the ball through its poses",
+                "arm_away": False,
+                "started_s": self.session.backend.clock.now(),
+            }
+            self._worker = threading.Thread(target=self._run_calibration, name="calibration", daemon=True)
+            self._emit("calibration", dict(self.calibration_run))
+            self._worker.start()
+            return dict(self.calibration_run)
+
+    def _run_calibration(self) -> None:
+        run = self.calibration_run
+        assert run is not None
+        backend = self.session.backend
+        camera = backend.base_camera
+        raw = camera.camera if isinstance(camera, CalibratedBaseCamera) else camera  # fit the uncorrected pose
+        uncorrected = replace(backend, base_camera=raw)
+        simulator = self.session.simulator
+        q_start = backend.arm.joint_state().positions_rad.copy()
+        reports: list[PoseReport] = []
+
+        def on_pose(report: PoseReport) -> None:
+            reports.append(report)
+            run["poses_done"] += 1
+            run["ball_seen"] += report.observation is not None
+            self._emit("calibration", dict(run))
+
+        with self.session.driving():
+            try:
+                calibration, _ = calibrate_on(
+                    uncorrected, simulator, self.pipeline.detector, self.calibration_config, on_pose,
+                    self._calibration_stop.is_set,
+                )  # fmt: skip
+                path = self._save_calibration(calibration)
+                backend.base_camera = CalibratedBaseCamera(raw, calibration)
+                self._calibration_file = path
+                assert calibration.rms_m is not None and calibration.rms_before_m is not None
+                run.update(
+                    status="done",
+                    file=str(path),
+                    calibration=calibration.as_dict(),
+                    detail=(
+                        f"ball seen at {run['ball_seen']} of {run['poses_done']} poses; residual "
+                        f"{calibration.rms_before_m * 1000:.1f} mm uncorrected, {calibration.rms_m * 1000:.1f} mm "
+                        f"calibrated; written to {path}. The berries found before were forgotten: scan again"
+                    ),
+                )
+                run["skipped"] = dict(skipped_reasons(reports))
+                if simulator is not None:  # the simulator knows where the camera really is
+                    before, after = pose_error(uncorrected, simulator.T_base_camera_true, calibration)
+                    run["sim_pose_error_m"] = {"before": before, "after": after}
+                self._forget_berries()
+            except CalibrationStopped:
+                run.update(status="stopped", detail="the arm halted where it was; Back out brings it to where it began")
+            except CalibrationFailed as exc:
+                run.update(status="failed", detail=str(exc))
+            except Exception as exc:  # the run must end with its reason whatever happened
+                log.exception("the base camera's calibration failed")
+                run.update(status="failed", detail=f"internal error: {exc!r}")
+            away = run["status"] != "done" and not np.allclose(
+                backend.arm.joint_state().positions_rad, q_start, atol=0.01
+            )
+            run["arm_away"] = bool(away)
+            self._calibration_start_q = q_start if away else None
+            run["ended_s"] = backend.clock.now()
+        self._emit("calibration", dict(run))
+        self._emit("berries", {"berries": self.berries()})
+
+    def _save_calibration(self, calibration: BaseCameraCalibration) -> Path:
+        """Write the file; the one it replaces is kept beside it."""
+        path = self.settings.data_dir / CALIBRATION_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            path.replace(path.with_name("base_camera.previous.json"))
+        calibration.save(path)
+        return path
+
+    def _forget_berries(self) -> None:
+        """The berries, their states and the scan's views were placed with the old camera pose."""
+        with self._lock:
+            self.pipeline.berries.clear()
+            self.pipeline.current_plan = None
+            self.berry_states.clear()
+            self.scan_frames = []
+        self.store.put_berries(self.run_id, [])
+
+    def _start_calibration_return(self) -> dict[str, Any]:
+        run = self.calibration_run
+        assert run is not None and self._calibration_start_q is not None
+        q_start = self._calibration_start_q
+        self._calibration_stop.clear()
+        previous = run["status"]
+        run.update(status="returning", detail="bringing the arm back to where the calibration began")
+        self._emit("calibration", dict(run))
+
+        def go() -> None:
+            backend = self.session.backend
+            with self.session.driving():
+                try:
+                    return_arm(backend, q_start, self.calibration_config, self._calibration_stop.is_set)
+                    if self.session.simulator is None:
+                        backend.arm.open_gripper()  # let go of the ball, as a finished calibration does
+                    run.update(status=previous, arm_away=False, detail="the arm is back where the calibration began")
+                    self._calibration_start_q = None
+                except CalibrationFailed as exc:  # stopped again, a fault, or no clear path
+                    run.update(status=previous, detail=f"on the way back: {exc}")
+            self._emit("calibration", dict(run))
+
+        self._worker = threading.Thread(target=go, name="calibration-return", daemon=True)
+        self._worker.start()
+        return self.state()

@@ -9,6 +9,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import numpy as np
+
 from robot.base_calibration import BaseCameraCalibration, calibrated_backend
 from robot.interfaces import RGBDFrame, RobotBackend, TipFrame
 from server.settings import Settings
@@ -24,6 +26,14 @@ class Simulator(Protocol):
     def layout(self) -> PlantLayout: ...
 
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score: ...
+
+    def hold_ball(self) -> None:
+        """Put the base camera's calibration ball between the fingers (``sim.calibration``)."""
+
+    def drop_ball(self) -> None: ...
+
+    def T_base_camera_true(self) -> np.ndarray:
+        """Where the base camera really is (what judges a calibration)."""
 
     def close(self) -> None: ...
 

@@ -43,12 +43,13 @@ def calibrate_with_ball(
     detector: Detector,
     config: BaseCalibrationConfig | None = None,
     on_pose: Callable[[PoseReport], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """``calibrate_base_camera`` (default poses unless ``config``) with the ball between the fingers while it runs,
     and gone afterwards."""
     holder.hold_ball()
     try:
-        return calibrate_base_camera(backend, detector, config or BaseCalibrationConfig(), on_pose)
+        return calibrate_base_camera(backend, detector, config or BaseCalibrationConfig(), on_pose, should_stop)
     finally:
         holder.drop_ball()
 

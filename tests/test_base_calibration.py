@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ from robot.errors import CalibrationFailed
 from robot.model import RobotModel
 from robot.scan import ScanConfig
 from robot.transforms import axis_angle_to_matrix, make_transform
+from server.calibrate_base import calibrate_on
 from server.cli import app
 from server.session import RobotSession
 from server.settings import Settings
@@ -175,13 +176,42 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         world.close()
 
 
+@dataclass
+class _GripperLog:
+    """The simulated arm, noting where the arm was at each command to the fingers."""
+
+    arm: Any
+    calls: list[tuple[str, np.ndarray]] = field(default_factory=list)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.arm, name)
+
+    def close_gripper(self) -> None:
+        self.calls.append(("close", self.arm.joint_state().positions_rad.copy()))
+        self.arm.close_gripper()
+
+    def open_gripper(self) -> None:
+        self.calls.append(("open", self.arm.joint_state().positions_rad.copy()))
+        self.arm.open_gripper()
+
+
 @pytest.mark.slow
 def test_without_a_ball_the_calibration_fails_and_says_what_it_saw() -> None:
+    """As on the real robot (no simulator to hold the ball): the fingers close before the arm moves and open once it
+    is back, also when the calibration fails."""
     backend, world = make_sim_backend("base", 1)
     try:
+        arm = _GripperLog(backend.arm)
+        robot = replace(backend, arm=arm)
+        q_start = backend.arm.joint_state().positions_rad.copy()
         config = BaseCalibrationConfig(views_rad=((0.0, 0.30),), image_points=BaseCalibrationConfig().image_points[:3])
-        with pytest.raises(CalibrationFailed, match=r"the ball was seen at 0 of 3 poses.*between the fingers"):
-            calibrate_base_camera(backend, LearnedDetector(), config)
+        # At one pose a real berry beside the closed fingers passes for the ball (with the ball there, the fit drops
+        # views more than 8 mm, or three times the median, off).
+        with pytest.raises(CalibrationFailed, match=r"the ball was seen at [01] of 3 poses.*between the fingers"):
+            calibrate_on(robot, None, LearnedDetector(), config)
+        assert [what for what, _ in arm.calls] == ["close", "open"]
+        for _, q in arm.calls:
+            assert np.allclose(q, q_start, atol=1e-3)
     finally:
         world.close()
 

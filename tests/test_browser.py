@@ -211,3 +211,58 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.close()
         browser.close()
     assert not errors, errors
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
+    """Calibrate camera: the dialog says what will happen (cancelling it starts nothing), the header follows the
+    ball's poses, and at the end says how well the camera is calibrated; the berries of the old pose are gone.
+    Saves tests/artifacts/console-calibration.png."""
+    from playwright.sync_api import sync_playwright
+
+    assert shutil.which(CHROMIUM), "Debian's chromium is needed (make test installs it: apt-get install chromium)"
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    ARTIFACTS.mkdir(exist_ok=True)
+    errors: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
+            page = browser.new_page(viewport={"width": 1400, "height": 860})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("console", lambda m: errors.extend(_unloaded_file(m)))
+            answers, messages = ["dismiss", "accept"], []
+
+            def on_dialog(dialog) -> None:  # type: ignore[no-untyped-def]
+                messages.append(dialog.message)
+                dialog.accept() if answers.pop(0) == "accept" else dialog.dismiss()
+
+            page.on("dialog", on_dialog)
+            page.goto(f"{url}/?token={TOKEN}")
+            page.get_by_test_id("scan").click()
+            page.wait_for_selector("#berries tbody tr", timeout=60_000)
+            status = page.locator("#status")
+
+            def seen(what: str) -> str | None:
+                page.wait_for_timeout(100)  # lets playwright hand over the page's events (the dialogs)
+                text = status.inner_text()
+                return text if what in text else None
+
+            page.get_by_test_id("calibrate").click()
+            until(lambda: page.wait_for_timeout(100) or messages, 10, "the calibration's dialog")
+            assert "red ball" in messages[0] and "forgotten" in messages[0], messages
+            page.wait_for_timeout(500)
+            assert api.get("/api/state").json()["calibration"] is None  # cancelled: nothing started
+            page.get_by_test_id("calibrate").click()
+            until(lambda: seen("calibrating the base camera: pose"), 30, "the header to follow the ball's poses")
+            assert page.get_by_test_id("state").inner_text() == "calibrating"
+            assert page.get_by_test_id("calibrate").is_disabled()
+            done = until(lambda: seen("Base camera calibrated:"), 180, "the calibration's outcome", every_s=0.5)
+            assert "mm (ball seen at" in done and "In the simulator, points 40 cm ahead were" in done, done
+            assert page.locator("#berries tbody tr").count() == 0  # placed with the old pose: scan again
+            page.screenshot(path=str(ARTIFACTS / "console-calibration.png"))
+            until(lambda: seen("base camera calibrated (residual"), 20, "the header's calibration note")
+            assert not page.get_by_test_id("calibrate").is_disabled()
+            page.close()
+        browser.close()
+    assert not errors, errors

@@ -258,3 +258,62 @@ def test_scores_in_a_dense_cluster_do_not_cover_one_another() -> None:
             assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
     apart = score_label_positions([(10.0, 50.0, 20.0, 60.0), (200.0, 50.0, 210.0, 60.0)], text, image)
     assert apart == [(10, 47), (200, 47)]  # boxes far apart: each score above its own box
+
+
+def wait_calibration_progress(c: httpx.Client, poses: int, timeout_s: float = 60.0) -> dict:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        run = c.get("/api/calibration/base-camera").json()["last_run"]
+        if run["status"] != "running" or run["poses_done"] >= poses:
+            return run
+        time.sleep(0.1)
+    raise AssertionError(f"the calibration saw fewer than {poses} poses in {timeout_s} s")
+
+
+@pytest.mark.slow
+def test_the_console_calibrates_the_base_camera_and_a_stop_halts_it(tmp_path: Path) -> None:
+    """The console's calibration from start to file, replacing the one it was served with (kept beside it); the
+    berries placed with the old pose are forgotten; a stop halts the arm among the ball's poses, Back out returns it."""
+    from robot.base_calibration import BaseCameraCalibration
+
+    served = tmp_path / "base_camera.json"
+    BaseCameraCalibration().save(served)  # no correction, as if made on another day
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN, base_calibration=served)
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        info = c.get("/api/calibration/base-camera").json()
+        assert info["applied"]["file"] == str(served) and info["applied"]["rms_m"] is None
+        assert info["last_run"] is None and "simulator puts a red ball" in info["instructions"]
+        assert c.post("/api/scan").json()["berries"]
+        q_scan = arm_joints(c.get("/api/state").json())
+        r = c.post("/api/calibration/base-camera")
+        assert r.status_code == 202 and r.json()["status"] == "running" and r.json()["poses_total"] == 30
+        busy = c.post("/api/scan")
+        assert busy.status_code == 409 and "calibration" in busy.json()["detail"]
+        assert c.post("/api/calibration/base-camera").status_code == 409
+        state = wait_not_busy(c, timeout_s=180)
+        run = state["calibration"]
+        assert run["status"] == "done", run
+        assert run["ball_seen"] >= 6 and run["poses_done"] == 30 and not run["arm_away"]
+        # Judged by the simulator's truth: points 40 cm in front of the camera, before and after.
+        assert run["sim_pose_error_m"]["before"] > 0.005 and run["sim_pose_error_m"]["after"] < 0.003
+        applied = state["base_calibration"]
+        assert applied["file"] == str(served) and applied["rms_m"] < 0.002
+        assert BaseCameraCalibration.load(served).rms_m == pytest.approx(applied["rms_m"])
+        assert BaseCameraCalibration.load(tmp_path / "base_camera.previous.json").rms_m is None
+        assert c.get("/api/berries").json() == []  # placed with the old pose: scan again
+        assert np.abs(arm_joints(state) - q_scan).max() < 0.01
+        # A stop among the poses: the arm stays there, the calibration in force stays, Back out brings the arm back.
+        assert c.post("/api/calibration/base-camera").status_code == 202
+        wait_calibration_progress(c, poses=2)
+        stopped = c.post("/api/stop").json()
+        assert not stopped["arm_moving"] and not stopped["busy"]
+        run = stopped["calibration"]
+        assert run["status"] == "stopped" and run["arm_away"], run
+        assert np.abs(arm_joints(stopped) - q_scan).max() > 0.05
+        assert stopped["base_calibration"]["rms_m"] == pytest.approx(applied["rms_m"])
+        refused = c.post("/api/calibration/base-camera")
+        assert refused.status_code == 409 and "Back out" in refused.json()["detail"]
+        assert c.post("/api/retreat").status_code == 202
+        state = wait_not_busy(c)
+        assert not state["calibration"]["arm_away"] and np.abs(arm_joints(state) - q_scan).max() < 0.01
+        assert c.post("/api/scan").json()["berries"]
