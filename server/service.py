@@ -723,6 +723,7 @@ class ConsoleService:
                     before, after = pose_error(uncorrected, simulator.T_base_camera_true, calibration)
                     run["sim_pose_error_m"] = {"before": before, "after": after}
                 self._forget_berries()
+                self.scan_frames = [backend.base_camera.capture()]  # the 3D view's cloud, with the new pose
             except CalibrationStopped:
                 run.update(status="stopped", detail="the arm halted where it was; Back out brings it to where it began")
             except CalibrationFailed as exc:
