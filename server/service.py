@@ -778,6 +778,9 @@ class ConsoleService:
                     self._calibration_start_q = None
                 except CalibrationFailed as exc:  # stopped again, a fault, or no clear path
                     run.update(status=previous, detail=f"on the way back: {exc}")
+                except Exception as exc:  # the arm refused the move (its controller's fault): say so, stay returnable
+                    log.exception("bringing the arm back after a calibration failed")
+                    run.update(status=previous, detail=f"on the way back: {exc!r}")
             self._emit("calibration", dict(run))
 
         self._worker = threading.Thread(target=go, name="calibration-return", daemon=True)
