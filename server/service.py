@@ -750,13 +750,13 @@ class ConsoleService:
         return path
 
     def _forget_berries(self) -> None:
-        """The berries, their states and the scan's views were placed with the old camera pose."""
+        """The berries, their states and the scan's views were placed with the old camera pose. The next scan's
+        berries get new ids; the store keeps the old ones as they were found."""
         with self._lock:
             self.pipeline.berries.clear()
             self.pipeline.current_plan = None
             self.berry_states.clear()
             self.scan_frames = []
-        self.store.put_berries(self.run_id, [])
 
     def _start_calibration_return(self) -> dict[str, Any]:
         run = self.calibration_run
