@@ -104,8 +104,9 @@ def serve(
     base_calibration: Annotated[
         Path | None,
         typer.Option(
-            help="The base camera's calibration from `detect2grasp calibrate base-camera` (made on this robot, or "
-            "in the simulator on this seed), applied to every base-camera frame."
+            help="The base camera's calibration from `detect2grasp calibrate base-camera` or the console's "
+            "Calibrate camera (DATA_DIR/base_camera.json), made on this robot or in the simulator on this seed, "
+            "applied to every base-camera frame."
         ),
     ] = None,
 ) -> None:

@@ -511,7 +511,12 @@ class ConsoleService:
             if plan is not self.pipeline.current_plan or self.pipeline.state != State.AWAIT_APPROVAL:
                 raise ConflictError(f"plan {plan_id} is {plan.status}; only the current proposed plan can be approved")
             self._calibration_start_q = None  # the trial's own path starts wherever the arm is
-            trial_id = self.store.start_trial(self.run_id, plan.berry_id, plan.id, self.settings.scene)
+            calibration = self.base_calibration()
+            if calibration is not None:  # what a reviewer needs of it; the file holds the rest
+                calibration = {k: calibration[k] for k in ("file", "rms_m", "n_used", "pan_offset_rad")}
+            trial_id = self.store.start_trial(
+                self.run_id, plan.berry_id, plan.id, self.settings.scene, base_calibration=calibration
+            )
             self._trial_id = trial_id
             self._frame_count = 0
             self._last_trial_frame, self._last_trial_frame_kept = None, False

@@ -36,7 +36,7 @@ CREATE TABLE IF NOT EXISTS trials (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     run_id INTEGER NOT NULL REFERENCES runs(id), berry_id TEXT NOT NULL, plan_id TEXT NOT NULL,
     scene TEXT NOT NULL, status TEXT NOT NULL, started_at TEXT NOT NULL, finished_at TEXT,
-    time_to_reach_s REAL, final_error_m REAL, detail TEXT
+    time_to_reach_s REAL, final_error_m REAL, detail TEXT, base_calibration TEXT
 );
 CREATE TABLE IF NOT EXISTS failure_tags (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -50,6 +50,8 @@ CREATE TABLE IF NOT EXISTS keyframes (
 """
 
 FINISHED = ("succeeded", "failed", "aborted")
+ADDED_COLUMNS = {"trials": {"base_calibration": "TEXT"}}
+"""Columns added since the first schema: a store made before gains them when opened (older rows hold NULL)."""
 
 
 def now_iso() -> str:
@@ -69,6 +71,11 @@ class Store:
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(SCHEMA)
+            for table, columns in ADDED_COLUMNS.items():
+                have = {r["name"] for r in db.execute(f"PRAGMA table_info({table})")}
+                for name, kind in columns.items():
+                    if name not in have:
+                        db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
 
     @contextmanager
     def _connect(self) -> Iterator[sqlite3.Connection]:
@@ -107,12 +114,23 @@ class Store:
                 (run_id, plan["id"], plan["berry_id"], plan["status"], plan["reason"], json.dumps(plan), now_iso()),
             )
 
-    def start_trial(self, run_id: int, berry_id: str, plan_id: str, scene: str) -> int:
+    def start_trial(
+        self, run_id: int, berry_id: str, plan_id: str, scene: str, base_calibration: dict[str, Any] | None = None
+    ) -> int:
+        """``base_calibration``: the base camera's calibration the trial's scan and plan used, as
+        ``ConsoleService.base_calibration`` gives it (None: the pose the backend computes)."""
         with self._connect() as db:
             cur = db.execute(
-                "INSERT INTO trials (run_id, berry_id, plan_id, scene, status, started_at) "
-                "VALUES (?, ?, ?, ?, 'running', ?)",
-                (run_id, berry_id, plan_id, scene, now_iso()),
+                "INSERT INTO trials (run_id, berry_id, plan_id, scene, status, started_at, base_calibration) "
+                "VALUES (?, ?, ?, ?, 'running', ?, ?)",
+                (
+                    run_id,
+                    berry_id,
+                    plan_id,
+                    scene,
+                    now_iso(),
+                    None if base_calibration is None else json.dumps(base_calibration),
+                ),
             )
             return int(cur.lastrowid or 0)
 
@@ -185,6 +203,7 @@ class Store:
             "auto_cause": None if auto is None else auto["cause"],
             "failure_history": history,
             "keyframes": n_frames,
+            "base_calibration": None if row["base_calibration"] is None else json.loads(row["base_calibration"]),
         }
 
     def trial(self, trial_id: int) -> dict[str, Any]:

@@ -255,7 +255,8 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
             assert api.get("/api/state").json()["calibration"] is None  # cancelled: nothing started
             page.get_by_test_id("calibrate").click()
             until(lambda: seen("calibrating the base camera: pose"), 30, "the header to follow the ball's poses")
-            assert page.get_by_test_id("state").inner_text() == "calibrating"
+            # (a state poll sent just before the start may still land and show the old state for a moment)
+            until(lambda: page.get_by_test_id("state").inner_text() == "calibrating", 10, "the pill to say so")
             assert page.get_by_test_id("calibrate").is_disabled()
             done = until(lambda: seen("Base camera calibrated:"), 180, "the calibration's outcome", every_s=0.5)
             assert "mm (ball seen at" in done and "In the simulator, points 40 cm ahead were" in done, done

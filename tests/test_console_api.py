@@ -88,6 +88,7 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         trial = wait_finished(c, trial_id)
         assert trial["status"] in ("succeeded", "failed", "aborted")
         assert set(trial) >= {"id", "berry_id", "plan_id", "status", "time_to_reach_s", "failure"}
+        assert trial["base_calibration"] is None  # the camera's pose as the backend computes it
         auto = trial["failure"]
         assert (auto is None) == (trial["status"] == "succeeded")
         assert trial["keyframes"] > 0
@@ -316,4 +317,8 @@ def test_the_console_calibrates_the_base_camera_and_a_stop_halts_it(tmp_path: Pa
         assert c.post("/api/retreat").status_code == 202
         state = wait_not_busy(c)
         assert not state["calibration"]["arm_away"] and np.abs(arm_joints(state) - q_scan).max() < 0.01
-        assert c.post("/api/scan").json()["berries"]
+        # A trial on the calibrated camera keeps which calibration its scan and plan used.
+        plan = first_proposed_plan(c, c.post("/api/scan").json()["berries"])
+        trial = wait_finished(c, c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"])
+        assert trial["base_calibration"]["file"] == str(served)
+        assert trial["base_calibration"]["rms_m"] == pytest.approx(applied["rms_m"])
