@@ -146,8 +146,37 @@ const AFTER_TRIAL = ["done", "failed"];
 const calibrating = (run) => run && ["running", "returning"].includes(run.status);
 const calibrationProgress = (run) => run.status === "returning" ? "calibration: bringing the arm back"
   : `calibrating the base camera: pose ${run.poses_done} of ${run.poses_total}, ball seen at ${run.ball_seen}`;
+// The base camera's calibration in the side panel: what is applied, the last run, and for a finished run the ball's
+// error at each pose it was seen, uncorrected (grey) and calibrated (green), so a bad pose or a bad fit shows at once.
+let shownRun = "";
+function renderCalibration(run, applied) {
+  const key = JSON.stringify([run, applied && applied.rms_m]);
+  if (key === shownRun) return;
+  shownRun = key;
+  $("calibration-panel").hidden = !run && !applied;
+  const mm = (m) => (m * 1000).toFixed(1);
+  let text = applied ? `Calibrated: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file}).` : "Not calibrated: the pose the robot computes.";
+  if (run && run.status !== "done") text += ` Last run ${run.status}: ${calibrating(run) ? calibrationProgress(run) : run.detail}.`;
+  $("calibration").textContent = text;
+  const svg = $("residuals"), poses = (run && run.status === "done" && run.poses) || [];
+  svg.hidden = !poses.length;
+  if (!poses.length) return;
+  // Bars from y = 18 (the largest error) down to y = 118 (zero); the legend above them, the scan views below.
+  const top = Math.max(...poses.map((p) => Math.max(p.before_m, p.after_m))), h = 100, base = 118, w = 330 / poses.length;
+  const y = (m) => base - (m / top) * h;
+  let out = `<text class="axis" x="0" y="11">${mm(top)} mm</text><text class="axis" x="130" y="11"><tspan class="before">■</tspan> uncorrected  <tspan class="after">■</tspan> calibrated</text>`;
+  poses.forEach((p, i) => {
+    const x = 4 + i * w, where = `view ${p.view + 1}, point ${p.point + 1}`;
+    out += `<rect class="before" x="${x}" y="${y(p.before_m)}" width="${w * 0.45}" height="${base - y(p.before_m)}"><title>${where}: ${mm(p.before_m)} mm uncorrected</title></rect>`;
+    out += `<rect class="after" x="${x + w * 0.45}" y="${Math.min(y(p.after_m), base - 1)}" width="${w * 0.45}" height="${Math.max(1, base - y(p.after_m))}"><title>${where}: ${mm(p.after_m)} mm calibrated</title></rect>`;
+    if (i === 0 || poses[i - 1].view !== p.view) out += `<text class="axis" x="${Math.min(x, 300)}" y="${base + 13}">view ${p.view + 1}</text>`;
+  });
+  svg.innerHTML = out;
+}
+
 function showState(s) {
   const run = s.calibration;
+  renderCalibration(run, s.base_calibration);
   $("state").textContent = calibrating(run) ? "calibrating" : s.state;
   $("retreat").disabled = s.busy || !(AFTER_TRIAL.includes(s.state) || (run && run.arm_away));
   $("calibrate").disabled = s.busy;

@@ -27,6 +27,7 @@ from robot.base_calibration import (
     BaseCameraCalibration,
     CalibratedBaseCamera,
     PoseReport,
+    ball_residuals,
     return_arm,
     skipped_reasons,
 )
@@ -146,6 +147,19 @@ def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int
             cv2.putText(bgr, f"{score:.2f}", spot, font, scale, ink, thickness, cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     return buf.tobytes() if ok else b""
+
+
+def pose_residuals(reports: list[PoseReport], calibration: BaseCameraCalibration) -> list[dict[str, Any]]:
+    """Each pose where the ball was seen: how far the camera put it from where the arm held it, uncorrected and
+    calibrated (the page draws them; a pose the fit dropped as an outlier stands out by its calibrated bar)."""
+    seen = [r for r in reports if r.observation is not None]
+    observations = [r.observation for r in seen if r.observation is not None]
+    before = np.linalg.norm(ball_residuals(observations, BaseCameraCalibration()), axis=1)
+    after = np.linalg.norm(ball_residuals(observations, calibration), axis=1)
+    return [
+        {"view": r.view, "point": r.point, "before_m": float(b), "after_m": float(a)}
+        for r, b, a in zip(seen, before, after, strict=True)
+    ]
 
 
 @dataclass
@@ -724,6 +738,7 @@ class ConsoleService:
                     ),
                 )
                 run["skipped"] = dict(skipped_reasons(reports))
+                run["poses"] = pose_residuals(reports, calibration)
                 if simulator is not None:  # the simulator knows where the camera really is
                     before, after = pose_error(uncorrected, simulator.T_base_camera_true, calibration)
                     run["sim_pose_error_m"] = {"before": before, "after": after}

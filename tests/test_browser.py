@@ -218,7 +218,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
 def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
     """Calibrate camera: the dialog says what will happen (cancelling it starts nothing), the header follows the
     ball's poses, and at the end says how well the camera is calibrated; the berries of the old pose are gone.
-    Saves tests/artifacts/console-calibration.png."""
+    Saves tests/artifacts/console-calibration.png and console-calibration-panel.png."""
     from playwright.sync_api import sync_playwright
 
     assert shutil.which(CHROMIUM), "Debian's chromium is needed (make test installs it: apt-get install chromium)"
@@ -264,6 +264,17 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
             page.screenshot(path=str(ARTIFACTS / "console-calibration.png"))
             until(lambda: seen("base camera calibrated (residual"), 20, "the header's calibration note")
             assert not page.get_by_test_id("calibrate").is_disabled()
+            # The side panel keeps it: the residual and, per pose the ball was seen at, its error before and after.
+            run = api.get("/api/calibration/base-camera").json()["last_run"]
+            panel = page.get_by_test_id("calibration-panel")
+            assert panel.is_visible() and "Calibrated: residual" in page.get_by_test_id("calibration").inner_text()
+            bars = page.locator("#residuals rect")
+            assert bars.count() == 2 * run["ball_seen"] == 2 * len(run["poses"])
+            after = [p["after_m"] for p in run["poses"]]
+            heights = [float(bars.nth(2 * i + 1).get_attribute("height") or 0) for i in range(len(after))]
+            assert heights.index(max(heights)) == after.index(max(after))  # the worst pose's bar is the tallest
+            panel.scroll_into_view_if_needed()
+            panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
             page.close()
         browser.close()
     assert not errors, errors
