@@ -295,6 +295,8 @@ def test_the_console_calibrates_the_base_camera_and_a_stop_halts_it(tmp_path: Pa
         run = state["calibration"]
         assert run["status"] == "done", run
         assert run["ball_seen"] >= 6 and run["poses_done"] == 30 and not run["arm_away"]
+        assert len(run["poses"]) == run["ball_seen"]  # the panel's bars: each pose's error before and after
+        assert np.median([p["after_m"] for p in run["poses"]]) < 0.2 * np.median([p["before_m"] for p in run["poses"]])
         # Judged by the simulator's truth: points 40 cm in front of the camera, before and after.
         assert run["sim_pose_error_m"]["before"] > 0.005 and run["sim_pose_error_m"]["after"] < 0.003
         applied = state["base_calibration"]
