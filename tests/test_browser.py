@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import shutil
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -47,12 +50,33 @@ def _unloaded_file(message) -> list[str]:  # type: ignore[no-untyped-def]
     return []
 
 
-@pytest.mark.browser
-@pytest.mark.slow
-def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
+@contextmanager
+def chromium() -> Iterator[tuple[Any, list[str]]]:
+    """Debian's Chromium, headless with this machine's flags, and the list its pages' errors go to: none may be
+    left at the end."""
     from playwright.sync_api import sync_playwright
 
     assert shutil.which(CHROMIUM), "Debian's chromium is needed (make test installs it: apt-get install chromium)"
+    ARTIFACTS.mkdir(exist_ok=True)
+    errors: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield browser, errors
+        browser.close()
+    assert not errors, errors
+
+
+def open_page(browser: Any, errors: list[str]) -> Any:
+    """A desktop-sized page whose script errors and unloaded files go to ``errors``."""
+    page = browser.new_page(viewport={"width": 1400, "height": 860})
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.extend(_unloaded_file(m)))
+    return page
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
     # Two failed trials of an earlier run in the store, for the review queue (trials 1 and 2; this run's is 3).
     from server.store import Store
@@ -62,14 +86,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
     for berry, cause in (("b7", "occlusion"), ("b9", "collision")):
         store.finish_trial(store.start_trial(run_id, berry, "p1", "base"), "failed", None, None, "earlier", cause)
     earlier = 2
-    ARTIFACTS.mkdir(exist_ok=True)
-    errors: list[str] = []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    with chromium() as (browser, errors):
         with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
-            page = browser.new_page(viewport={"width": 1400, "height": 860})
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.on("console", lambda m: errors.extend(_unloaded_file(m)))
+            page = open_page(browser, errors)
             stops: list[str] = []
             page.on("request", lambda r: stops.append(r.url) if r.url.endswith("/api/stop") else None)
             page.goto(f"{url}/?token={TOKEN}")  # the token becomes a cookie; the iframe and websockets use it
@@ -186,7 +205,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.close()
         # Restart: the tag is still there, on the page too.
         with live_server(settings) as url:
-            page = browser.new_page(viewport={"width": 1400, "height": 860})
+            page = open_page(browser, errors)
             page.goto(f"{url}/?token={TOKEN}")
             row = page.locator(f'#trials tr[data-trial="{done["id"]}"]')
             row.wait_for(timeout=30_000)
@@ -209,8 +228,6 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 assert stop["y"] >= 0 and stop["y"] + stop["height"] <= 844, (y, stop)
             page.screenshot(path=str(ARTIFACTS / "console-phone.png"))
             page.close()
-        browser.close()
-    assert not errors, errors
 
 
 @pytest.mark.browser
@@ -219,62 +236,55 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
     """Calibrate camera: the dialog says what will happen (cancelling it starts nothing), the header follows the
     ball's poses, and at the end says how well the camera is calibrated; the berries of the old pose are gone.
     Saves tests/artifacts/console-calibration.png and console-calibration-panel.png."""
-    from playwright.sync_api import sync_playwright
-
-    assert shutil.which(CHROMIUM), "Debian's chromium is needed (make test installs it: apt-get install chromium)"
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
-    ARTIFACTS.mkdir(exist_ok=True)
-    errors: list[str] = []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
-            page = browser.new_page(viewport={"width": 1400, "height": 860})
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.on("console", lambda m: errors.extend(_unloaded_file(m)))
-            answers, messages = ["dismiss", "accept"], []
+    with (
+        chromium() as (browser, errors),
+        live_server(settings) as url,
+        httpx.Client(base_url=url, headers=AUTH, timeout=60) as api,
+    ):
+        page = open_page(browser, errors)
+        answers, messages = ["dismiss", "accept"], []
 
-            def on_dialog(dialog) -> None:  # type: ignore[no-untyped-def]
-                messages.append(dialog.message)
-                dialog.accept() if answers.pop(0) == "accept" else dialog.dismiss()
+        def on_dialog(dialog) -> None:  # type: ignore[no-untyped-def]
+            messages.append(dialog.message)
+            dialog.accept() if answers.pop(0) == "accept" else dialog.dismiss()
 
-            page.on("dialog", on_dialog)
-            page.goto(f"{url}/?token={TOKEN}")
-            page.get_by_test_id("scan").click()
-            page.wait_for_selector("#berries tbody tr", timeout=60_000)
-            status = page.locator("#status")
+        page.on("dialog", on_dialog)
+        page.goto(f"{url}/?token={TOKEN}")
+        page.get_by_test_id("scan").click()
+        page.wait_for_selector("#berries tbody tr", timeout=60_000)
+        status = page.locator("#status")
 
-            def seen(what: str) -> str | None:
-                page.wait_for_timeout(100)  # lets playwright hand over the page's events (the dialogs)
-                text = status.inner_text()
-                return text if what in text else None
+        def seen(what: str) -> str | None:
+            page.wait_for_timeout(100)  # lets playwright hand over the page's events (the dialogs)
+            text = status.inner_text()
+            return text if what in text else None
 
-            page.get_by_test_id("calibrate").click()
-            until(lambda: page.wait_for_timeout(100) or messages, 10, "the calibration's dialog")
-            assert "red ball" in messages[0] and "forgotten" in messages[0], messages
-            page.wait_for_timeout(500)
-            assert api.get("/api/state").json()["calibration"] is None  # cancelled: nothing started
-            page.get_by_test_id("calibrate").click()
-            until(lambda: seen("calibrating the base camera: pose"), 30, "the header to follow the ball's poses")
-            # (a state poll sent just before the start may still land and show the old state for a moment)
-            until(lambda: page.get_by_test_id("state").inner_text() == "calibrating", 10, "the pill to say so")
-            assert page.get_by_test_id("calibrate").is_disabled()
-            done = until(lambda: seen("Base camera calibrated:"), 180, "the calibration's outcome", every_s=0.5)
-            assert "mm (ball seen at" in done and "In the simulator, points 40 cm ahead were" in done, done
-            assert page.locator("#berries tbody tr").count() == 0  # placed with the old pose: scan again
-            page.screenshot(path=str(ARTIFACTS / "console-calibration.png"))
-            until(lambda: seen("base camera calibrated (residual"), 20, "the header's calibration note")
-            assert not page.get_by_test_id("calibrate").is_disabled()
-            # The side panel keeps it: the residual and, per pose the ball was seen at, its error before and after.
-            run = api.get("/api/calibration/base-camera").json()["last_run"]
-            panel = page.get_by_test_id("calibration-panel")
-            assert panel.is_visible() and "Calibrated: residual" in page.get_by_test_id("calibration").inner_text()
-            bars = page.locator("#residuals rect")
-            assert bars.count() == 2 * run["ball_seen"] == 2 * len(run["poses"])
-            after = [p["after_m"] for p in run["poses"]]
-            heights = [float(bars.nth(2 * i + 1).get_attribute("height") or 0) for i in range(len(after))]
-            assert heights.index(max(heights)) == after.index(max(after))  # the worst pose's bar is the tallest
-            panel.scroll_into_view_if_needed()
-            panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
-            page.close()
-        browser.close()
-    assert not errors, errors
+        page.get_by_test_id("calibrate").click()
+        until(lambda: page.wait_for_timeout(100) or messages, 10, "the calibration's dialog")
+        assert "red ball" in messages[0] and "forgotten" in messages[0], messages
+        page.wait_for_timeout(500)
+        assert api.get("/api/state").json()["calibration"] is None  # cancelled: nothing started
+        page.get_by_test_id("calibrate").click()
+        until(lambda: seen("calibrating the base camera: pose"), 30, "the header to follow the ball's poses")
+        # (a state poll sent just before the start may still land and show the old state for a moment)
+        until(lambda: page.get_by_test_id("state").inner_text() == "calibrating", 10, "the pill to say so")
+        assert page.get_by_test_id("calibrate").is_disabled()
+        done = until(lambda: seen("Base camera calibrated:"), 180, "the calibration's outcome", every_s=0.5)
+        assert "mm (ball seen at" in done and "In the simulator, points 40 cm ahead were" in done, done
+        assert page.locator("#berries tbody tr").count() == 0  # placed with the old pose: scan again
+        page.screenshot(path=str(ARTIFACTS / "console-calibration.png"))
+        until(lambda: seen("base camera calibrated (residual"), 20, "the header's calibration note")
+        assert not page.get_by_test_id("calibrate").is_disabled()
+        # The side panel keeps it: the residual and, per pose the ball was seen at, its error before and after.
+        run = api.get("/api/calibration/base-camera").json()["last_run"]
+        panel = page.get_by_test_id("calibration-panel")
+        assert panel.is_visible() and "Calibrated: residual" in page.get_by_test_id("calibration").inner_text()
+        bars = page.locator("#residuals rect")
+        assert bars.count() == 2 * run["ball_seen"] == 2 * len(run["poses"])
+        after = [p["after_m"] for p in run["poses"]]
+        heights = [float(bars.nth(2 * i + 1).get_attribute("height") or 0) for i in range(len(after))]
+        assert heights.index(max(heights)) == after.index(max(after))  # the worst pose's bar is the tallest
+        panel.scroll_into_view_if_needed()
+        panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
+        page.close()
