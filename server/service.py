@@ -524,7 +524,10 @@ class ConsoleService:
                 raise NotFoundError(f"no plan {plan_id!r}")
             if plan is not self.pipeline.current_plan or self.pipeline.state != State.AWAIT_APPROVAL:
                 raise ConflictError(f"plan {plan_id} is {plan.status}; only the current proposed plan can be approved")
-            self._calibration_start_q = None  # the trial's own path starts wherever the arm is
+            if self._calibration_start_q is not None:  # the trial's own path starts wherever the arm is
+                self._calibration_start_q = None
+                if self.calibration_run is not None:
+                    self.calibration_run["arm_away"] = False
             calibration = self.base_calibration()
             if calibration is not None:  # what a reviewer needs of it; the file holds the rest
                 calibration = {k: calibration[k] for k in ("file", "rms_m", "n_used", "pan_offset_rad")}
