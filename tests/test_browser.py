@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 
 from server.settings import Settings
@@ -233,10 +234,14 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
 @pytest.mark.browser
 @pytest.mark.slow
 def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
-    """Calibrate camera: the dialog says what will happen (cancelling it starts nothing), the header follows the
-    ball's poses, and at the end says how well the camera is calibrated; the berries of the old pose are gone.
-    Saves tests/artifacts/console-calibration.png and console-calibration-panel.png."""
+    """Calibrate camera, the whole run: the dialog says what will happen (cancelling it starts nothing), the header
+    follows the ball's poses and at the end says how well the camera is calibrated. Judged by the simulator's truth;
+    the file replaces the one in the data folder (kept beside it), the berries of the old pose are gone, the arm is
+    back. Saves tests/artifacts/console-calibration.png and console-calibration-panel.png."""
+    from robot.base_calibration import BaseCameraCalibration
+
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    BaseCameraCalibration().save(tmp_path / "base_camera.json")  # an earlier one, not applied
     with (
         chromium() as (browser, errors),
         live_server(settings) as url,
@@ -253,6 +258,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         page.goto(f"{url}/?token={TOKEN}")
         page.get_by_test_id("scan").click()
         page.wait_for_selector("#berries tbody tr", timeout=60_000)
+        q_scan = [v for k, v in sorted(api.get("/api/state").json()["joints_rad"].items()) if k.startswith("joint")]
         status = page.locator("#status")
 
         def seen(what: str) -> str | None:
@@ -276,8 +282,20 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         page.screenshot(path=str(ARTIFACTS / "console-calibration.png"))
         until(lambda: seen("base camera calibrated (residual"), 20, "the header's calibration note")
         assert not page.get_by_test_id("calibrate").is_disabled()
+        state = api.get("/api/state").json()
+        run, applied = state["calibration"], state["base_calibration"]
+        assert run["status"] == "done" and run["poses_done"] == 30 and run["ball_seen"] >= 6 and not run["arm_away"]
+        # Judged by the simulator's truth: points 40 cm in front of the camera, before and after.
+        assert run["sim_pose_error_m"]["before"] > 0.005 and run["sim_pose_error_m"]["after"] < 0.003
+        assert applied["file"] == str(tmp_path / "base_camera.json") and applied["rms_m"] < 0.002
+        assert BaseCameraCalibration.load(tmp_path / "base_camera.json").rms_m == pytest.approx(applied["rms_m"])
+        assert BaseCameraCalibration.load(tmp_path / "base_camera.previous.json").rms_m is None
+        assert api.get("/api/berries").json() == []
+        q = [v for k, v in sorted(state["joints_rad"].items()) if k.startswith("joint")]
+        assert max(abs(a - b) for a, b in zip(q, q_scan, strict=True)) < 0.01  # back where it started
         # The side panel keeps it: the residual and, per pose the ball was seen at, its error before and after.
-        run = api.get("/api/calibration/base-camera").json()["last_run"]
+        before_m, after_m = np.array([[p["before_m"], p["after_m"]] for p in run["poses"]]).T
+        assert np.median(after_m) < 0.2 * np.median(before_m)
         panel = page.get_by_test_id("calibration-panel")
         assert panel.is_visible() and "Calibrated: residual" in page.get_by_test_id("calibration").inner_text()
         bars = page.locator("#residuals rect")

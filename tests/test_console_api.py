@@ -272,12 +272,14 @@ def wait_calibration_progress(c: httpx.Client, poses: int, timeout_s: float = 60
 
 
 @pytest.mark.slow
-def test_the_console_calibrates_the_base_camera_and_a_stop_halts_it(tmp_path: Path) -> None:
-    """The console's calibration from start to file, replacing the one it was served with (kept beside it); the
-    berries placed with the old pose are forgotten; a stop halts the arm among the ball's poses, Back out returns it."""
+def test_a_stop_halts_the_consoles_calibration_where_the_arm_is_and_back_out_returns_it(tmp_path: Path) -> None:
+    """The calibration's run through the API up to a stop: busy meanwhile, the arm stays among the ball's poses, the
+    calibration it was served with stays in force, a new run is refused until Back out brings the arm back, and a
+    trial then records which calibration it ran with. The whole run, to its file, is the browser test's
+    (tests/test_browser.py), so the suite pays for one."""
     from robot.base_calibration import BaseCameraCalibration
 
-    served = tmp_path / "base_camera.json"
+    served = tmp_path / "served.json"
     BaseCameraCalibration().save(served)  # no correction, as if made on another day
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN, base_calibration=served)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
@@ -291,36 +293,21 @@ def test_the_console_calibrates_the_base_camera_and_a_stop_halts_it(tmp_path: Pa
         busy = c.post("/api/scan")
         assert busy.status_code == 409 and "calibration" in busy.json()["detail"]
         assert c.post("/api/calibration/base-camera").status_code == 409
-        state = wait_not_busy(c, timeout_s=180)
-        run = state["calibration"]
-        assert run["status"] == "done", run
-        assert run["ball_seen"] >= 6 and run["poses_done"] == 30 and not run["arm_away"]
-        assert len(run["poses"]) == run["ball_seen"]  # the panel's bars: each pose's error before and after
-        assert np.median([p["after_m"] for p in run["poses"]]) < 0.2 * np.median([p["before_m"] for p in run["poses"]])
-        # Judged by the simulator's truth: points 40 cm in front of the camera, before and after.
-        assert run["sim_pose_error_m"]["before"] > 0.005 and run["sim_pose_error_m"]["after"] < 0.003
-        applied = state["base_calibration"]
-        assert applied["file"] == str(served) and applied["rms_m"] < 0.002
-        assert BaseCameraCalibration.load(served).rms_m == pytest.approx(applied["rms_m"])
-        assert BaseCameraCalibration.load(tmp_path / "base_camera.previous.json").rms_m is None
-        assert c.get("/api/berries").json() == []  # placed with the old pose: scan again
-        assert np.abs(arm_joints(state) - q_scan).max() < 0.01
-        # A stop among the poses: the arm stays there, the calibration in force stays, Back out brings the arm back.
-        assert c.post("/api/calibration/base-camera").status_code == 202
-        wait_calibration_progress(c, poses=2)
+        assert wait_calibration_progress(c, poses=2)["status"] == "running"
         stopped = c.post("/api/stop").json()
         assert not stopped["arm_moving"] and not stopped["busy"]
         run = stopped["calibration"]
         assert run["status"] == "stopped" and run["arm_away"], run
         assert np.abs(arm_joints(stopped) - q_scan).max() > 0.05
-        assert stopped["base_calibration"]["rms_m"] == pytest.approx(applied["rms_m"])
+        assert stopped["base_calibration"]["file"] == str(served)  # the calibration in force stays
+        assert not (tmp_path / "base_camera.json").exists()
+        assert c.get("/api/berries").json()  # and so do the berries it placed
         refused = c.post("/api/calibration/base-camera")
         assert refused.status_code == 409 and "Back out" in refused.json()["detail"]
         assert c.post("/api/retreat").status_code == 202
         state = wait_not_busy(c)
         assert not state["calibration"]["arm_away"] and np.abs(arm_joints(state) - q_scan).max() < 0.01
-        # A trial on the calibrated camera keeps which calibration its scan and plan used.
+        # A trial keeps which calibration its scan and plan used.
         plan = first_proposed_plan(c, c.post("/api/scan").json()["berries"])
         trial = wait_finished(c, c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"])
-        assert trial["base_calibration"]["file"] == str(served)
-        assert trial["base_calibration"]["rms_m"] == pytest.approx(applied["rms_m"])
+        assert trial["base_calibration"] == {"file": str(served), "rms_m": None, "n_used": 0, "pan_offset_rad": 0.0}
