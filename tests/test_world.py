@@ -212,15 +212,15 @@ def test_a_sleeping_leaf_wakes_when_the_gripper_pushes_it(world: SimWorld) -> No
     from robot.transforms import look_at
 
     world.advance(3.0)  # long enough for Bullet to put resting leaves to sleep
-    reach = []
-    for body, leaf in zip(world._leaf_bodies, world.truth.layout.leaves, strict=True):
-        for lf in leaf.leaflets:
-            start = lf.center_m + np.array([0.0, -0.10, 0.0])
-            result = world.kinematics.ik(
-                look_at(start, lf.center_m, np.array([0.0, 0.0, 1.0])), q_seed=world.arm.joints.q
-            )
-            if result.ok:
-                reach.append((float(lf.center_m[1]), body, result.q))
+    leaflets = [
+        (body, lf)
+        for body, leaf in zip(world._leaf_bodies, world.truth.layout.leaves, strict=True)
+        for lf in leaf.leaflets
+    ]
+    up = np.array([0.0, 0.0, 1.0])
+    poses = np.array([look_at(lf.center_m + np.array([0.0, -0.10, 0.0]), lf.center_m, up) for _, lf in leaflets])
+    solved = world.kinematics.ik_many(poses, world.arm.joints.q)  # all leaflets at once (one by one: about 45 s)
+    reach = [(float(lf.center_m[1]), body, r.q) for (body, lf), r in zip(leaflets, solved, strict=True) if r.ok]
     assert reach, "no leaflet in reach of the arm in this layout"
     _, body, q = min(reach, key=lambda r: r[0])
     p0 = np.asarray(pb.getBasePositionAndOrientation(body, physicsClientId=world.client)[0])
