@@ -49,6 +49,7 @@ PAN_JOINT = "camera_pan"
 BALL_RADIUS_M = 0.0125
 """The calibration ball's radius: about a cherry tomato's."""
 IK = IKOptions(restarts=4, diagnose=False)
+IK_FROM_HERE = IKOptions(restarts=0, max_iterations=100, diagnose=False)
 
 
 @dataclass(frozen=True)
@@ -389,18 +390,23 @@ def collect_observations(
                 chosen, why = None, "no joint solution holds the ball there with the fingers across the view"
                 rotations = ball_orientations(ray_base, config.rolls)
                 targets = np.array([make_transform(R, p_target) for R in rotations])
-                solved = [ik.q for ik in kinematics.ik_many(targets, q_now, IK) if ik.ok]
-                for q in sorted(solved, key=lambda q: float(np.max(np.abs(q - q_now)))):  # the shortest motion first
-                    if not collisions.check_path(q_now, q, q_other).free:
-                        why = "every path there would bring the arm against itself or the base"
-                        continue
-                    if not _sight_clear(
-                        collisions, q, q_other, T_view[:3, 3], p_target, ball_radius_m, config.sight_clearance_m
-                    ):
-                        why = "the arm would hide the ball from the camera"
-                        continue
-                    chosen = q
-                    break
+                # From where the arm is first; the random restarts (most of the solving time, spent on the turns
+                # that cannot be reached from here) only when none of those will do.
+                for opts in (IK_FROM_HERE, IK):
+                    solved = [ik.q for ik in kinematics.ik_many(targets, q_now, opts) if ik.ok]
+                    for q in sorted(solved, key=lambda q: float(np.max(np.abs(q - q_now)))):  # shortest motion first
+                        if not collisions.check_path(q_now, q, q_other).free:
+                            why = "every path there would bring the arm against itself or the base"
+                            continue
+                        if not _sight_clear(
+                            collisions, q, q_other, T_view[:3, 3], p_target, ball_radius_m, config.sight_clearance_m
+                        ):
+                            why = "the arm would hide the ball from the camera"
+                            continue
+                        chosen = q
+                        break
+                    if chosen is not None:
+                        break
                 if chosen is None:
                     report = PoseReport(v, i, None, why)
                 else:
