@@ -242,6 +242,11 @@ class BaseCalibrationConfig:
     min_score: float = 0.3
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
 
+    @property
+    def poses(self) -> int:
+        """How many ball positions a run tries: every image point in every view."""
+        return len(self.views_rad) * len(self.image_points)
+
 
 @dataclass(frozen=True)
 class PoseReport:

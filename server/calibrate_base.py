@@ -109,7 +109,7 @@ def base_camera(
         backend=backend, scene=scenario, seed=seed, realtime=False, hardware_config=hardware_config
     )  # fmt: skip
     config = BaseCalibrationConfig()
-    total = len(config.views_rad) * len(config.image_points)
+    total = config.poses
     if backend == "hardware" and not yes:
         typer.confirm(instructions(True, total), abort=True)
     robot, simulator = BACKENDS[backend](settings)

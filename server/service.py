@@ -660,12 +660,10 @@ class ConsoleService:
     def calibration(self) -> dict[str, Any]:
         """What ``GET /api/calibration/base-camera`` answers: the calibration the frames carry, the last run, and
         what the operator is told before one starts."""
-        config = self.calibration_config
-        poses = len(config.views_rad) * len(config.image_points)
         return {
             "applied": self.base_calibration(),
             "last_run": None if self.calibration_run is None else dict(self.calibration_run),
-            "instructions": instructions(self.session.simulator is None, poses),
+            "instructions": instructions(self.session.simulator is None, self.calibration_config.poses),
         }
 
     def calibrate_base_camera(self) -> dict[str, Any]:
@@ -691,7 +689,7 @@ class ConsoleService:
             self._calibration_stop.clear()
             self.calibration_run = {
                 "status": "running",
-                "poses_total": len(config.views_rad) * len(config.image_points),
+                "poses_total": config.poses,
                 "poses_done": 0,
                 "ball_seen": 0,
                 "detail": "moving the ball through its poses",
