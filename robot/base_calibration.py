@@ -324,11 +324,12 @@ def return_arm(
     q_start: FloatArray,
     config: BaseCalibrationConfig = BaseCalibrationConfig(),
     should_stop: Callable[[], bool] = lambda: False,
+    collisions: CollisionModel | None = None,
 ) -> None:
-    """Take the arm back to ``q_start`` (where a calibration began) after a stop or a fault left it among the
-    calibration's poses, by a joint path clear of the robot itself, as the calibration's own moves are. A stop
-    halts it again (``CalibrationStopped``)."""
-    collisions = CollisionModel.from_urdf(RobotModel.from_urdf())
+    """Take the arm back to ``q_start`` (where a calibration began), by a joint path clear of the robot itself at
+    the pan-tilt's angles, as the calibration's own moves are: at the end of a calibration, or after a stop or a
+    fault left it among the calibration's poses. A stop halts it again (``CalibrationStopped``)."""
+    collisions = collisions or CollisionModel.from_urdf(RobotModel.from_urdf())
     arm = backend.arm
     q_now = arm.joint_state().positions_rad.copy()
     pan, tilt = backend.pan_tilt.angles()
@@ -422,9 +423,7 @@ def collect_observations(
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)
-        if not collisions.check_path(q_now, q_start).free:
-            raise CalibrationFailed("the way back to the starting pose would bring the arm against itself")
-        move_arm(q_start)
+        return_arm(backend, q_start, config, should_stop, collisions)
     except BaseException:  # a fault, a timeout, a stop, Ctrl-C: the arm stays where it halted
         arm.stop()
         raise
