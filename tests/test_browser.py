@@ -21,6 +21,7 @@ import pytest
 
 from server.settings import Settings
 from tests.live_server import live_server
+from tests.test_console_api import arm_joints
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = [
@@ -258,7 +259,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         page.goto(f"{url}/?token={TOKEN}")
         page.get_by_test_id("scan").click()
         page.wait_for_selector("#berries tbody tr", timeout=60_000)
-        q_scan = [v for k, v in sorted(api.get("/api/state").json()["joints_rad"].items()) if k.startswith("joint")]
+        q_scan = arm_joints(api.get("/api/state").json())
         status = page.locator("#status")
 
         def seen(what: str) -> str | None:
@@ -291,8 +292,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         assert BaseCameraCalibration.load(tmp_path / "base_camera.json").rms_m == pytest.approx(applied["rms_m"])
         assert BaseCameraCalibration.load(tmp_path / "base_camera.previous.json").rms_m is None
         assert api.get("/api/berries").json() == []
-        q = [v for k, v in sorted(state["joints_rad"].items()) if k.startswith("joint")]
-        assert max(abs(a - b) for a, b in zip(q, q_scan, strict=True)) < 0.01  # back where it started
+        assert np.abs(arm_joints(state) - q_scan).max() < 0.01  # back where it started
         # The side panel keeps it: the residual and, per pose the ball was seen at, its error before and after.
         before_m, after_m = np.array([[p["before_m"], p["after_m"]] for p in run["poses"]]).T
         assert np.median(after_m) < 0.2 * np.median(before_m)
