@@ -149,13 +149,16 @@ const calibrationProgress = (run) => run.status === "returning" ? "calibration: 
 // The base camera's calibration in the side panel: what is applied, the last run, and for a finished run the ball's
 // error at each pose it was seen, uncorrected (grey) and calibrated (green), so a bad pose or a bad fit shows at once.
 let shownRun = "";
-function renderCalibration(run, applied) {
-  const key = JSON.stringify([run, applied && applied.rms_m]);
+// ``note``: what the console said at start of the calibration saved in its data folder (applied, or why not).
+function renderCalibration(run, applied, note) {
+  const key = JSON.stringify([run, applied && applied.rms_m, applied && applied.made_at, note]);
   if (key === shownRun) return;
   shownRun = key;
-  $("calibration-panel").hidden = !run && !applied;
+  $("calibration-panel").hidden = !run && !applied && !note;
   const mm = (m) => (m * 1000).toFixed(1);
-  let text = applied ? `Calibrated: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file}).` : "Not calibrated: the pose the robot computes.";
+  const made = applied && applied.made_at ? ` ${applied.made_at.replace("T", " ").replace("+00:00", " UTC")}` : "";
+  let text = applied ? `Calibrated${made}: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file}).`
+    : "Not calibrated: the pose the robot computes." + (note ? ` ${note.charAt(0).toUpperCase()}${note.slice(1)}.` : "");
   if (run && run.status !== "done") text += ` Last run ${run.status}: ${calibrating(run) ? calibrationProgress(run) : run.detail}.`;
   $("calibration").textContent = text;
   const svg = $("residuals"), poses = (run && run.status === "done" && run.poses) || [];
@@ -176,7 +179,7 @@ function renderCalibration(run, applied) {
 
 function showState(s) {
   const run = s.calibration;
-  renderCalibration(run, s.base_calibration);
+  renderCalibration(run, s.base_calibration, s.base_calibration_note);
   $("state").textContent = calibrating(run) ? "calibrating" : s.state;
   $("retreat").disabled = s.busy || !(AFTER_TRIAL.includes(s.state) || (run && run.arm_away));
   $("calibrate").disabled = s.busy;

@@ -68,6 +68,11 @@ class BaseCameraCalibration:
     rms_before_m: float | None = None
     """The same residuals with no correction, over the same observations."""
     n_used: int = 0
+    made_for: dict | None = None
+    """Which robot it was made on (``server.calibrate_base.robot_identity``: the simulator's scene and seed, or the
+    real robot's devices' file), so a console can tell whether a saved one is its own. None: not recorded."""
+    made_at: str | None = None
+    """When it was made (ISO 8601, UTC)."""
 
     def apply(self, T_base_camera_believed: FloatArray) -> FloatArray:
         return self.T_base_correction @ np.asarray(T_base_camera_believed, float) @ self.T_camera_correction
@@ -83,6 +88,8 @@ class BaseCameraCalibration:
             "rms_m": self.rms_m,
             "rms_before_m": self.rms_before_m,
             "n_used": self.n_used,
+            "made_for": self.made_for,
+            "made_at": self.made_at,
         }
 
     def save(self, path: Path) -> None:
@@ -112,6 +119,8 @@ class BaseCameraCalibration:
             raw.get("rms_m"),
             raw.get("rms_before_m"),
             int(raw.get("n_used", 0)),
+            made_for if isinstance(made_for := raw.get("made_for"), dict) else None,
+            raw.get("made_at"),
         )
 
 

@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ from robot.interfaces import TipFrame
 from robot.model import ARM_JOINTS
 from server import auth
 from server.api import events_socket, router
+from server.calibrate_base import choose_base_calibration
 from server.relay import relay
 from server.scene import ConsoleScene
 from server.service import ConflictError, ConsoleService, InvalidInput, NotFoundError
@@ -87,6 +88,8 @@ class Console:
     @classmethod
     def start(cls, settings: Settings) -> Console:
         token = auth.load_or_create_token(settings.data_dir, settings.token)
+        calibration, calibration_note = choose_base_calibration(settings, settings.saved_base_calibration)
+        settings = replace(settings, base_calibration=calibration)
         session = RobotSession.create(settings)
         store = Store(settings.data_dir)
         weights = settings.weights or DEFAULT_WEIGHTS
@@ -98,6 +101,7 @@ class Console:
             LearnedDetector.for_tip_camera(weights),
             judge=sim_judge(session),
         )
+        service.base_calibration_note = calibration_note
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):
             server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

@@ -6,7 +6,10 @@ the method is ``robot.base_calibration``.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
+from dataclasses import replace
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -17,6 +20,11 @@ if TYPE_CHECKING:
     from perception.detection import Detector
     from robot.base_calibration import BaseCalibrationConfig, BaseCameraCalibration, PoseReport
     from robot.interfaces import RobotBackend
+    from server.settings import Settings
+
+SAVED_FILE = "base_camera.json"
+"""Where the page's Calibrate camera writes in the console's data folder (and ``calibrate base-camera`` by default,
+in ``data/``); a console starts with it when it was made for its robot (``choose_base_calibration``)."""
 
 GRIP_S = 1.0
 """On the real robot: how long the fingers get to close on the ball before the arm moves."""
@@ -34,6 +42,85 @@ def instructions(real_robot: bool, poses: int) -> str:
     return (
         "The simulator puts a red ball between the fingers. The arm moves it through up to "
         f"{poses} poses in front of the base camera and comes back to where it started."
+    )
+
+
+def robot_identity(settings: Settings) -> dict[str, Any]:
+    """Which robot a calibration made under ``settings`` belongs to. In the simulator, its world: the camera's
+    errors are drawn from the seed, under the scene's settings. On the real robot, its devices' file by content,
+    since the fit corrects the pose that file's configuration gives."""
+    if settings.backend != "hardware":
+        return {"robot": "simulator", "scene": settings.scene, "seed": settings.seed}
+    path = settings.hardware_config
+    digest = None
+    if path is not None and Path(path).is_file():
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return {"robot": "hardware", "hardware_config": str(path), "hardware_config_sha256": digest}
+
+
+def stamped(calibration: BaseCameraCalibration, settings: Settings) -> BaseCameraCalibration:
+    """The calibration with the robot it was made on and the time, as it is saved."""
+    made_at = datetime.now(UTC).isoformat(timespec="seconds")
+    return replace(calibration, made_for=robot_identity(settings), made_at=made_at)
+
+
+def not_made_for(made_for: dict[str, Any] | None, here: dict[str, Any]) -> str | None:
+    """Why a calibration made for ``made_for`` does not belong to the robot ``here`` (``robot_identity``); None
+    when it does."""
+    if made_for is None:
+        return "it does not say which robot it was made on (a file from before 2026-12-24, or written by hand)"
+    if made_for.get("robot") != here["robot"]:
+        names = {"simulator": "the simulated robot", "hardware": "the real robot"}
+        other = names.get(str(made_for.get("robot")), repr(made_for.get("robot")))
+        return f"it was made on {other} and this console drives {names[here['robot']]}"
+    if here["robot"] == "simulator":
+        theirs, ours = (made_for.get("scene"), made_for.get("seed")), (here["scene"], here["seed"])
+        if theirs != ours:
+            return (
+                f"it was made in the simulated world of scene {theirs[0]}, seed {theirs[1]}, and this console's "
+                f"world is scene {ours[0]}, seed {ours[1]}"
+            )
+        return None
+    if made_for.get("hardware_config_sha256") != here["hardware_config_sha256"]:
+        return (
+            f"it was made with the devices' file {made_for.get('hardware_config')} as it was then, and "
+            f"{here['hardware_config']} is not that file now"
+        )
+    return None
+
+
+def choose_base_calibration(settings: Settings, use_saved: bool = True) -> tuple[Path | None, str | None]:
+    """The base camera's calibration a console starts with, and what to tell the operator about it.
+
+    ``settings.base_calibration``, when given, is applied (the note warns when it was made on another robot); a
+    file that cannot be read is a ``ValueError``. Otherwise ``DATA_DIR/base_camera.json``, which the page's
+    Calibrate camera writes, is applied when it was made on this robot and ``use_saved`` holds, so a calibration
+    outlives a restart; one made on another robot, or unreadable, is left alone and the note says why."""
+    from robot.base_calibration import BaseCameraCalibration
+
+    here = robot_identity(settings)
+    if settings.base_calibration is not None:
+        calibration = BaseCameraCalibration.load(settings.base_calibration)
+        why = not_made_for(calibration.made_for, here)
+        made = f", made {calibration.made_at}" if calibration.made_at else ""
+        if why is None:
+            return settings.base_calibration, f"applying {settings.base_calibration}{made}"
+        return settings.base_calibration, f"applying {settings.base_calibration}{made}, although {why}"
+    path = settings.data_dir / SAVED_FILE
+    if not path.is_file():
+        return None, None
+    if not use_saved:
+        return None, f"not applying the saved {path} (--no-saved-calibration)"
+    try:
+        calibration = BaseCameraCalibration.load(path)
+    except ValueError as exc:
+        return None, f"not applying the saved {exc}"
+    why = not_made_for(calibration.made_for, here)
+    if why is not None:
+        return None, f"not applying the saved {path}: {why} (--base-calibration {path} applies it anyway)"
+    return path, (
+        f"applying the saved {path}, made {calibration.made_at} on this robot "
+        f"(residual {(calibration.rms_m or 0.0) * 1000:.1f} mm; --no-saved-calibration starts without it)"
     )
 
 
@@ -125,6 +212,7 @@ def base_camera(
                 bar.update(1)
 
             calibration, reports = calibrate_on(robot, sim, detector, config, advance)
+        calibration = stamped(calibration, settings)
         calibration.save(out)
         d = calibration.as_dict()
         typer.echo(
@@ -146,10 +234,14 @@ def base_camera(
                 f"in the simulator, points {JUDGE_RANGE_M * 100:.0f} cm in front of the camera over the scan's views "
                 f"were off by {before * 1000:.1f} mm on average before, {after * 1000:.1f} mm after"
             )
-        hint = ""
-        if sim is not None:
-            hint = f" --seed {seed}" + ("" if scenario == "base" else f" --scenario {scenario}")
-        typer.echo(f"wrote {out}; use it: detect2grasp serve --backend {backend}{hint} --base-calibration {out}")
+        hint = f" --hardware-config {hardware_config}" if sim is None else f" --seed {seed}"
+        if sim is not None and scenario != "base":
+            hint += f" --scenario {scenario}"
+        if out.name == SAVED_FILE:  # where a console keeps its own: it starts with it on this robot
+            folder = "" if out.parent == Path("data") else f" --data-dir {out.parent}"
+            typer.echo(f"wrote {out}; detect2grasp serve --backend {backend}{hint}{folder} starts with it")
+        else:
+            typer.echo(f"wrote {out}; use it: detect2grasp serve --backend {backend}{hint} --base-calibration {out}")
     finally:
         robot.close()
         if sim is not None:

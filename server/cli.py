@@ -105,10 +105,20 @@ def serve(
         Path | None,
         typer.Option(
             help="The base camera's calibration from `detect2grasp calibrate base-camera` or the console's "
-            "Calibrate camera (DATA_DIR/base_camera.json), made on this robot or in the simulator on this seed, "
-            "applied to every base-camera frame."
+            "Calibrate camera, made on this robot or in the simulator on this seed, applied to every base-camera "
+            "frame. Without it the console starts with DATA_DIR/base_camera.json (what the page's Calibrate camera "
+            "writes) if that file says it was made on this robot (the same scene and seed, or the same "
+            "--hardware-config file), and says at start whether it did."
         ),
     ] = None,
+    saved_calibration: Annotated[
+        bool,
+        typer.Option(
+            "--saved-calibration/--no-saved-calibration",
+            help="--no-saved-calibration: start with the pose the robot computes even when DATA_DIR holds a "
+            "calibration made on this robot.",
+        ),
+    ] = True,
 ) -> None:
     """Start the operator console (web page, REST API and live 3D scene) on one port."""
     from server.app import serve as make_server
@@ -134,16 +144,11 @@ def serve(
         raise typer.BadParameter(f"unknown scene {scenario!r}; choose one of: {', '.join(SCENES)}")
     if weights is not None and not weights.is_file():
         raise typer.BadParameter(f"no weights file at {weights}", param_hint="--weights")
-    if base_calibration is not None:
-        from robot.base_calibration import BaseCameraCalibration
+    from dataclasses import replace
 
-        try:
-            BaseCameraCalibration.load(base_calibration)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc), param_hint="--base-calibration") from None
     from server.auth import load_or_create_token
+    from server.calibrate_base import choose_base_calibration
 
-    token = load_or_create_token(data_dir, token)
     settings = Settings(
         backend=backend,
         scene=scenario,
@@ -151,12 +156,20 @@ def serve(
         host=host,
         port=port,
         data_dir=data_dir,
-        token=token,
         retreat_after_trial=retreat,
         weights=weights,
         hardware_config=hardware_config,
         base_calibration=base_calibration,
+        saved_base_calibration=saved_calibration,
     )
+    try:  # the console decides the same way when it starts; this says what it will do, or ends on a bad file
+        _, calibration_note = choose_base_calibration(settings, saved_calibration)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--base-calibration") from None
+    token = load_or_create_token(data_dir, token)
+    settings = replace(settings, token=token)
+    if calibration_note is not None:
+        typer.echo(f"base camera: {calibration_note}")
     typer.echo(f"Detect2Grasp console (backend {backend}, scene {scenario}, seed {seed}), open:")
     for url in console_urls(host, port, token):
         typer.echo(f"    {url}")

@@ -41,7 +41,7 @@ from robot.outcomes import CAUSES, FailureCause
 from robot.pipeline import Pipeline, PipelineConfig, TrialOutcome
 from robot.planning import Planner
 from robot.states import State
-from server.calibrate_base import calibrate_on, instructions
+from server.calibrate_base import SAVED_FILE, calibrate_on, instructions, stamped
 from server.session import RobotSession
 from server.settings import Settings
 from server.store import FINISHED, Store
@@ -55,9 +55,8 @@ last frame it ran on."""
 
 STOP_SETTLE_S = 1.0
 """How long a stop waits for the arm to come to rest before it answers."""
-CALIBRATION_FILE = "base_camera.json"
-"""Where in the data folder the console writes the base camera's calibration (the one it replaces is kept beside
-it as ``base_camera.previous.json``)."""
+PREVIOUS_FILE = "base_camera.previous.json"
+"""Where the calibration that a new one replaces in the data folder (``SAVED_FILE``) is kept."""
 
 
 class ConflictError(RuntimeError):
@@ -296,6 +295,9 @@ class ConsoleService:
         self.calibration_run: dict[str, Any] | None = None
         """The last base-camera calibration this console ran: its progress, then its outcome."""
         self._calibration_file = settings.base_calibration
+        self.base_calibration_note: str | None = None
+        """What the console was told at start about the base camera's calibration (``choose_base_calibration``):
+        the saved one applied, or why not."""
         self._calibration_stop = threading.Event()
         self._calibration_start_q: np.ndarray | None = None
         """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
@@ -366,6 +368,7 @@ class ConsoleService:
             "scene": self.settings.scene,
             "detector": self.pipeline.detector.name,
             "base_calibration": self.base_calibration(),
+            "base_calibration_note": self.base_calibration_note,
             "calibration": None if self.calibration_run is None else dict(self.calibration_run),
             "time_s": s.backend.clock.now(),
             "state": self.pipeline.state.value,
@@ -530,7 +533,7 @@ class ConsoleService:
                     self.calibration_run["arm_away"] = False
             calibration = self.base_calibration()
             if calibration is not None:  # what a reviewer needs of it; the file holds the rest
-                calibration = {k: calibration[k] for k in ("file", "rms_m", "n_used", "pan_offset_rad")}
+                calibration = {k: calibration[k] for k in ("file", "made_at", "rms_m", "n_used", "pan_offset_rad")}
             trial_id = self.store.start_trial(
                 self.run_id, plan.berry_id, plan.id, self.settings.scene, base_calibration=calibration
             )
@@ -662,6 +665,7 @@ class ConsoleService:
         what the operator is told before one starts."""
         return {
             "applied": self.base_calibration(),
+            "note": self.base_calibration_note,
             "last_run": None if self.calibration_run is None else dict(self.calibration_run),
             "instructions": instructions(self.session.simulator is None, self.calibration_config.poses),
         }
@@ -724,9 +728,11 @@ class ConsoleService:
                     uncorrected, simulator, self.pipeline.detector, self.calibration_config, on_pose,
                     self._calibration_stop.is_set,
                 )  # fmt: skip
+                calibration = stamped(calibration, self.settings)
                 path = self._save_calibration(calibration)
                 backend.base_camera = CalibratedBaseCamera(raw, calibration)
                 self._calibration_file = path
+                self.base_calibration_note = None  # what the start said is stale now
                 assert calibration.rms_m is not None and calibration.rms_before_m is not None
                 run.update(
                     status="done",
@@ -763,10 +769,10 @@ class ConsoleService:
 
     def _save_calibration(self, calibration: BaseCameraCalibration) -> Path:
         """Write the file; the one it replaces is kept beside it."""
-        path = self.settings.data_dir / CALIBRATION_FILE
+        path = self.settings.data_dir / SAVED_FILE
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.exists():
-            path.replace(path.with_name("base_camera.previous.json"))
+            path.replace(path.with_name(PREVIOUS_FILE))
         calibration.save(path)
         return path
 

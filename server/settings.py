@@ -29,4 +29,7 @@ class Settings:
     """The real robot's devices (a TOML file, robot/hardware/backend.py), for the ``hardware`` backend."""
     base_calibration: Path | None = None
     """The base camera's calibration (``detect2grasp calibrate base-camera``), applied to every base-camera frame;
-    None: the pose the backend computes."""
+    None: the saved one in ``data_dir`` if it was made on this robot, else the pose the backend computes."""
+    saved_base_calibration: bool = True
+    """Without ``base_calibration``: start with ``data_dir/base_camera.json`` (the page's Calibrate camera writes it)
+    when it was made on this robot (``server.calibrate_base.choose_base_calibration``)."""

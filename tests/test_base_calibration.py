@@ -225,8 +225,9 @@ def test_the_command_calibrates_the_simulator_and_the_console_uses_the_file(tmp_
     assert found is not None, result.output
     before_mm, after_mm = map(float, found.groups())
     assert before_mm > 5.0 and after_mm < 3.0
-    assert f"--seed 2 --base-calibration {out}" in result.output
+    assert f"detect2grasp serve --backend sim --seed 2 --data-dir {tmp_path} starts with it" in result.output
     calibration = BaseCameraCalibration.load(out)
+    assert calibration.made_for == {"robot": "simulator", "scene": "base", "seed": 2} and calibration.made_at
 
     session = RobotSession.create(Settings(backend="sim", seed=2, realtime=False, base_calibration=out))
     try:
@@ -239,11 +240,14 @@ def test_the_command_calibrates_the_simulator_and_the_console_uses_the_file(tmp_
         assert session.simulator is not None
         session.simulator.close()
 
-    settings = Settings(seed=2, data_dir=tmp_path / "console", token="cal", base_calibration=out)
+    # A console on the same world, keeping its data where the command wrote, starts with the file by itself.
+    settings = Settings(seed=2, data_dir=tmp_path, token="cal")
     with live_server(settings) as url:
         state = httpx.get(f"{url}/api/state", headers={"Authorization": "Bearer cal"}, timeout=30).json()
     assert state["base_calibration"]["file"] == str(out)
     assert state["base_calibration"]["rms_m"] == pytest.approx(calibration.rms_m)
+    assert state["base_calibration"]["made_at"] == calibration.made_at
+    assert state["base_calibration_note"].startswith(f"applying the saved {out}, made {calibration.made_at}")
 
 
 @dataclass

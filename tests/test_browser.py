@@ -242,7 +242,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
     from robot.base_calibration import BaseCameraCalibration
 
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
-    BaseCameraCalibration().save(tmp_path / "base_camera.json")  # an earlier one, not applied
+    BaseCameraCalibration().save(tmp_path / "base_camera.json")  # an earlier one, of no named robot: not applied
     with (
         chromium() as (browser, errors),
         live_server(settings) as url,
@@ -261,6 +261,9 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         page.wait_for_selector("#berries tbody tr", timeout=60_000)
         q_scan = arm_joints(api.get("/api/state").json())
         status = page.locator("#status")
+        # The earlier file does not say which robot it was made on: the panel says why it was not applied.
+        note = page.get_by_test_id("calibration").inner_text()
+        assert note.startswith("Not calibrated") and "does not say which robot it was made on" in note, note
 
         def seen(what: str) -> str | None:
             page.wait_for_timeout(100)  # lets playwright hand over the page's events (the dialogs)
@@ -289,7 +292,9 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         # Judged by the simulator's truth: points 40 cm in front of the camera, before and after.
         assert run["sim_pose_error_m"]["before"] > 0.005 and run["sim_pose_error_m"]["after"] < 0.003
         assert applied["file"] == str(tmp_path / "base_camera.json") and applied["rms_m"] < 0.002
-        assert BaseCameraCalibration.load(tmp_path / "base_camera.json").rms_m == pytest.approx(applied["rms_m"])
+        written = BaseCameraCalibration.load(tmp_path / "base_camera.json")
+        assert written.rms_m == pytest.approx(applied["rms_m"]) and written.made_at == applied["made_at"]
+        assert written.made_for == {"robot": "simulator", "scene": "base", "seed": 1}  # a restart starts with it
         assert BaseCameraCalibration.load(tmp_path / "base_camera.previous.json").rms_m is None
         assert api.get("/api/berries").json() == []
         assert np.abs(arm_joints(state) - q_scan).max() < 0.01  # back where it started
@@ -297,7 +302,8 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         before_m, after_m = np.array([[p["before_m"], p["after_m"]] for p in run["poses"]]).T
         assert np.median(after_m) < 0.2 * np.median(before_m)
         panel = page.get_by_test_id("calibration-panel")
-        assert panel.is_visible() and "Calibrated: residual" in page.get_by_test_id("calibration").inner_text()
+        made = applied["made_at"].replace("T", " ").replace("+00:00", " UTC")
+        assert panel.is_visible() and f"Calibrated {made}: residual" in page.get_by_test_id("calibration").inner_text()
         bars = page.locator("#residuals rect")
         assert bars.count() == 2 * run["ball_seen"] == 2 * len(run["poses"])
         after = [p["after_m"] for p in run["poses"]]

@@ -110,8 +110,17 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert csv.status_code == 200 and "obstruction_in_gripper" in csv.text
         stopped = c.post("/api/stop")
         assert stopped.status_code == 200 and not stopped.json()["arm_moving"]
-    # A restart keeps the trial and its tag history.
+    # A restart keeps the trial and its tag history, and starts with a calibration saved for this world since.
+    from robot.base_calibration import BaseCameraCalibration
+    from server.calibrate_base import SAVED_FILE, stamped
+
+    saved = stamped(BaseCameraCalibration(rms_m=0.0005, n_used=20), settings)
+    saved.save(tmp_path / SAVED_FILE)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        state = c.get("/api/state").json()
+        assert state["base_calibration"]["file"] == str(tmp_path / SAVED_FILE)
+        assert state["base_calibration"]["made_at"] == saved.made_at
+        assert state["base_calibration_note"].startswith(f"applying the saved {tmp_path / SAVED_FILE}")
         t = c.get(f"/api/trials/{trial_id}").json()
         assert t["failure"]["cause"] == "obstruction_in_gripper"
         assert [h["source"] for h in t["failure_history"]][-1] == "operator"
@@ -310,4 +319,6 @@ def test_a_stop_halts_the_consoles_calibration_where_the_arm_is_and_back_out_ret
         # A trial keeps which calibration its scan and plan used.
         plan = first_proposed_plan(c, c.post("/api/scan").json()["berries"])
         trial = wait_finished(c, c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"])
-        assert trial["base_calibration"] == {"file": str(served), "rms_m": None, "n_used": 0, "pan_offset_rad": 0.0}
+        assert trial["base_calibration"] == {
+            "file": str(served), "made_at": None, "rms_m": None, "n_used": 0, "pan_offset_rad": 0.0
+        }  # fmt: skip
