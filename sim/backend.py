@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.camera import Intrinsics
+from robot.base_calibration import BALL_RADIUS_M
 from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.model import ARM_JOINTS
 from robot.transforms import FloatArray
@@ -211,7 +212,9 @@ class GroundTruth:
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
         return score(self.world, target_id, since_s, pipeline_cause)
 
-    def hold_ball(self, radius_m: float = 0.0125, offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    def hold_ball(
+        self, radius_m: float = BALL_RADIUS_M, offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ) -> None:
         """A person puts a red ball between the fingers (for ``detect2grasp calibrate base-camera``)."""
         self.world.hold_ball(radius_m, offset_m)
 

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from perception.camera import Intrinsics
+from robot.base_calibration import BALL_RADIUS_M
 from robot.errors import RobotError
 from robot.interfaces import JointState, RGBDFrame, RobotBackend, TipFrame
 from robot.model import ARM_JOINTS
@@ -202,7 +203,9 @@ class SimProcess:
     def score(self, target_id: str, since_s: float, pipeline_cause: str | None) -> Score:
         return self.call("world", "score", target_id, since_s, pipeline_cause)
 
-    def hold_ball(self, radius_m: float = 0.0125, offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    def hold_ball(
+        self, radius_m: float = BALL_RADIUS_M, offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ) -> None:
         self.call("world", "hold_ball", radius_m, offset_m)
 
     def drop_ball(self) -> None:

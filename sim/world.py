@@ -17,6 +17,7 @@ import numpy as np
 import pybullet as pb
 
 from perception.camera import Intrinsics
+from robot.base_calibration import BALL_RADIUS_M
 from robot.description import URDF_PATH
 from robot.kinematics import ArmKinematics
 from robot.limits import LITE6_LIMITS, ArmLimits
@@ -405,7 +406,7 @@ class SimWorld:
 
     def hold_ball(
         self,
-        radius_m: float = 0.0125,
+        radius_m: float = BALL_RADIUS_M,
         offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
         color: tuple[float, float, float] = BALL_RED,
     ) -> None:
