@@ -160,7 +160,7 @@ def test_events_stream_reports_the_scan_and_a_trials_frames_are_kept(tmp_path: P
     import cv2
     import websockets
 
-    from server.service import KEYFRAME_EVERY
+    from server.tip import KEYFRAME_EVERY
 
     settings = Settings(seed=3, realtime=False, data_dir=tmp_path, token=TOKEN)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
@@ -232,7 +232,7 @@ def test_tip_overlay_writes_each_score_where_it_can_be_read() -> None:
     the image; the text is outlined in black, so it reads on the pale film behind the fruit."""
     import cv2
 
-    from server.service import encode_tip_jpeg
+    from server.tip import encode_tip_jpeg
 
     grey = np.full((240, 320, 3), 200, np.uint8)
 
@@ -255,7 +255,7 @@ def test_tip_overlay_writes_each_score_where_it_can_be_read() -> None:
 def test_scores_in_a_dense_cluster_do_not_cover_one_another() -> None:
     """Boxes side by side, closer than a score is wide: the surest keeps its score above it, the next takes the spot
     below its own box, and a score with no free spot is left out; no two written scores overlap."""
-    from server.service import score_label_positions
+    from server.tip import score_label_positions
 
     text, image = (26, 9), (320, 240)
     boxes = [(100.0 + 12 * i, 100.0, 110.0 + 12 * i, 110.0) for i in range(4)]  # 10 px boxes, 2 px apart

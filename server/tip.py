@@ -1,0 +1,188 @@
+"""The tip camera as people see it: the live view's newest JPEG with the detector's boxes drawn, and each trial's
+keyframes written to the store, on a thread of their own so that the robot's loop never waits for them."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from server.store import Store
+
+log = logging.getLogger(__name__)
+
+KEYFRAME_EVERY = 5
+"""Keep every fifth tip frame of a trial (6 per second) as a JPEG keyframe where the detector ran on it, and the
+last frame it ran on."""
+
+
+@dataclass
+class TipStream:
+    """The newest tip-camera frame as JPEG, with a condition for streams that wait for the next one."""
+
+    jpeg: bytes = b""
+    index: int = -1
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    closed: bool = False
+    """The server is going down: streams end instead of waiting for frames."""
+
+    def put(self, jpeg: bytes) -> None:
+        with self.cond:
+            self.jpeg, self.index = jpeg, self.index + 1
+            self.cond.notify_all()
+
+    def wait_newer(self, index: int, timeout_s: float = 1.0) -> tuple[int, bytes]:
+        with self.cond:
+            self.cond.wait_for(lambda: self.index > index or self.closed, timeout=timeout_s)
+            return self.index, self.jpeg
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify_all()
+
+
+def score_label_positions(
+    boxes: list[tuple[float, float, float, float]], text_px: tuple[int, int], image_px: tuple[int, int]
+) -> list[tuple[int, int] | None]:
+    """Where each box's score goes (the text's bottom-left corner), or None where it would cover another's: above the
+    box, or below it when there is no room above (or that spot is taken), pulled inside the image's right edge. Boxes
+    are placed in the given order (the caller sorts them, highest score first), so in a dense cluster the surer boxes
+    keep their scores and the rest show only their outlines."""
+    (tw, th), (w, h) = text_px, image_px
+    taken: list[tuple[int, int, int, int]] = []
+    out: list[tuple[int, int] | None] = []
+    for x1, y1, _, y2 in boxes:
+        x = int(np.clip(x1, 0, max(w - tw - 1, 0)))
+        spots = [int(y1) - 3] if y1 >= th + 4 else []
+        spots.append(min(int(y2) + th + 3, h - 2))
+        placed = None
+        for y in spots:
+            rect = (x - 1, y - th - 1, x + tw + 1, y + 2)
+            if all(rect[2] <= a or b <= rect[0] or rect[3] <= c or d <= rect[1] for a, c, b, d in taken):
+                taken.append(rect)
+                placed = (x, y)
+                break
+        out.append(placed)
+    return out
+
+
+def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int = 80) -> bytes:
+    """The tip image with its detection boxes drawn (ripe red, unripe yellow), as JPEG. Each score is written above
+    its box, or below it when the box touches the image's top, outlined in black to read on the pale film; a score
+    that would cover another's is left out (``score_label_positions``)."""
+    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    h, w = bgr.shape[:2]
+    font, scale = cv2.FONT_HERSHEY_PLAIN, 0.8
+    ordered = sorted(detections, key=lambda d: -float(d[4]))
+    colors = [(60, 60, 255) if d[5] == "ripe" else (40, 220, 240) for d in ordered]
+    for (x1, y1, x2, y2, *_), color in zip(ordered, colors, strict=True):
+        cv2.rectangle(bgr, (int(x1), int(y1)), (int(x2), int(y2)), color, 1)
+    (tw, th), _ = cv2.getTextSize("0.00", font, scale, 1)
+    spots = score_label_positions([(d[0], d[1], d[2], d[3]) for d in ordered], (tw, th), (w, h))
+    for d, color, spot in zip(ordered, colors, spots, strict=True):
+        if spot is None:
+            continue
+        score = d[4]
+        for ink, thickness in (((0, 0, 0), 3), (color, 1)):
+            cv2.putText(bgr, f"{score:.2f}", spot, font, scale, ink, thickness, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return buf.tobytes() if ok else b""
+
+
+@dataclass
+class Keyframe:
+    trial_id: int
+    index: int
+    time_s: float
+    image: np.ndarray
+    detections: list[list[Any]]
+
+
+class TipPublisher:
+    """Turns tip frames into what people see, on a thread of its own so the robot's loop never waits for it.
+
+    The live view gets the newest frame as JPEG with its boxes (older ones are dropped when encoding falls
+    behind); trial keyframes are all written to the store, in order. Between trials frames come without boxes
+    and every ``idle_detect_every``-th is run through the detector here (the arm is still; torch and the JPEG
+    encoder release the GIL, so this overlaps with the next render).
+    """
+
+    idle_detect_every = 3
+
+    def __init__(
+        self,
+        tip: TipStream,
+        store: Store,
+        detect: Callable[[np.ndarray], list[list[Any]]],
+        on_image: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
+        self.tip, self.store, self.detect, self.on_image = tip, store, detect, on_image
+        self._cond = threading.Condition()
+        self._frame: tuple[np.ndarray, list[list[Any]] | None, int] | None = None
+        self._keyframes: list[Keyframe] = []
+        self._idle_boxes: list[list[Any]] = []
+        self._busy = False
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="tip-publisher", daemon=True)
+        self._thread.start()
+
+    def submit(self, image: np.ndarray, detections: list[list[Any]] | None, index: int) -> None:
+        """A new frame; ``detections`` None: an idle frame (boxes from the last idle detection)."""
+        with self._cond:
+            self._frame = (image, detections, index)
+            self._cond.notify_all()  # flush() may wait on the same condition: wake the worker too
+
+    def keyframe(self, keyframe: Keyframe) -> None:
+        with self._cond:
+            self._keyframes.append(keyframe)
+            self._cond.notify_all()
+
+    def flush(self, timeout_s: float = 5.0) -> bool:
+        """Wait until every submitted frame and keyframe is handled."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: self._frame is None and not self._keyframes and not self._busy, timeout=timeout_s
+            )
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._closed or self._frame is not None or bool(self._keyframes))
+                if self._closed:
+                    return
+                frame, self._frame = self._frame, None
+                keyframes, self._keyframes = self._keyframes, []
+                self._busy = True
+            try:
+                if frame is not None:
+                    self._publish(*frame)
+                for k in keyframes:  # training data: the plain image, no boxes drawn
+                    jpeg = encode_tip_jpeg(k.image, [], quality=90)
+                    self.store.add_keyframe(k.trial_id, k.index, jpeg, k.time_s, k.detections)
+            except Exception:  # a viewer-side failure must never stop the stream for good
+                log.exception("publishing a tip frame failed")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def _publish(self, image: np.ndarray, detections: list[list[Any]] | None, index: int) -> None:
+        if detections is None:
+            if index % self.idle_detect_every == 0 or not self._idle_boxes:
+                self._idle_boxes = self.detect(image)
+            detections = self._idle_boxes
+        self.tip.put(encode_tip_jpeg(image, detections))
+        if self.on_image is not None:
+            self.on_image(image)
