@@ -159,8 +159,10 @@ function renderCalibration(run, applied, note) {
   const made = applied && applied.made_at ? ` ${applied.made_at.replace("T", " ").replace("+00:00", " UTC")}` : "";
   let text = applied ? `Calibrated${made}: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file}).`
     : "Not calibrated: the pose the robot computes." + (note ? ` ${note.charAt(0).toUpperCase()}${note.slice(1)}.` : "");
-  if (run && run.status !== "done") text += ` Last run ${run.status}: ${calibrating(run) ? calibrationProgress(run) : run.detail}.`;
+  if (run && !["done", "undone"].includes(run.status)) text += ` Last run ${run.status}: ${calibrating(run) ? calibrationProgress(run) : run.detail}.`;
+  if (run && run.status === "undone") text += ` The last calibration was undone (${run.file.replace(/base_camera\.json$/, "base_camera.undone.json")}).`;
   $("calibration").textContent = text;
+  $("undo-calibration").hidden = !(run && run.undoable);
   const svg = $("residuals"), poses = (run && run.status === "done" && run.poses) || [];
   svg.hidden = !poses.length;
   if (!poses.length) return;
@@ -183,6 +185,7 @@ function showState(s) {
   $("state").textContent = calibrating(run) ? "calibrating" : s.state;
   $("retreat").disabled = s.busy || !(AFTER_TRIAL.includes(s.state) || (run && run.arm_away));
   $("calibrate").disabled = s.busy;
+  $("undo-calibration").disabled = s.busy;
   const bc = s.base_calibration;
   const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
   if (Date.now() < flashUntil) return;
@@ -196,9 +199,14 @@ function showCalibration(run) {
   if (run.status === "done") {  // the file's path and the rest are in run.detail, for API clients
     const c = run.calibration;
     flash(`Base camera calibrated: residual ${mm(c.rms_before_m)} → ${mm(c.rms_m)} mm (ball seen at ${run.ball_seen} of ${run.poses_done} poses); scan again.${sim}`);
-  } else flash(`${run.status === "stopped" ? "Calibration stopped" : "Calibration failed"}: ${run.detail}.`);
+  } else if (run.status === "undone") flash(`Calibration undone: ${run.detail}.`);
+  else flash(`${run.status === "stopped" ? "Calibration stopped" : "Calibration failed"}: ${run.detail}.`);
   refresh().catch(() => {});
 }
+$("undo-calibration").addEventListener("click", async () => {
+  if (!confirm("Undo the last calibration? The base camera goes back to the pose it had before, the data folder to its earlier file, and the berries found so far are forgotten.")) return;
+  showCalibration(await api("POST", "/api/calibration/base-camera/undo"));
+});
 $("calibrate").addEventListener("click", async () => {
   const info = await api("GET", "/api/calibration/base-camera");
   if (!confirm(`${info.instructions}\n\nThe berries found so far will be forgotten: scan again afterwards. STOP halts the arm where it is.`)) return;

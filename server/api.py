@@ -110,12 +110,24 @@ def get_calibration(request: Request) -> dict[str, Any]:
         "and clear the space in front of the base camera: the arm's paths are checked against the robot itself only. "
         "The simulator places the ball itself. The arm holds the ball at up to 30 poses across the scan's views and "
         "comes back; on success every later base frame carries the corrected pose, the file is written to the data "
-        "folder (`serve --base-calibration` applies it at the next start), and the berries found so far are "
+        "folder (a restart on the same robot applies it again), and the berries found so far are "
         "forgotten: scan again. POST /api/stop halts it where the arm is; POST /api/retreat then brings it back."
     ),
 )
 def post_calibration(request: Request) -> dict[str, Any]:
     return service(request).calibrate_base_camera()
+
+
+@router.post(
+    "/calibration/base-camera/undo",
+    summary="Undo the last finished calibration: the pose and the data folder's file as they were before it",
+    description=(
+        "The undone file is kept as base_camera.undone.json. The berries found so far are forgotten: scan again. "
+        "409 when no calibration has finished since the console started, or while the robot is busy."
+    ),
+)
+def undo_calibration(request: Request) -> dict[str, Any]:
+    return service(request).undo_calibration()
 
 
 @router.get("/trials", summary="Every trial, newest last")

@@ -136,7 +136,7 @@ class Console:
                 q = self.session.joint_positions()
                 q.update(zip(ARM_JOINTS, data["q_rad"], strict=True))
             self.scene.show_plan(data, q)
-        elif kind == "calibration" and data["status"] == "done" and self.service.scan_frames:
+        elif kind == "calibration" and data["status"] in ("done", "undone") and self.service.scan_frames:
             self.scene.show_point_cloud(self.service.scan_frames)  # the old cloud was placed with the old pose
         elif kind == "state" and (
             data["state"] == "scan" or (data["state"], data["previous"]) == ("select", "retreat")

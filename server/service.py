@@ -53,6 +53,8 @@ STOP_SETTLE_S = 1.0
 """How long a stop waits for the arm to come to rest before it answers."""
 PREVIOUS_FILE = "base_camera.previous.json"
 """Where the calibration that a new one replaces in the data folder (``SAVED_FILE``) is kept."""
+UNDONE_FILE = "base_camera.undone.json"
+"""Where an undone calibration's file is kept (``ConsoleService.undo_calibration``)."""
 
 
 class ConflictError(RuntimeError):
@@ -130,6 +132,9 @@ class ConsoleService:
         self._calibration_stop = threading.Event()
         self._calibration_start_q: np.ndarray | None = None
         """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
+        self._calibration_undo: tuple[Any, Path | None, str | None, bool] | None = None
+        """What the last finished calibration replaced: the base camera, its file, the note, and whether the data
+        folder held a saved calibration (now ``PREVIOUS_FILE``)."""
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self._async_queues: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue[dict[str, Any]]]] = []
         self.pipeline.events.subscribe(self._on_event)
@@ -558,7 +563,10 @@ class ConsoleService:
                     self._calibration_stop.is_set,
                 )  # fmt: skip
                 calibration = stamped(calibration, self.settings)
+                had_saved = (self.settings.data_dir / SAVED_FILE).exists()
+                undo = (camera, self._calibration_file, self.base_calibration_note, had_saved)
                 path = self._save_calibration(calibration)
+                self._calibration_undo = undo
                 backend.base_camera = CalibratedBaseCamera(raw, calibration)
                 self._calibration_file = path
                 self.base_calibration_note = None  # what the start said is stale now
@@ -572,6 +580,7 @@ class ConsoleService:
                         f"{calibration.rms_before_m * 1000:.1f} mm uncorrected, {calibration.rms_m * 1000:.1f} mm "
                         f"calibrated; written to {path}. The berries found before were forgotten: scan again"
                     ),
+                    undoable=True,
                 )
                 run["skipped"] = dict(skipped_reasons(reports))
                 run["poses"] = pose_residuals(reports, calibration)
@@ -595,6 +604,46 @@ class ConsoleService:
             run["ended_s"] = backend.clock.now()
         self._emit("calibration", dict(run))
         self._emit("berries", {"berries": self.berries()})
+
+    def undo_calibration(self) -> dict[str, Any]:
+        """Go back to what the last finished calibration replaced: the base camera's pose it had before (calibrated
+        or not) and the data folder's file (the undone one is kept as ``UNDONE_FILE``). The berries are forgotten
+        again, since the undone pose placed them."""
+        with self._lock:
+            self._require_idle("undo the base camera's calibration")
+            run, undo = self.calibration_run, self._calibration_undo
+            if run is None:
+                raise ConflictError("there is no calibration to undo: none has run since the console started")
+            if undo is None or not run.get("undoable"):
+                raise ConflictError(f"there is no calibration to undo: the last run is {run['status']}")
+            state = self.pipeline.state
+            if state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
+                self.reject(self.pipeline.current_plan.id)
+            elif state not in (State.IDLE, State.SELECT):
+                raise ConflictError(f"the pipeline is {state.value}: back the arm out first")
+            camera, file, note, had_saved = undo
+            folder = self.settings.data_dir
+            (folder / SAVED_FILE).replace(folder / UNDONE_FILE)
+            if had_saved:
+                (folder / PREVIOUS_FILE).replace(folder / SAVED_FILE)
+            backend = self.session.backend
+            backend.base_camera = camera
+            self._calibration_file, self.base_calibration_note = file, note
+            self._calibration_undo = None
+            made = (run.get("calibration") or {}).get("made_at")
+            run.update(
+                status="undone",
+                undoable=False,
+                detail=(
+                    f"the calibration made {made} was undone (kept as {folder / UNDONE_FILE}); the base camera is back "
+                    "to the pose it had before. The berries found before were forgotten: scan again"
+                ),
+            )
+            self._forget_berries()
+            self.scan_frames = [backend.base_camera.capture()]
+            self._emit("calibration", dict(run))
+            self._emit("berries", {"berries": self.berries()})
+            return dict(run)
 
     def _save_calibration(self, calibration: BaseCameraCalibration) -> Path:
         """Write the file; the one it replaces is kept beside it."""

@@ -311,4 +311,20 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         assert heights.index(max(heights)) == after.index(max(after))  # the worst pose's bar is the tallest
         panel.scroll_into_view_if_needed()
         panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
+        # Undo: back to the uncorrected pose and the earlier file, the undone one kept beside it.
+        assert api.post("/api/scan").json()["berries"]
+        answers.append("accept")
+        page.get_by_test_id("undo-calibration").click()
+        until(lambda: seen("Calibration undone:"), 30, "the undo's outcome")
+        state = api.get("/api/state").json()
+        assert state["calibration"]["status"] == "undone" and state["base_calibration"] is None
+        assert "does not say which robot" in state["base_calibration_note"]  # what the start said, again
+        assert BaseCameraCalibration.load(tmp_path / "base_camera.json").rms_m is None
+        assert BaseCameraCalibration.load(tmp_path / "base_camera.undone.json").made_at == applied["made_at"]
+        assert not (tmp_path / "base_camera.previous.json").exists()
+        assert api.get("/api/berries").json() == []  # placed with the undone pose
+        until(lambda: not page.get_by_test_id("undo-calibration").is_visible(), 10, "the Undo button to go")
+        assert "The last calibration was undone" in page.get_by_test_id("calibration").inner_text()
+        again = api.post("/api/calibration/base-camera/undo")
+        assert again.status_code == 409 and "the last run is undone" in again.json()["detail"]
         page.close()

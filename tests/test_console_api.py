@@ -295,6 +295,8 @@ def test_a_stop_halts_the_consoles_calibration_where_the_arm_is_and_back_out_ret
         info = c.get("/api/calibration/base-camera").json()
         assert info["applied"]["file"] == str(served) and info["applied"]["rms_m"] is None
         assert info["last_run"] is None and "simulator puts a red ball" in info["instructions"]
+        nothing = c.post("/api/calibration/base-camera/undo")
+        assert nothing.status_code == 409 and "none has run" in nothing.json()["detail"]
         assert c.post("/api/scan").json()["berries"]
         q_scan = arm_joints(c.get("/api/state").json())
         r = c.post("/api/calibration/base-camera")
@@ -313,6 +315,8 @@ def test_a_stop_halts_the_consoles_calibration_where_the_arm_is_and_back_out_ret
         assert c.get("/api/berries").json()  # and so do the berries it placed
         refused = c.post("/api/calibration/base-camera")
         assert refused.status_code == 409 and "Back out" in refused.json()["detail"]
+        undo = c.post("/api/calibration/base-camera/undo")
+        assert undo.status_code == 409 and "the last run is stopped" in undo.json()["detail"]
         assert c.post("/api/retreat").status_code == 202
         state = wait_not_busy(c)
         assert not state["calibration"]["arm_away"] and np.abs(arm_joints(state) - q_scan).max() < 0.01
