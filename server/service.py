@@ -217,8 +217,8 @@ class ConsoleService:
         }
 
     def base_calibration(self) -> dict[str, Any] | None:
-        """The base camera's calibration the frames carry (``serve --base-calibration``, or one this console ran),
-        or None."""
+        """The base camera's calibration the frames carry (``serve --base-calibration``, the saved one the console
+        started with, or one it ran), or None."""
         camera = self.session.backend.base_camera
         if not isinstance(camera, CalibratedBaseCamera):
             return None
