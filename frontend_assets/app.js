@@ -157,10 +157,10 @@ function renderCalibration(run, applied, note) {
   $("calibration-panel").hidden = !run && !applied && !note;
   const mm = (m) => (m * 1000).toFixed(1);
   const made = applied && applied.made_at ? ` ${applied.made_at.replace("T", " ").replace("+00:00", " UTC")}` : "";
-  let text = applied ? `Calibrated${made}: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file}).`
+  let text = applied ? `Calibrated${made}: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file || "not saved: until the console stops"}).`
     : "Not calibrated: the pose the robot computes." + (note ? ` ${note.charAt(0).toUpperCase()}${note.slice(1)}.` : "");
   if (run && !["done", "undone"].includes(run.status)) text += ` Last run ${run.status}: ${calibrating(run) ? calibrationProgress(run) : run.detail}.`;
-  if (run && run.status === "undone") text += ` The last calibration was undone (${run.file.replace(/base_camera\.json$/, "base_camera.undone.json")}).`;
+  if (run && run.status === "undone") text += ` The last calibration was undone${run.undone_file ? ` (kept as ${run.undone_file})` : ""}.`;
   $("calibration").textContent = text;
   $("undo-calibration").hidden = !(run && run.undoable);
   const svg = $("residuals"), poses = (run && run.status === "done" && run.poses) || [];

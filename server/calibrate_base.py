@@ -6,6 +6,7 @@ the method is ``robot.base_calibration``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from collections.abc import Callable
 from dataclasses import replace
@@ -25,6 +26,46 @@ if TYPE_CHECKING:
 SAVED_FILE = "base_camera.json"
 """Where the page's Calibrate camera writes in the console's data folder (and ``calibrate base-camera`` by default,
 in ``data/``); a console starts with it when it was made for its robot (``choose_base_calibration``)."""
+
+
+def previous_path(path: Path) -> Path:
+    """Where ``save_keeping_previous`` keeps the file it replaced: ``base_camera.previous.json``."""
+    return path.with_suffix(".previous.json")
+
+
+def undone_path(path: Path) -> Path:
+    """Where ``undo_save`` keeps the file it took back: ``base_camera.undone.json``."""
+    return path.with_suffix(".undone.json")
+
+
+def save_keeping_previous(calibration: BaseCameraCalibration, path: Path) -> bool:
+    """Write ``path``; the file it replaces is kept as ``previous_path`` (one older than that is dropped). The new
+    file is written in full before anything moves, so a folder that cannot take it (full, read-only) keeps what it
+    had, and the ``OSError`` says why. Returns whether a file was replaced."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fresh = path.with_name(f".{path.name}.new")
+    try:
+        calibration.save(fresh)
+    except OSError:
+        with contextlib.suppress(OSError):  # a half-written file, if any
+            fresh.unlink(missing_ok=True)
+        raise
+    replaced = path.exists()
+    if replaced:
+        path.replace(previous_path(path))
+    fresh.replace(path)
+    return replaced
+
+
+def undo_save(path: Path, replaced: bool) -> Path:
+    """Take back what ``save_keeping_previous`` did: its file is kept as ``undone_path`` (returned), and the one it
+    replaced, if any, is put back."""
+    undone = undone_path(path)
+    path.replace(undone)
+    if replaced:
+        previous_path(path).replace(path)
+    return undone
+
 
 GRIP_S = 1.0
 """On the real robot: how long the fingers get to close on the ball before the arm moves."""
@@ -213,7 +254,7 @@ def base_camera(
 
             calibration, reports = calibrate_on(robot, sim, detector, config, advance)
         calibration = stamped(calibration, settings)
-        calibration.save(out)
+        replaced = save_keeping_previous(calibration, out)
         d = calibration.as_dict()
         typer.echo(
             f"ball seen at {len([r for r in reports if r.observation])} of {len(reports)} poses, "
@@ -237,6 +278,8 @@ def base_camera(
         hint = f" --hardware-config {hardware_config}" if sim is None else f" --seed {seed}"
         if sim is not None and scenario != "base":
             hint += f" --scenario {scenario}"
+        if replaced:
+            typer.echo(f"the file it replaced is kept as {previous_path(out)}")
         if out.name == SAVED_FILE:  # where a console keeps its own: it starts with it on this robot
             folder = "" if out.parent == Path("data") else f" --data-dir {out.parent}"
             typer.echo(f"wrote {out}; detect2grasp serve --backend {backend}{hint}{folder} starts with it")

@@ -41,7 +41,14 @@ from robot.outcomes import CAUSES, FailureCause
 from robot.pipeline import Pipeline, PipelineConfig, TrialOutcome
 from robot.planning import Planner
 from robot.states import State
-from server.calibrate_base import SAVED_FILE, calibrate_on, instructions, stamped
+from server.calibrate_base import (
+    SAVED_FILE,
+    calibrate_on,
+    instructions,
+    save_keeping_previous,
+    stamped,
+    undo_save,
+)
 from server.session import RobotSession
 from server.settings import Settings
 from server.store import FINISHED, Store
@@ -51,10 +58,6 @@ from sim.calibration import pose_error
 log = logging.getLogger(__name__)
 STOP_SETTLE_S = 1.0
 """How long a stop waits for the arm to come to rest before it answers."""
-PREVIOUS_FILE = "base_camera.previous.json"
-"""Where the calibration that a new one replaces in the data folder (``SAVED_FILE``) is kept."""
-UNDONE_FILE = "base_camera.undone.json"
-"""Where an undone calibration's file is kept (``ConsoleService.undo_calibration``)."""
 
 
 class ConflictError(RuntimeError):
@@ -132,9 +135,9 @@ class ConsoleService:
         self._calibration_stop = threading.Event()
         self._calibration_start_q: np.ndarray | None = None
         """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
-        self._calibration_undo: tuple[Any, Path | None, str | None, bool] | None = None
+        self._calibration_undo: tuple[Any, Path | None, str | None, bool | None] | None = None
         """What the last finished calibration replaced: the base camera, its file, the note, and whether the data
-        folder held a saved calibration (now ``PREVIOUS_FILE``)."""
+        folder's file replaced one (None: it was not written)."""
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self._async_queues: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue[dict[str, Any]]]] = []
         self.pipeline.events.subscribe(self._on_event)
@@ -222,7 +225,8 @@ class ConsoleService:
         camera = self.session.backend.base_camera
         if not isinstance(camera, CalibratedBaseCamera):
             return None
-        return {"file": str(self._calibration_file), **camera.calibration.as_dict()}
+        file = None if self._calibration_file is None else str(self._calibration_file)
+        return {"file": file, **camera.calibration.as_dict()}
 
     viewer_count: Callable[[], int] = staticmethod(lambda: 0)
     """How many browsers show the 3D scene (the app plugs in the viser server's count)."""
@@ -563,22 +567,26 @@ class ConsoleService:
                     self._calibration_stop.is_set,
                 )  # fmt: skip
                 calibration = stamped(calibration, self.settings)
-                had_saved = (self.settings.data_dir / SAVED_FILE).exists()
-                undo = (camera, self._calibration_file, self.base_calibration_note, had_saved)
-                path = self._save_calibration(calibration)
-                self._calibration_undo = undo
+                target = self.settings.data_dir / SAVED_FILE
+                path: Path | None = target
+                replaced: bool | None = None
+                try:
+                    replaced, where = save_keeping_previous(calibration, target), f"written to {target}"
+                except OSError as exc:  # the fit is not lost: it applies until the console stops
+                    path, where = None, f"NOT written to {target} ({exc}): it applies until the console stops"
+                self._calibration_undo = (camera, self._calibration_file, self.base_calibration_note, replaced)
                 backend.base_camera = CalibratedBaseCamera(raw, calibration)
                 self._calibration_file = path
                 self.base_calibration_note = None  # what the start said is stale now
                 assert calibration.rms_m is not None and calibration.rms_before_m is not None
                 run.update(
                     status="done",
-                    file=str(path),
+                    file=None if path is None else str(path),
                     calibration=calibration.as_dict(),
                     detail=(
                         f"ball seen at {run['ball_seen']} of {run['poses_done']} poses; residual "
                         f"{calibration.rms_before_m * 1000:.1f} mm uncorrected, {calibration.rms_m * 1000:.1f} mm "
-                        f"calibrated; written to {path}. The berries found before were forgotten: scan again"
+                        f"calibrated; {where}. The berries found before were forgotten: scan again"
                     ),
                     undoable=True,
                 )
@@ -607,7 +615,7 @@ class ConsoleService:
 
     def undo_calibration(self) -> dict[str, Any]:
         """Go back to what the last finished calibration replaced: the base camera's pose it had before (calibrated
-        or not) and the data folder's file (the undone one is kept as ``UNDONE_FILE``). The berries are forgotten
+        or not) and the data folder's file (the undone one is kept as ``undone_path``). The berries are forgotten
         again, since the undone pose placed them."""
         with self._lock:
             self._require_idle("undo the base camera's calibration")
@@ -621,11 +629,11 @@ class ConsoleService:
                 self.reject(self.pipeline.current_plan.id)
             elif state not in (State.IDLE, State.SELECT):
                 raise ConflictError(f"the pipeline is {state.value}: back the arm out first")
-            camera, file, note, had_saved = undo
-            folder = self.settings.data_dir
-            (folder / SAVED_FILE).replace(folder / UNDONE_FILE)
-            if had_saved:
-                (folder / PREVIOUS_FILE).replace(folder / SAVED_FILE)
+            camera, file, note, replaced = undo
+            undone = None
+            if replaced is not None:  # the run's file was written: the folder goes back too
+                undone = undo_save(self.settings.data_dir / SAVED_FILE, replaced)
+            kept = "" if undone is None else f" (kept as {undone})"
             backend = self.session.backend
             backend.base_camera = camera
             self._calibration_file, self.base_calibration_note = file, note
@@ -634,9 +642,10 @@ class ConsoleService:
             run.update(
                 status="undone",
                 undoable=False,
+                undone_file=None if undone is None else str(undone),
                 detail=(
-                    f"the calibration made {made} was undone (kept as {folder / UNDONE_FILE}); the base camera is back "
-                    "to the pose it had before. The berries found before were forgotten: scan again"
+                    f"the calibration made {made} was undone{kept}; the base camera is back to the pose it had "
+                    "before. The berries found before were forgotten: scan again"
                 ),
             )
             self._forget_berries()
@@ -644,15 +653,6 @@ class ConsoleService:
             self._emit("calibration", dict(run))
             self._emit("berries", {"berries": self.berries()})
             return dict(run)
-
-    def _save_calibration(self, calibration: BaseCameraCalibration) -> Path:
-        """Write the file; the one it replaces is kept beside it."""
-        path = self.settings.data_dir / SAVED_FILE
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists():
-            path.replace(path.with_name(PREVIOUS_FILE))
-        calibration.save(path)
-        return path
 
     def _forget_berries(self) -> None:
         """The berries, their states and the scan's views were placed with the old camera pose. The next scan's

@@ -12,7 +12,14 @@ from typer.testing import CliRunner
 
 from robot.base_calibration import BaseCameraCalibration
 from robot.transforms import make_transform
-from server.calibrate_base import SAVED_FILE, choose_base_calibration, robot_identity, stamped
+from server.calibrate_base import (
+    SAVED_FILE,
+    choose_base_calibration,
+    robot_identity,
+    save_keeping_previous,
+    stamped,
+    undo_save,
+)
 from server.cli import app
 from server.settings import Settings
 
@@ -92,3 +99,26 @@ def test_on_the_real_robot_the_saved_calibration_belongs_to_the_devices_file_as_
     config.write_text('[arm]\nip = "192.168.1.186"\n')  # another robot's, or the same one reconfigured
     chosen, note = choose_base_calibration(settings)
     assert chosen is None and note is not None and f"{config} is not that file now" in note
+
+
+def test_a_new_calibration_keeps_the_one_it_replaces_and_undo_puts_the_folder_back(tmp_path: Path) -> None:
+    path = tmp_path / SAVED_FILE
+    first, second = _calibration(), replace(_calibration(), rms_m=0.0004)
+    assert save_keeping_previous(first, path) is False  # nothing to replace
+    assert save_keeping_previous(second, path) is True
+    assert BaseCameraCalibration.load(path).rms_m == 0.0004
+    assert BaseCameraCalibration.load(tmp_path / "base_camera.previous.json").rms_m == 0.0006
+    undone = undo_save(path, replaced=True)
+    assert undone == tmp_path / "base_camera.undone.json" and BaseCameraCalibration.load(undone).rms_m == 0.0004
+    assert BaseCameraCalibration.load(path).rms_m == 0.0006 and not (tmp_path / "base_camera.previous.json").exists()
+    assert undo_save(path, replaced=False) == undone and not path.exists()  # the first one taken back: no file
+
+
+def test_a_folder_that_cannot_take_the_new_file_keeps_the_old_one(tmp_path: Path) -> None:
+    path = tmp_path / SAVED_FILE
+    save_keeping_previous(_calibration(), path)
+    before = path.read_bytes()
+    (tmp_path / f".{SAVED_FILE}.new").mkdir()  # where the new file is written first: it cannot be
+    with pytest.raises(OSError):
+        save_keeping_previous(replace(_calibration(), rms_m=0.0004), path)
+    assert path.read_bytes() == before and not (tmp_path / "base_camera.previous.json").exists()
