@@ -100,8 +100,8 @@ class Console:
             LearnedDetector(weights),
             LearnedDetector.for_tip_camera(weights),
             judge=sim_judge(session),
+            calibration_note=calibration_note,
         )
-        service.base_calibration_note = calibration_note
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):
             server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

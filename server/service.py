@@ -97,9 +97,12 @@ class ConsoleService:
         detector: Detector,
         tip_detector: Detector | None = None,
         judge: Callable[[str, list[float], float, str | None], tuple[str | None, float | None, str]] | None = None,
+        calibration_note: str | None = None,
     ) -> None:
         """``judge(berry_id, p_base, since_s, pipeline_cause) -> (cause, final_error_m, detail)`` decides a
-        trial's automatic failure cause from ground truth where there is one (the simulator's scorer)."""
+        trial's automatic failure cause from ground truth where there is one (the simulator's scorer).
+        ``calibration_note``: what the start said of the base camera's saved calibration (``choose_base_calibration``:
+        applied, or why not)."""
         self.settings = settings
         self.session = session
         self.store = store
@@ -129,9 +132,8 @@ class ConsoleService:
         self.calibration_run: dict[str, Any] | None = None
         """The last base-camera calibration this console ran: its progress, then its outcome."""
         self._calibration_file = settings.base_calibration
-        self.base_calibration_note: str | None = None
-        """What the console was told at start about the base camera's calibration (``choose_base_calibration``):
-        the saved one applied, or why not."""
+        self.base_calibration_note = calibration_note
+        """What the start said of the saved calibration; a finished calibration clears it, its undo brings it back."""
         self._calibration_stop = threading.Event()
         self._calibration_start_q: np.ndarray | None = None
         """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
