@@ -206,15 +206,19 @@ def base_camera(
     weights: Annotated[
         Path | None, typer.Option(help="BerryNet weights that find the ball (default: the shipped ones).")
     ] = None,
-    out: Annotated[Path, typer.Option(help="Where to write the calibration (JSON).")] = Path("data/base_camera.json"),
+    out: Annotated[
+        Path,
+        typer.Option(help="Where to write the calibration (JSON); a file it replaces is kept as NAME.previous.json."),
+    ] = Path("data/base_camera.json"),
     yes: Annotated[bool, typer.Option("--yes", help="On the real robot: do not ask before the arm moves.")] = False,
 ) -> None:
     """Calibrate the base camera's pose with a red ball (about 25 mm, or a ripe cherry tomato) between the fingers.
     The arm holds it at up to 30 poses across the scan's six views, 26-32 cm in front of the camera; the detector and
     the localiser find it, and a least-squares fit corrects the pan encoder's zero and the camera's mount. Clear the
     space in front first: the paths are checked against the robot itself only. The simulator holds the ball itself
-    and reports, from its truth, how far the camera's pose was off before and after. Then: `detect2grasp serve
-    --base-calibration OUT`."""
+    and reports, from its truth, how far the camera's pose was off before and after. A console on the same robot
+    whose data folder holds OUT as base_camera.json starts with it (the default: data/); otherwise `detect2grasp
+    serve --base-calibration OUT`."""
     from tqdm import tqdm
 
     from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
