@@ -59,7 +59,10 @@ def save_keeping_previous(calibration: BaseCameraCalibration, path: Path) -> boo
 
 def undo_save(path: Path, replaced: bool) -> Path:
     """Take back what ``save_keeping_previous`` did: its file is kept as ``undone_path`` (returned), and the one it
-    replaced, if any, is put back."""
+    replaced, if any, is put back. A file gone missing meanwhile is a ``FileNotFoundError`` before anything moves."""
+    for needed in [path, previous_path(path)] if replaced else [path]:
+        if not needed.is_file():
+            raise FileNotFoundError(f"{needed} is gone")
     undone = undone_path(path)
     path.replace(undone)
     if replaced:

@@ -634,7 +634,12 @@ class ConsoleService:
             camera, file, note, replaced = undo
             undone = None
             if replaced is not None:  # the run's file was written: the folder goes back too
-                undone = undo_save(self.settings.data_dir / SAVED_FILE, replaced)
+                try:
+                    undone = undo_save(self.settings.data_dir / SAVED_FILE, replaced)
+                except OSError as exc:  # someone moved the files meanwhile: change nothing, say what is missing
+                    raise ConflictError(
+                        f"the data folder's calibration files changed since the run ({exc}); nothing was undone"
+                    ) from None
             kept = "" if undone is None else f" (kept as {undone})"
             backend = self.session.backend
             backend.base_camera = camera

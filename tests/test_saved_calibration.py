@@ -112,6 +112,12 @@ def test_a_new_calibration_keeps_the_one_it_replaces_and_undo_puts_the_folder_ba
     assert undone == tmp_path / "base_camera.undone.json" and BaseCameraCalibration.load(undone).rms_m == 0.0004
     assert BaseCameraCalibration.load(path).rms_m == 0.0006 and not (tmp_path / "base_camera.previous.json").exists()
     assert undo_save(path, replaced=False) == undone and not path.exists()  # the first one taken back: no file
+    with pytest.raises(FileNotFoundError, match=r"base_camera\.json is gone"):  # nothing left to take back
+        undo_save(path, replaced=False)
+    save_keeping_previous(first, path)
+    with pytest.raises(FileNotFoundError, match=r"base_camera\.previous\.json is gone"):
+        undo_save(path, replaced=True)
+    assert BaseCameraCalibration.load(path).rms_m == 0.0006  # and nothing moved
 
 
 def test_a_folder_that_cannot_take_the_new_file_keeps_the_old_one(tmp_path: Path) -> None:
