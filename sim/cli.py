@@ -127,7 +127,7 @@ def harvest(
         bool,
         typer.Option(
             "--calibrate-base-camera",
-            help="Calibrate the base camera in each row first, with a ball between the fingers (about 35 s a row "
+            help="Calibrate the base camera in each row first, with a ball between the fingers (about 15 s a row "
             "here; `detect2grasp calibrate base-camera`).",
         ),
     ] = False,
