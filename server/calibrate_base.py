@@ -102,10 +102,11 @@ def robot_identity(settings: Settings) -> dict[str, Any]:
     return {"robot": "hardware", "hardware_config": str(path), "hardware_config_sha256": digest}
 
 
-def stamped(calibration: BaseCameraCalibration, settings: Settings) -> BaseCameraCalibration:
-    """The calibration with the robot it was made on and the time, as it is saved."""
+def stamped(calibration: BaseCameraCalibration, made_for: dict[str, Any]) -> BaseCameraCalibration:
+    """The calibration with the robot it was made on (``robot_identity``, taken when the robot was opened: a devices'
+    file edited since does not change what it was made with) and the time, as it is saved."""
     made_at = datetime.now(UTC).isoformat(timespec="seconds")
-    return replace(calibration, made_for=robot_identity(settings), made_at=made_at)
+    return replace(calibration, made_for=made_for, made_at=made_at)
 
 
 def not_made_for(made_for: dict[str, Any] | None, here: dict[str, Any]) -> str | None:
@@ -247,6 +248,7 @@ def base_camera(
     total = config.poses
     if backend == "hardware" and not yes:
         typer.confirm(instructions(True, total), abort=True)
+    made_for = robot_identity(settings)
     robot, simulator = BACKENDS[backend](settings)
     sim: Any = simulator
     try:
@@ -260,7 +262,7 @@ def base_camera(
                 bar.update(1)
 
             calibration, reports = calibrate_on(robot, sim, detector, config, advance)
-        calibration = stamped(calibration, settings)
+        calibration = stamped(calibration, made_for)
         replaced = save_keeping_previous(calibration, out)
         d = calibration.as_dict()
         typer.echo(

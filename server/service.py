@@ -45,6 +45,7 @@ from server.calibrate_base import (
     SAVED_FILE,
     calibrate_on,
     instructions,
+    robot_identity,
     save_keeping_previous,
     stamped,
     undo_save,
@@ -132,6 +133,8 @@ class ConsoleService:
         self.calibration_run: dict[str, Any] | None = None
         """The last base-camera calibration this console ran: its progress, then its outcome."""
         self._calibration_file = settings.base_calibration
+        self._robot_identity = robot_identity(settings)
+        """Which robot this console drives, as its calibrations record it (the devices' file as it was at start)."""
         self.base_calibration_note = calibration_note
         """What the start said of the saved calibration; a finished calibration clears it, its undo brings it back."""
         self._calibration_stop = threading.Event()
@@ -568,7 +571,7 @@ class ConsoleService:
                     uncorrected, simulator, self.pipeline.detector, self.calibration_config, on_pose,
                     self._calibration_stop.is_set,
                 )  # fmt: skip
-                calibration = stamped(calibration, self.settings)
+                calibration = stamped(calibration, self._robot_identity)
                 target = self.settings.data_dir / SAVED_FILE
                 path: Path | None = target
                 replaced: bool | None = None

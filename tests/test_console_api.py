@@ -112,9 +112,9 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert stopped.status_code == 200 and not stopped.json()["arm_moving"]
     # A restart keeps the trial and its tag history, and starts with a calibration saved for this world since.
     from robot.base_calibration import BaseCameraCalibration
-    from server.calibrate_base import SAVED_FILE, stamped
+    from server.calibrate_base import SAVED_FILE, robot_identity, stamped
 
-    saved = stamped(BaseCameraCalibration(rms_m=0.0005, n_used=20), settings)
+    saved = stamped(BaseCameraCalibration(rms_m=0.0005, n_used=20), robot_identity(settings))
     saved.save(tmp_path / SAVED_FILE)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
         state = c.get("/api/state").json()

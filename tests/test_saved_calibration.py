@@ -33,7 +33,7 @@ def _calibration() -> BaseCameraCalibration:
 def test_the_saved_file_records_the_robot_and_the_time(tmp_path: Path) -> None:
     settings = Settings(scene="high_tunnel", seed=4, data_dir=tmp_path)
     path = tmp_path / SAVED_FILE
-    made = stamped(_calibration(), settings)
+    made = stamped(_calibration(), robot_identity(settings))
     made.save(path)
     loaded = BaseCameraCalibration.load(path)
     assert loaded.made_for == {"robot": "simulator", "scene": "high_tunnel", "seed": 4}
@@ -47,7 +47,7 @@ def test_a_console_starts_with_the_saved_calibration_only_on_the_world_it_was_ma
     settings = Settings(seed=1, data_dir=tmp_path)
     assert choose_base_calibration(settings) == (None, None)  # nothing saved, nothing to say
     path = tmp_path / SAVED_FILE
-    stamped(_calibration(), settings).save(path)
+    stamped(_calibration(), robot_identity(settings)).save(path)
 
     chosen, note = choose_base_calibration(settings)
     assert chosen == path and note is not None
@@ -90,7 +90,7 @@ def test_on_the_real_robot_the_saved_calibration_belongs_to_the_devices_file_as_
     config.write_text('[arm]\nip = "192.168.1.185"\n')
     settings = Settings(backend="hardware", scene="real", data_dir=tmp_path, hardware_config=config)
     path = tmp_path / SAVED_FILE
-    stamped(_calibration(), settings).save(path)
+    stamped(_calibration(), robot_identity(settings)).save(path)
     assert choose_base_calibration(settings)[0] == path
     assert choose_base_calibration(replace(settings, backend="sim", scene="base"))[1] == (
         f"not applying the saved {path}: it was made on the real robot and this console drives the simulated robot "
