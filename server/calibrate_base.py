@@ -163,9 +163,10 @@ def choose_base_calibration(settings: Settings, use_saved: bool = True) -> tuple
     why = not_made_for(calibration.made_for, here)
     if why is not None:
         return None, f"not applying the saved {path}: {why} (--base-calibration {path} applies it anyway)"
+    residual = "no residual recorded" if calibration.rms_m is None else f"residual {calibration.rms_m * 1000:.1f} mm"
     return path, (
         f"applying the saved {path}, made {calibration.made_at} on this robot "
-        f"(residual {(calibration.rms_m or 0.0) * 1000:.1f} mm; --no-saved-calibration starts without it)"
+        f"({residual}; --no-saved-calibration starts without it)"
     )
 
 
