@@ -149,7 +149,9 @@ const calibrationProgress = (run) => run.status === "returning" ? "calibration: 
 // The base camera's calibration in the side panel: what is applied, the last run, and for a finished run the ball's
 // error at each pose it was seen, uncorrected (grey) and calibrated (green), so a bad pose or a bad fit shows at once.
 let shownRun = "";
-// ``note``: what the console said at start of the calibration saved in its data folder (applied, or why not).
+// ``note``: what the console said at start of the calibration saved in its data folder (applied, or why not), less
+// the command-line flag it ends with.
+const sentence = (t) => t.charAt(0).toUpperCase() + t.slice(1);
 function renderCalibration(run, applied, note) {
   const key = JSON.stringify([run, applied && applied.rms_m, applied && applied.made_at, note]);
   if (key === shownRun) return;
@@ -158,7 +160,7 @@ function renderCalibration(run, applied, note) {
   const mm = (m) => (m * 1000).toFixed(1);
   const made = applied && applied.made_at ? ` ${applied.made_at.replace("T", " ").replace("+00:00", " UTC")}` : "";
   let text = applied ? `Calibrated${made}: residual ${applied.rms_m == null ? "–" : `${mm(applied.rms_m)} mm`} over ${applied.n_used} poses (${applied.file || "not saved: until the console stops"}).`
-    : "Not calibrated: the pose the robot computes." + (note ? ` ${note.charAt(0).toUpperCase()}${note.slice(1)}.` : "");
+    : "Not calibrated: the pose the robot computes." + (note ? ` ${sentence(note.replace(/ \(--[^)]*\)$/, ""))}; Calibrate camera makes a new one.` : "");
   if (run && !["done", "undone"].includes(run.status)) text += ` Last run ${run.status}: ${calibrating(run) ? calibrationProgress(run) : run.detail}.`;
   if (run && run.status === "undone") text += ` The last calibration was undone${run.undone_file ? ` (kept as ${run.undone_file})` : ""}.`;
   $("calibration").textContent = text;
