@@ -236,7 +236,9 @@ class BaseCalibrationConfig:
         (0.50, 0.50, 0.30), (0.30, 0.35, 0.26), (0.70, 0.35, 0.32), (0.30, 0.65, 0.32), (0.70, 0.65, 0.26),
     )  # fmt: skip
     """Where the ball goes in each view: image position (shares of the width and height) and range (m). Nearer
-    than the plants (the stems stand about 43 cm from the camera), within the localiser's range."""
+    than the stems (about 43 cm from the camera) and within the localiser's range, but among the leaves and fruit in
+    front of a row, which the arm then touches (the README's "Base camera calibration"): calibrate facing open
+    space."""
     rolls: int = 12
     """Turns of the gripper about the camera's line of sight tried for each point (the fingers stay across it)."""
     speed_scale: float = 0.3
