@@ -85,7 +85,8 @@ def instructions(real_robot: bool, poses: int) -> str:
         )
     return (
         "The simulator puts a red ball between the fingers. The arm moves it through up to "
-        f"{poses} poses in front of the base camera and comes back to where it started."
+        f"{poses} poses in front of the base camera and comes back to where it started. In front of the row it "
+        "pushes through leaves and can touch fruit, as a real arm would: the paths are checked against the robot only."
     )
 
 
