@@ -123,7 +123,8 @@ def post_calibration(request: Request) -> dict[str, Any]:
     summary="Undo the last finished calibration: the pose and the data folder's file as they were before it",
     description=(
         "The undone file is kept as base_camera.undone.json. The berries found so far are forgotten: scan again. "
-        "409 when no calibration has finished since the console started, or while the robot is busy."
+        "409 when there is nothing to undo (no run has finished since the console started, or it was undone), when "
+        "the data folder's calibration files changed since the run (nothing is moved then), or while the robot is busy."
     ),
 )
 def undo_calibration(request: Request) -> dict[str, Any]:
