@@ -37,7 +37,8 @@ from scipy.optimize import least_squares
 from perception.camera import Intrinsics, deproject, project
 from perception.detection import Detector
 from perception.localize import LocalizationConfig, localize
-from robot.collision import CollisionModel, segment_distances
+from robot.clearance import ObstacleCloud, SurfaceIndex, capsule_hits
+from robot.collision import BASE_LINKS, Capsule, CollisionModel, joint_path, segment_distances
 from robot.errors import CalibrationFailed, CalibrationStopped
 from robot.interfaces import RGBDCamera, RGBDFrame, RobotBackend
 from robot.kinematics import GRASP_FRAME, ArmKinematics, IKOptions
@@ -46,6 +47,8 @@ from robot.scan import ScanConfig
 from robot.transforms import FloatArray, axis_angle_to_matrix, invert, is_rigid, make_transform, rotation_log
 
 PAN_JOINT = "camera_pan"
+FIXED_LINKS = (*BASE_LINKS, "link_base")
+"""The robot's links that stay where they are while the arm moves."""
 BALL_RADIUS_M = 0.0125
 """The calibration ball's radius: about a cherry tomato's."""
 IK = IKOptions(restarts=4, diagnose=False)
@@ -250,6 +253,19 @@ class BaseCalibrationConfig:
     """... and the localised centre must lie within this of where the arm holds it."""
     sight_clearance_m: float = 0.01
     """The line from the camera to the ball keeps this far from the arm's links."""
+    plant_margin_m: float | None = 0.015
+    """The arm, the ball and their paths keep this far from every surface the base camera sees in the views, looked
+    at once with the arm still before it moves (None: no such check, for a space known to be clear)."""
+    plant_points: int = 3
+    """... a path runs into them when this many of those surface points lie within the margin (fewer are taken for
+    depth noise and flying pixels)."""
+    alternates: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.0, -0.03), (0.0, 0.0, -0.06), (-0.12, 0.0, -0.03), (0.12, 0.0, -0.03), (0.0, -0.12, -0.03),
+        (0.0, 0.12, -0.03), (-0.12, 0.0, -0.06), (0.12, 0.0, -0.06),
+    )  # fmt: skip
+    """Where else to hold the ball when no pose at a point will do: shifts of its image position (shares of the
+    width and height) and of its range (m), tried in turn; none nearer than ``min_range_m``."""
+    min_range_m: float = 0.2
     min_score: float = 0.3
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
 
@@ -356,6 +372,66 @@ def return_arm(
         raise
 
 
+NO_SOLUTION = "no joint solution holds the ball there with the fingers across the view"
+INTO_PLANTS = "every way there would run the arm into the leaves or fruit the camera sees"
+
+
+@dataclass(frozen=True)
+class _ViewPlan:
+    """Where the ball can be held in one view: what a pose must keep clear of, and how it is found."""
+
+    config: BaseCalibrationConfig
+    kinematics: ArmKinematics
+    collisions: CollisionModel
+    sweep: CollisionModel
+    surfaces: SurfaceIndex
+    K: Intrinsics
+    T_view: FloatArray
+    q_other: dict[str, float]
+    ball_radius_m: float
+
+    def into_plants(self, q_from: FloatArray, q_to: FloatArray) -> bool:
+        margin = self.config.plant_margin_m
+        if margin is None or len(self.surfaces) == 0:
+            return False
+        at_goal = self.surfaces.count_near(_arm_capsule_ends(self.sweep, q_to[None], self.q_other), margin)
+        if at_goal >= self.config.plant_points:  # the one pose first: cheaper than the path, and often enough
+            return True
+        hits = swept_surface_points(self.sweep, q_from, q_to, self.q_other, self.surfaces, margin)
+        return hits >= self.config.plant_points
+
+    def pose_at(
+        self, at: tuple[float, float, float], opts: IKOptions, q_now: FloatArray, why: dict[str, str]
+    ) -> FloatArray | None:
+        """A clear pose holding the ball at ``at`` (shares of the image's width and height, range), the shortest
+        motion from ``q_now`` first; None, with the reason in ``why`` ("blocked" or "plants"), when none is."""
+        config, K, T_view = self.config, self.K, self.T_view
+        if not (0.05 <= at[0] <= 0.95 and 0.05 <= at[1] <= 0.95) or at[2] < config.min_range_m:
+            return None
+        uv = np.array([[at[0] * K.width_px, at[1] * K.height_px]])
+        ray_camera = deproject(K, uv, np.array([1.0]))[0]
+        p_camera = ray_camera / np.linalg.norm(ray_camera) * at[2]
+        p_target = (T_view @ np.append(p_camera, 1.0))[:3]
+        rotations = ball_orientations(T_view[:3, :3] @ p_camera, config.rolls)
+        targets = np.array([make_transform(R, p_target) for R in rotations])
+        solved = [ik.q for ik in self.kinematics.ik_many(targets, q_now, opts) if ik.ok]
+        for q in sorted(solved, key=lambda q: float(np.max(np.abs(q - q_now)))):
+            if not self.collisions.check_path(q_now, q, self.q_other).free:
+                why.setdefault("blocked", "every path there would bring the arm against itself or the base")
+                continue
+            if not _sight_clear(
+                self.collisions, q, self.q_other, T_view[:3, 3], p_target, self.ball_radius_m,
+                config.sight_clearance_m,
+            ):  # fmt: skip
+                why.setdefault("blocked", "the arm would hide the ball from the camera")
+                continue
+            if self.into_plants(q_now, q):
+                why["plants"] = INTO_PLANTS
+                continue
+            return q
+        return None
+
+
 def collect_observations(
     backend: RobotBackend,
     detector: Detector,
@@ -366,15 +442,19 @@ def collect_observations(
 ) -> list[PoseReport]:
     """Move the ball (already between the fingers) through the configured points, one view after another, and
     see it with the base camera each time; the arm returns to where it started. Each motion is a joint-space
-    path kept clear of the robot itself; nothing here knows about the plants, so clear the space in front.
+    path kept clear of the robot itself and, unless ``config.plant_margin_m`` is None, of the surfaces the base
+    camera saw in the views before the arm moved (``look_around``): a point whose every pose would run into them
+    is moved (``config.alternates``). What no view shows, the check cannot keep the arm from.
     ``should_stop`` is asked between poses and while anything moves: once it says yes, the arm halts where it is
     and ``CalibrationStopped`` is raised (as a fault or Ctrl-C leaves it, it does not return)."""
     model = RobotModel.from_urdf()
     kinematics = ArmKinematics(model, tool_frame=GRASP_FRAME)
     collisions = CollisionModel.from_urdf(model)
+    sweep = _with_ball(collisions, ball_radius_m)
     arm, pan_tilt, camera, clock = backend.arm, backend.pan_tilt, backend.base_camera, backend.clock
     q_start = arm.joint_state().positions_rad.copy()
     q_now = q_start.copy()
+    visited = [q_start]
     reports: list[PoseReport] = []
 
     def check_stop() -> None:
@@ -388,6 +468,9 @@ def collect_observations(
         wait(arm.is_moving, "arm")
 
     try:
+        surfaces = SurfaceIndex(np.zeros((0, 3)))
+        if config.plant_margin_m is not None:
+            surfaces = SurfaceIndex(look_around(backend, config, sweep, q_start, should_stop))
         for v, (pan, tilt) in enumerate(config.views_rad):
             check_stop()
             pan_tilt.move_to(pan, tilt)
@@ -397,48 +480,133 @@ def collect_observations(
             q_other = {PAN_JOINT: reported_pan, "camera_tilt": reported_tilt}
             first = camera.capture()
             K, T_view = first.intrinsics, first.T_base_camera
+
+            plan = _ViewPlan(config, kinematics, collisions, sweep, surfaces, K, T_view, q_other, ball_radius_m)
             for i, (fu, fv, range_m) in enumerate(config.image_points):
                 check_stop()
-                uv = np.array([[fu * K.width_px, fv * K.height_px]])
-                ray_camera = deproject(K, uv, np.array([1.0]))[0]
-                p_camera = ray_camera / np.linalg.norm(ray_camera) * range_m
-                p_target = (T_view @ np.append(p_camera, 1.0))[:3]
-                ray_base = T_view[:3, :3] @ p_camera
-                chosen, why = None, "no joint solution holds the ball there with the fingers across the view"
-                rotations = ball_orientations(ray_base, config.rolls)
-                targets = np.array([make_transform(R, p_target) for R in rotations])
+                state: dict[str, str] = {}
                 # From where the arm is first; the random restarts (most of the solving time, spent on the turns
-                # that cannot be reached from here) only when none of those will do.
-                for opts in (IK_FROM_HERE, IK):
-                    solved = [ik.q for ik in kinematics.ik_many(targets, q_now, opts) if ik.ok]
-                    for q in sorted(solved, key=lambda q: float(np.max(np.abs(q - q_now)))):  # shortest motion first
-                        if not collisions.check_path(q_now, q, q_other).free:
-                            why = "every path there would bring the arm against itself or the base"
-                            continue
-                        if not _sight_clear(
-                            collisions, q, q_other, T_view[:3, 3], p_target, ball_radius_m, config.sight_clearance_m
-                        ):
-                            why = "the arm would hide the ball from the camera"
-                            continue
-                        chosen = q
-                        break
-                    if chosen is not None:
-                        break
+                # that cannot be reached from here) only when none of those will do. Elsewhere only when the
+                # plants are in the way: the nearest alternates first, again from here before the restarts.
+                here = (fu, fv, range_m)
+                chosen = plan.pose_at(here, IK_FROM_HERE, q_now, state)
+                if chosen is None:
+                    chosen = plan.pose_at(here, IK, q_now, state)
+                if chosen is None and "plants" in state:
+                    elsewhere = [(fu + du, fv + dv, range_m + dr) for du, dv, dr in config.alternates]
+                    for opts in (IK_FROM_HERE, IK):
+                        for at in elsewhere:
+                            chosen = plan.pose_at(at, opts, q_now, state)
+                            if chosen is not None:
+                                break
+                        if chosen is not None:
+                            break
+                why = state.get("plants") or state.get("blocked") or NO_SOLUTION
                 if chosen is None:
                     report = PoseReport(v, i, None, why)
                 else:
                     move_arm(chosen)
                     q_now = arm.joint_state().positions_rad.copy()
+                    visited.append(q_now)
                     clock.sleep(config.settle_s)
                     report = _observe(camera.capture(), detector, kinematics.fk(q_now), config, v, i)
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)
-        return_arm(backend, q_start, config, should_stop, collisions)
+        if len(surfaces) == 0 or config.plant_margin_m is None:
+            return_arm(backend, q_start, config, should_stop, collisions)
+        else:
+            _retrace(backend, visited, config, collisions, sweep, surfaces, should_stop)
     except BaseException:  # a fault, a timeout, a stop, Ctrl-C: the arm stays where it halted
         arm.stop()
         raise
     return reports
+
+
+def _retrace(
+    backend: RobotBackend,
+    visited: list[FloatArray],
+    config: BaseCalibrationConfig,
+    collisions: CollisionModel,
+    sweep: CollisionModel,
+    surfaces: SurfaceIndex,
+    should_stop: Callable[[], bool],
+) -> None:
+    """Back to the first of the ``visited`` poses (where the calibration began) by the way the arm came, each move
+    to the earliest visited pose whose path is clear of the robot itself and of the surfaces; the step back to the
+    pose before is the way the arm came, kept clear of them on the way out."""
+    pan, tilt = backend.pan_tilt.angles()
+    q_other = {PAN_JOINT: pan, "camera_tilt": tilt}
+    margin = float(config.plant_margin_m or 0.0)
+    k = len(visited) - 1
+    while k > 0:
+        _check_stop(should_stop)
+        for j in range(k):
+            if j < k - 1 and swept_surface_points(sweep, visited[k], visited[j], q_other, surfaces, margin) >= (
+                config.plant_points
+            ):
+                continue
+            if collisions.check_path(visited[k], visited[j], q_other).free:
+                break
+        else:
+            raise CalibrationFailed("no way back to the calibration's starting pose is clear of the robot itself")
+        backend.arm.move_to_joints(visited[j], config.speed_scale)
+        _wait(backend, backend.arm.is_moving, "arm", config, should_stop)
+        k = j
+
+
+def _with_ball(collisions: CollisionModel, ball_radius_m: float) -> CollisionModel:
+    """The robot's collision model with the ball between the fingers as one more (round) capsule."""
+    T = collisions.model.relative({}, "gripper_base", GRASP_FRAME)
+    ball = Capsule("gripper_base", T[:3, 3].copy(), T[:3, 3].copy(), ball_radius_m)
+    return CollisionModel(collisions.model, [*collisions.capsules, ball], [], collisions.margin_m)
+
+
+def _arm_capsule_ends(
+    sweep: CollisionModel, Q: FloatArray, q_other: dict[str, float]
+) -> list[tuple[FloatArray, FloatArray, float]]:
+    return [(a, b, c.radius_m) for c, a, b in sweep.capsule_ends_many(Q, q_other) if c.link not in FIXED_LINKS]
+
+
+def swept_surface_points(
+    sweep: CollisionModel,
+    q_from: FloatArray,
+    q_to: FloatArray,
+    q_other: dict[str, float],
+    surfaces: SurfaceIndex,
+    margin_m: float,
+    step_rad: float = 0.05,
+) -> int:
+    """How many of the surface points (base frame) the arm and the ball come within ``margin_m`` of on the
+    straight joint path from ``q_from`` to ``q_to`` (sampled every ``step_rad``, as the self-collision check)."""
+    return surfaces.count_near(_arm_capsule_ends(sweep, joint_path(q_from, q_to, step_rad), q_other), margin_m)
+
+
+def look_around(
+    backend: RobotBackend,
+    config: BaseCalibrationConfig,
+    sweep: CollisionModel,
+    q_arm: FloatArray,
+    should_stop: Callable[[], bool] = lambda: False,
+    self_margin_m: float = 0.02,
+    voxel_m: float = 0.005,
+) -> FloatArray:
+    """The surfaces in the calibration's views, seen with the arm still: each view's depth as points in the base
+    frame, merged on a ``voxel_m`` grid, less those within ``self_margin_m`` of the arm and the ball where they
+    are (the robot's own pixels). The views are looked at last to first, so the pan-tilt unit ends at the first."""
+    cloud = ObstacleCloud(voxel_m)
+    for pan, tilt in reversed(config.views_rad):
+        _check_stop(should_stop)
+        backend.pan_tilt.move_to(pan, tilt)
+        _wait(backend, backend.pan_tilt.is_moving, "pan-tilt unit", config, should_stop)
+        backend.clock.sleep(config.settle_s)
+        cloud.add_frame(backend.base_camera.capture(), despeckle=True)
+    reported_pan, reported_tilt = backend.pan_tilt.angles()
+    ends = _arm_capsule_ends(
+        sweep, np.asarray(q_arm, float)[None], {PAN_JOINT: reported_pan, "camera_tilt": reported_tilt}
+    )
+    points = cloud.points_m
+    return points[~capsule_hits(points, ends, self_margin_m)]
 
 
 def _observe(
@@ -481,10 +649,13 @@ def calibrate_base_camera(
     reports = collect_observations(backend, detector, config, on_pose, should_stop)
     observations = [r.observation for r in reports if r.observation is not None]
     if len(observations) < 6:
-        detail = "; ".join(f"{n} x {why}" for why, n in skipped_reasons(reports).items())
+        reasons = skipped_reasons(reports)
+        detail = "; ".join(f"{n} x {why}" for why, n in reasons.items())
+        hint = "Is it between the fingers, red, and in the base camera's view?"
+        if reasons[INTO_PLANTS] * 2 >= len(reports) - len(observations):
+            hint = "The plants in front of the camera are in the way: turn the robot to face open space."
         raise CalibrationFailed(
-            f"the ball was seen at {len(observations)} of {len(reports)} poses, need at least 6 ({detail}). "
-            "Is it between the fingers, red, and in the base camera's view?"
+            f"the ball was seen at {len(observations)} of {len(reports)} poses, need at least 6 ({detail}). {hint}"
         )
     calibration, _ = fit_base_camera(observations)
     return calibration, reports

@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from perception.camera import depth_to_points
 from robot.collision import CollisionModel
@@ -54,9 +56,27 @@ def voxel_downsample(points_m: FloatArray, voxel_m: float) -> FloatArray:
     return points_m[np.sort(first)]
 
 
-def frame_points(frame: RGBDFrame, stride: int = 2, max_depth_m: float = 1.2) -> FloatArray:
-    """The frame's valid depth pixels as points in the base frame (every ``stride``-th pixel)."""
-    p_cam, valid = depth_to_points(frame.intrinsics, frame.depth_m, stride)
+def despeckled(depth_m: NDArray[np.floating], tolerance_m: float = 0.01, min_neighbours: int = 2) -> FloatArray:
+    """The depth image with its specks taken out (set to 0, no depth): pixels with fewer than ``min_neighbours``
+    of their eight neighbours within ``tolerance_m`` of their own depth. A stereo camera's outliers come one or
+    two pixels at a time and read anywhere in front of the surface; a surface has its neighbours."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    padded = np.pad(d, 1)
+    h, w = d.shape
+    agree = np.zeros(d.shape, np.int8)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                n = padded[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+                agree += (n > 0) & (np.abs(n - d) <= tolerance_m)
+    return np.where((d > 0) & (agree >= min_neighbours), d, 0.0)
+
+
+def frame_points(frame: RGBDFrame, stride: int = 2, max_depth_m: float = 1.2, despeckle: bool = False) -> FloatArray:
+    """The frame's valid depth pixels as points in the base frame (every ``stride``-th pixel); ``despeckle``:
+    without the depth's specks first (``despeckled``)."""
+    depth = despeckled(frame.depth_m) if despeckle else frame.depth_m
+    p_cam, valid = depth_to_points(frame.intrinsics, depth, stride)
     p_cam = p_cam[valid & (p_cam[:, 2] < max_depth_m)]
     T = frame.T_base_camera
     return p_cam @ T[:3, :3].T + T[:3, 3]
@@ -69,8 +89,8 @@ class ObstacleCloud:
     voxel_m: float = 0.005
     points_m: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
 
-    def add_frame(self, frame: RGBDFrame) -> None:
-        merged = np.concatenate([self.points_m, frame_points(frame)])
+    def add_frame(self, frame: RGBDFrame, despeckle: bool = False) -> None:
+        merged = np.concatenate([self.points_m, frame_points(frame, despeckle=despeckle)])
         self.points_m = voxel_downsample(merged, self.voxel_m)
 
     def clear(self) -> None:
@@ -111,3 +131,63 @@ def corridor_hits(
         for c in capsules:
             hit |= _points_to_segment(local, c.a_tip_m, c.b_tip_m) <= c.radius_m
     return int(hit.sum())
+
+
+def capsule_hits(
+    points_m: FloatArray, ends: list[tuple[FloatArray, FloatArray, float]], margin_m: float
+) -> NDArray[np.bool_]:
+    """Which of the points lie within ``margin_m`` of any capsule of ``ends``: (a, b, radius), each end (N, 3) for
+    the capsule's N poses along a motion (or (3,) for one), so the points a moving arm sweeps through. The cloud is
+    cut to the capsules' bounding box first, as a motion touches few of a scene's points."""
+    pts = np.asarray(points_m, float).reshape(-1, 3)
+    hit = np.zeros(len(pts), bool)
+    if len(pts) == 0 or not ends:
+        return hit
+    segments = [(np.atleast_2d(a), np.atleast_2d(b), r + margin_m) for a, b, r in ends]
+    low = np.min([np.minimum(a, b).min(axis=0) - r for a, b, r in segments], axis=0)
+    high = np.max([np.maximum(a, b).max(axis=0) + r for a, b, r in segments], axis=0)
+    near = np.flatnonzero(np.all((pts >= low) & (pts <= high), axis=1))
+    if len(near) == 0:
+        return hit
+    sub = pts[near]
+    found = np.zeros(len(sub), bool)
+    for a, b, r in segments:
+        for k in range(len(a)):
+            box_low, box_high = np.minimum(a[k], b[k]) - r, np.maximum(a[k], b[k]) + r
+            rows = np.flatnonzero(~found & np.all((sub >= box_low) & (sub <= box_high), axis=1))
+            if len(rows):
+                found[rows[_points_to_segment(sub[rows], a[k], b[k]) <= r]] = True
+    hit[near[found]] = True
+    return hit
+
+
+class SurfaceIndex:
+    """Surface points (base frame) in a k-d tree, for asking how many of them a moving arm comes near: each capsule
+    at each pose of a motion is covered by spheres along its axis (half its radius apart, each a few per cent
+    larger than the capsule, so a little more than the capsule is counted) and the tree counts the points in them."""
+
+    def __init__(self, points_m: FloatArray) -> None:
+        self.points_m = np.asarray(points_m, float).reshape(-1, 3)
+        self._tree = cKDTree(self.points_m) if len(self.points_m) else None
+
+    def __len__(self) -> int:
+        return len(self.points_m)
+
+    def count_near(self, ends: list[tuple[FloatArray, FloatArray, float]], margin_m: float) -> int:
+        """How many of the points lie within ``margin_m`` of any capsule of ``ends`` ((a, b, radius), each end
+        (N, 3) for N poses, as ``capsule_hits`` takes them), counted once each."""
+        if self._tree is None or not ends:
+            return 0
+        centres, radii = [], []
+        for a, b, r in ends:
+            a2, b2 = np.atleast_2d(a), np.atleast_2d(b)
+            reach = r + margin_m
+            step = reach / 2.0
+            n = max(2, int(np.ceil(float(np.max(np.linalg.norm(b2 - a2, axis=1))) / step)) + 1)
+            s = np.linspace(0.0, 1.0, n)
+            centres.append((a2[:, None, :] + (b2 - a2)[:, None, :] * s[None, :, None]).reshape(-1, 3))
+            gap = float(np.max(np.linalg.norm(b2 - a2, axis=1))) / (n - 1)
+            radii.append(np.full(len(centres[-1]), float(np.hypot(reach, gap / 2.0))))
+        found = self._tree.query_ball_point(np.concatenate(centres), np.concatenate(radii))
+        hit = [k for row in found for k in row]
+        return len(set(hit))

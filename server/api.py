@@ -107,11 +107,13 @@ def get_calibration(request: Request) -> dict[str, Any]:
     summary="Calibrate the base camera with a red ball between the fingers (answers at once; poll GET or the events)",
     description=(
         "On the real robot, put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers first, "
-        "and clear the space in front of the base camera: the arm's paths are checked against the robot itself only. "
-        "The simulator places the ball itself. The arm holds the ball at up to 30 poses across the scan's views and "
-        "comes back; on success every later base frame carries the corrected pose, the file is written to the data "
-        "folder (a restart on the same robot applies it again), and the berries found so far are "
-        "forgotten: scan again. POST /api/stop halts it where the arm is; POST /api/retreat then brings it back."
+        "and face the robot to open space: the arm's paths are kept clear of the robot and of what the base camera "
+        "sees, not of what it cannot. The simulator places the ball itself and takes the plants away while the "
+        "calibration runs. The camera first looks at the scan's views with the arm still; the arm then holds the "
+        "ball at up to 30 poses across them and comes back the way it went; on success every later base frame "
+        "carries the corrected pose, the file is written to the data folder (a restart on the same robot applies "
+        "it again), and the berries found so far are forgotten: scan again. POST /api/stop halts it where the arm "
+        "is; POST /api/retreat then brings it back."
     ),
 )
 def post_calibration(request: Request) -> dict[str, Any]:

@@ -79,14 +79,15 @@ def instructions(real_robot: bool, poses: int) -> str:
     if real_robot:
         return (
             "Put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers; they close on it. "
-            f"The arm then moves it through up to {poses} poses in front of the base camera, checked only against "
-            "the robot itself, and comes back to where it started, where the fingers open. Is the space in front "
-            "clear?"
+            "The base camera first looks at its views with the arm still. The arm then moves the ball through up to "
+            f"{poses} poses in front of the camera, by paths clear of the robot and of the leaves and fruit the "
+            "camera saw, and comes back to where it started, where the fingers open. What the camera cannot see, "
+            "the arm cannot avoid: is the robot facing open space?"
         )
     return (
-        "The simulator puts a red ball between the fingers. The arm moves it through up to "
-        f"{poses} poses in front of the base camera and comes back to where it started. In front of the row it "
-        "pushes through leaves and can touch fruit, as a real arm would: the paths are checked against the robot only."
+        "The simulator puts a red ball between the fingers and takes the plants away while the calibration runs, "
+        "as if the robot faced open space, as a real one should; the row comes back as it was. The arm moves the "
+        f"ball through up to {poses} poses in front of the base camera and comes back to where it started."
     )
 
 
@@ -178,16 +179,18 @@ def calibrate_on(
     config: BaseCalibrationConfig,
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
+    open_space: bool = True,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """The calibration on any backend (the command's and the console's). A simulator puts the ball between the
-    fingers itself (``sim.calibration.calibrate_with_ball``). On the real robot the fingers close on the ball the
+    fingers itself (``sim.calibration.calibrate_with_ball``) and, with ``open_space``, takes the plants away
+    while it runs. On the real robot the fingers close on the ball the
     operator put there, and open again once the arm is back where it started (over the bin, where a harvest lets
     go of its berries), also when too few views end it; a stop or a fault leaves them closed where the arm halted."""
     from robot.base_calibration import calibrate_base_camera
     from sim.calibration import calibrate_with_ball
 
     if simulator is not None:
-        return calibrate_with_ball(robot, simulator, detector, config, on_pose, should_stop)
+        return calibrate_with_ball(robot, simulator, detector, config, on_pose, should_stop, open_space)
     q_start = robot.arm.joint_state().positions_rad.copy()
     robot.arm.close_gripper()
     robot.clock.sleep(GRIP_S)
@@ -217,12 +220,23 @@ def base_camera(
         typer.Option(help="Where to write the calibration (JSON); a file it replaces is kept as NAME.previous.json."),
     ] = Path("data/base_camera.json"),
     yes: Annotated[bool, typer.Option("--yes", help="On the real robot: do not ask before the arm moves.")] = False,
+    keep_plants: Annotated[
+        bool,
+        typer.Option(
+            "--keep-plants",
+            help="With a simulator: calibrate in front of the row as it stands. Without it the simulator takes the "
+            "plants away while the calibration runs, as if the robot faced open space, as the real one should.",
+        ),
+    ] = False,
 ) -> None:
     """Calibrate the base camera's pose with a red ball (about 25 mm, or a ripe cherry tomato) between the fingers.
-    The arm holds it at up to 30 poses across the scan's six views, 26-32 cm in front of the camera; the detector and
-    the localiser find it, and a least-squares fit corrects the pan encoder's zero and the camera's mount. Clear the
-    space in front first: the paths are checked against the robot itself only. The simulator holds the ball itself
-    and reports, from its truth, how far the camera's pose was off before and after. A console on the same robot
+    The camera first looks at the scan's six views with the arm still; the arm then holds the ball at up to 30 poses
+    across them, 20-32 cm in front of the camera, by paths clear of the robot itself and of every surface the camera
+    saw (a pose that would run into leaves or fruit is moved nearer or aside, or skipped), and comes back the way it
+    came. The detector and the localiser find the ball, and a least-squares fit corrects the pan encoder's zero and
+    the camera's mount. What the camera cannot see the check cannot keep the arm from: face open space. The simulator
+    holds the ball itself, takes the plants away while it runs (--keep-plants: not), and reports, from its truth, how
+    far the camera's pose was off before and after. A console on the same robot
     whose data folder holds OUT as base_camera.json starts with it (the default: data/); otherwise `detect2grasp
     serve --base-calibration OUT`."""
     from tqdm import tqdm
@@ -263,7 +277,7 @@ def base_camera(
                 bar.set_postfix(seen=seen)
                 bar.update(1)
 
-            calibration, reports = calibrate_on(robot, sim, detector, config, advance)
+            calibration, reports = calibrate_on(robot, sim, detector, config, advance, open_space=not keep_plants)
         calibration = stamped(calibration, made_for)
         replaced = save_keeping_previous(calibration, out)
         d = calibration.as_dict()

@@ -32,6 +32,11 @@ class Simulator(Protocol):
 
     def drop_ball(self) -> None: ...
 
+    def hide_plants(self) -> None:
+        """Take the plants out of the scene, as if the robot faced open space (``SimWorld.hide_plants``)."""
+
+    def show_plants(self) -> None: ...
+
     def T_base_camera_true(self) -> np.ndarray:
         """Where the base camera really is (what judges a calibration)."""
 

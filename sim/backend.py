@@ -221,6 +221,13 @@ class GroundTruth:
     def drop_ball(self) -> None:
         self.world.drop_ball()
 
+    def hide_plants(self) -> None:
+        """As if the robot faced open space (``SimWorld.hide_plants``)."""
+        self.world.hide_plants()
+
+    def show_plants(self) -> None:
+        self.world.show_plants()
+
     def T_base_camera_true(self) -> FloatArray:
         """Where the base camera really is now, to judge a calibration by."""
         return self.world.T_base_camera_true()

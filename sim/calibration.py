@@ -36,6 +36,10 @@ class BallHolder(Protocol):
 
     def drop_ball(self) -> None: ...
 
+    def hide_plants(self) -> None: ...
+
+    def show_plants(self) -> None: ...
+
 
 def calibrate_with_ball(
     backend: RobotBackend,
@@ -44,14 +48,21 @@ def calibrate_with_ball(
     config: BaseCalibrationConfig | None = None,
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
+    open_space: bool = True,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """``calibrate_base_camera`` (default poses unless ``config``) with the ball between the fingers while it runs,
-    and gone afterwards."""
+    and gone afterwards. ``open_space``: the plants are out of the scene meanwhile (``SimWorld.hide_plants``), as
+    if the robot faced open space, as the real one should for its calibration; the row comes back as it was.
+    Without it the arm works in front of the row, clear of what the base camera sees (``plant_margin_m``)."""
     holder.hold_ball()
+    if open_space:
+        holder.hide_plants()
     try:
         return calibrate_base_camera(backend, detector, config or BaseCalibrationConfig(), on_pose, should_stop)
     finally:
         holder.drop_ball()
+        if open_space:
+            holder.show_plants()
 
 
 def judge_points(K: Intrinsics, range_m: float = JUDGE_RANGE_M) -> FloatArray:

@@ -211,6 +211,12 @@ class SimProcess:
     def drop_ball(self) -> None:
         self.call("world", "drop_ball")
 
+    def hide_plants(self) -> None:
+        self.call("world", "hide_plants")
+
+    def show_plants(self) -> None:
+        self.call("world", "show_plants")
+
     def T_base_camera_true(self) -> np.ndarray:
         return self.call("world", "T_base_camera_true")
 

@@ -162,6 +162,8 @@ class SimWorld:
         """The plucked berry the closed fingers carry: its body and its pose in the gripper_base frame."""
         self.ball: tuple[int, FloatArray] | None = None
         """A calibration ball between the fingers (``hold_ball``): its body and its pose in the gripper_base frame."""
+        self._hidden_plants: list[tuple[int, list[tuple[int, list[float]]]]] | None = None
+        """While ``hide_plants`` holds: each plant body and its shapes' colours."""
         self.on_fingers_closed: Callable[[], None] | None = None
         """Called once each time the fingers finish closing (the backend decides there whether they pluck)."""
         self._fingers_were_closed = False
@@ -425,6 +427,41 @@ class SimWorld:
         if self.ball is not None:
             pb.removeBody(self.ball[0], physicsClientId=self.client)
             self.ball = None
+
+    def hide_plants(self) -> None:
+        """Take the plants out of the scene, as if the robot stood facing open space: every stem, leaf and berry is
+        drawn transparent (so neither camera sees it, depth included) and the robot touches none of them. For the
+        base camera's calibration, which is done facing away from the row; ``show_plants`` puts them back as they
+        were (they do not move meanwhile: the leaves hang from their stems and nothing pushes them)."""
+        if self._hidden_plants is not None:
+            return
+        c = self.client
+        hidden = []
+        robot_links = range(-1, pb.getNumJoints(self.robot, physicsClientId=c))
+        for body in self.truth.kinds:
+            colours = [(shape[1], list(shape[7])) for shape in pb.getVisualShapeData(body, physicsClientId=c)]
+            for link, rgba in colours:
+                pb.changeVisualShape(body, link, rgbaColor=[*rgba[:3], 0.0], physicsClientId=c)
+            # (A body's collision group and mask, changed once it is in the world, do not stop its contacts.)
+            for link in robot_links:
+                pb.setCollisionFilterPair(self.robot, body, link, -1, 0, physicsClientId=c)
+            hidden.append((body, colours))
+        self._hidden_plants = hidden
+        self._at_rest = False
+
+    def show_plants(self) -> None:
+        """Undo ``hide_plants``."""
+        if self._hidden_plants is None:
+            return
+        c = self.client
+        robot_links = range(-1, pb.getNumJoints(self.robot, physicsClientId=c))
+        for body, colours in self._hidden_plants:
+            for link, rgba in colours:
+                pb.changeVisualShape(body, link, rgbaColor=rgba, physicsClientId=c)
+            for link in robot_links:
+                pb.setCollisionFilterPair(self.robot, body, link, -1, 1, physicsClientId=c)
+        self._hidden_plants = None
+        self._at_rest = False
 
     def _carry_held(self) -> None:
         for carried in (self.held, self.ball):

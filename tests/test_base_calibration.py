@@ -11,20 +11,24 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pybullet as pb
 import pytest
 from typer.testing import CliRunner
 
 from perception.camera import Intrinsics, deproject
 from perception.learned import LearnedDetector
 from robot.base_calibration import (
+    INTO_PLANTS,
     BallObservation,
     BaseCalibrationConfig,
     BaseCameraCalibration,
     CalibratedBaseCamera,
     ball_orientations,
     calibrate_base_camera,
+    collect_observations,
     fit_base_camera,
     pan_rotation,
+    skipped_reasons,
 )
 from robot.errors import CalibrationFailed
 from robot.model import RobotModel
@@ -143,11 +147,13 @@ def test_a_calibration_file_round_trips_and_a_bad_one_names_itself(tmp_path: Pat
 @pytest.mark.slow
 def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> None:
     """Seed 1's world has its pan-tilt and mount errors; four of the scan's views, three ball positions each. The
-    ball sits 6 mm nearer the fingertips than the grasp centre, as a hand might put it."""
+    ball sits 6 mm nearer the fingertips than the grasp centre, as a hand might put it. The robot faces open space
+    (the plants are out of the scene), as the calibration should be run."""
     backend, world = make_sim_backend("base", 1)
     truth = GroundTruth(world)
     try:
         truth.hold_ball(offset_m=(0.0, 0.0, 0.006))
+        truth.hide_plants()
         q_start = backend.arm.joint_state().positions_rad.copy()
         config = BaseCalibrationConfig(
             views_rad=((0.0, 0.30), (0.45, 0.30), (0.45, -0.15), (0.0, -0.15)),
@@ -176,6 +182,61 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         world.close()
 
 
+def _plant_contacts(world: Any, since_s: float) -> set[tuple[str, str]]:
+    """The plant parts the robot reached into by more than 2 mm since ``since_s``: (kind, object)."""
+    return {
+        (c.kind, c.object_id)
+        for c in world.contacts
+        if c.time_s >= since_s and c.kind not in ("ground", "other") and c.penetration_m > 0.002
+    }
+
+
+@pytest.mark.slow
+def test_in_front_of_the_row_the_arm_keeps_off_the_leaves_and_fruit_the_camera_saw() -> None:
+    """Seed 2's row, two views: without the check the arm reaches into berries, leaves and a peduncle; with it the
+    camera looks first, the poses it would take there are moved or skipped for the plants, the arm comes back the
+    way it went, and it touches nothing. Then the same views with the plants taken away (as if facing open space):
+    nothing is in the way and the row comes back as it was."""
+    views = ((0.0, 0.30), (0.45, 0.30))
+    touched = {}
+    for margin in (None, BaseCalibrationConfig().plant_margin_m):
+        backend, world = make_sim_backend("base", 2)
+        truth = GroundTruth(world)
+        try:
+            truth.hold_ball()
+            q_start = backend.arm.joint_state().positions_rad.copy()
+            t0 = world.time_s
+            reports = collect_observations(
+                backend, LearnedDetector(), BaseCalibrationConfig(views_rad=views, plant_margin_m=margin)
+            )
+            touched[margin] = _plant_contacts(world, t0)
+            skipped = skipped_reasons(reports)
+            assert np.allclose(backend.arm.joint_state().positions_rad, q_start, atol=1e-3)
+            if margin is None:
+                assert {kind for kind, _ in touched[margin]} >= {"berry", "leaf"}, touched[margin]
+                assert INTO_PLANTS not in skipped
+                continue
+            assert touched[margin] == set(), touched[margin]
+            assert skipped[INTO_PLANTS] >= 1, skipped
+            assert sum(r.observation is not None for r in reports) >= 5
+
+            colours = [pb.getVisualShapeData(b, physicsClientId=world.client)[0][7] for b in world.truth.kinds]
+            truth.hide_plants()
+            t1 = world.time_s
+            reports = collect_observations(backend, LearnedDetector(), BaseCalibrationConfig(views_rad=views))
+            assert _plant_contacts(world, t1) == set()
+            assert INTO_PLANTS not in skipped_reasons(reports)
+            truth.show_plants()
+            assert [pb.getVisualShapeData(b, physicsClientId=world.client)[0][7] for b in world.truth.kinds] == colours
+            t2 = world.time_s  # and the robot touches them again
+            collect_observations(
+                backend, LearnedDetector(), BaseCalibrationConfig(views_rad=views, plant_margin_m=None)
+            )
+            assert _plant_contacts(world, t2) == touched[None]
+        finally:
+            world.close()
+
+
 @dataclass
 class _GripperLog:
     """The simulated arm, noting where the arm was at each command to the fingers."""
@@ -198,16 +259,15 @@ class _GripperLog:
 @pytest.mark.slow
 def test_without_a_ball_the_calibration_fails_and_says_what_it_saw() -> None:
     """As on the real robot (no simulator to hold the ball): the fingers close before the arm moves and open once it
-    is back, also when the calibration fails."""
+    is back, also when the calibration fails. The robot faces open space (the plants are out of the scene)."""
     backend, world = make_sim_backend("base", 1)
     try:
+        world.hide_plants()
         arm = _GripperLog(backend.arm)
         robot = replace(backend, arm=arm)
         q_start = backend.arm.joint_state().positions_rad.copy()
         config = BaseCalibrationConfig(views_rad=((0.0, 0.30),), image_points=BaseCalibrationConfig().image_points[:3])
-        # At one pose a real berry beside the closed fingers passes for the ball (with the ball there, the fit drops
-        # views more than 8 mm, or three times the median, off).
-        with pytest.raises(CalibrationFailed, match=r"the ball was seen at [01] of 3 poses.*between the fingers"):
+        with pytest.raises(CalibrationFailed, match=r"the ball was seen at 0 of 3 poses.*between the fingers"):
             calibrate_on(robot, None, LearnedDetector(), config)
         assert [what for what, _ in arm.calls] == ["close", "open"]
         for _, q in arm.calls:
@@ -274,6 +334,7 @@ def test_an_arm_fault_stops_the_calibration_where_the_arm_halted() -> None:
     try:
         faulty = replace(backend, arm=_FaultAfter(backend.arm, moves=1))
         world.hold_ball()
+        world.hide_plants()
         q_start = backend.arm.joint_state().positions_rad.copy()
         config = BaseCalibrationConfig(views_rad=((0.0, 0.30),), image_points=BaseCalibrationConfig().image_points[:3])
         with pytest.raises(CalibrationFailed, match="arm fault: C22"):

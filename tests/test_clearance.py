@@ -9,7 +9,16 @@ from hypothesis import strategies as st
 
 from perception.camera import Intrinsics
 from robot.calibration import load as load_calibration
-from robot.clearance import ObstacleCloud, corridor_hits, frame_points, hand_capsules, voxel_downsample
+from robot.clearance import (
+    ObstacleCloud,
+    SurfaceIndex,
+    capsule_hits,
+    corridor_hits,
+    despeckled,
+    frame_points,
+    hand_capsules,
+    voxel_downsample,
+)
 from robot.collision import CollisionModel
 from robot.interfaces import RGBDFrame
 from robot.kinematics import ArmKinematics
@@ -122,3 +131,34 @@ def test_standoff_waypoint_lies_behind_the_initial_pose_on_the_approach_line(kin
     np.testing.assert_allclose(T_standoff[:3, 3], plan.T_base_tip[:3, 3] - 0.08 * axis, atol=2e-3)
     np.testing.assert_allclose(T_standoff[:3, 2], axis, atol=1e-2)
     assert np.max(np.abs(plan.q_standoff_rad - plan.q_rad)) < 0.6  # the same IK branch: a short motion in
+
+
+def test_despeckling_drops_lone_pixels_and_keeps_surfaces_and_thin_stems() -> None:
+    depth = np.zeros((40, 60))
+    depth[5:25, 5:25] = 0.40  # a leaf
+    depth[:, 40] = 0.35  # a stem one pixel wide, seen end to end
+    depth[30, 10] = 0.12  # two specks in front of nothing
+    depth[10, 50] = 0.20
+    depth[15, 15] = 0.25  # and one in front of the leaf
+    out = despeckled(depth)
+    assert out[30, 10] == out[10, 50] == out[15, 15] == 0.0
+    assert np.all(out[5:25, 5:25][depth[5:25, 5:25] == 0.40] == 0.40)
+    assert np.all(out[1:-1, 40] == 0.35)
+    assert out.shape == depth.shape
+
+
+@given(st.integers(0, 2**31 - 1))
+@settings(max_examples=25, deadline=None)
+def test_the_index_counts_every_point_a_capsule_covers_and_little_beyond(seed: int) -> None:
+    """Against the exact count (``capsule_hits``): never fewer, and none further than a few per cent of the reach."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.3, 0.3, (3000, 3))
+    n = int(rng.integers(1, 6))  # poses along a motion
+    a, b = rng.uniform(-0.2, 0.2, (n, 3)), rng.uniform(-0.2, 0.2, (n, 3))
+    r, margin = float(rng.uniform(0.01, 0.05)), 0.015
+    ends = [(a, b, r)]
+    exact = capsule_hits(points, ends, margin)
+    assert SurfaceIndex(points).count_near(ends, margin) >= exact.sum()
+    wider = capsule_hits(points, [(a, b, (r + margin) * 1.04 - margin)], margin)
+    assert SurfaceIndex(points).count_near(ends, margin) <= wider.sum()
+    assert SurfaceIndex(np.zeros((0, 3))).count_near(ends, margin) == 0
