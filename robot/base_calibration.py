@@ -18,6 +18,10 @@ is a full rigid transform in the camera frame (the mount, and the tilt encoder's
 fixed to the camera and so cannot be told apart from it). The pan offset is only seen from more than one tilt: the
 views span two.
 
+The arm works in front of the base camera, where a row's leaves and fruit may be. Before it moves, the camera looks
+at every view (``look_around``); each pose and path then keeps the arm and the ball clear of the surfaces seen, and
+goes elsewhere or is skipped when it cannot. What the camera does not see stays unchecked: face open space.
+
 Geometry and fitting are pure functions; ``collect_observations`` drives a ``RobotBackend``. ``CalibrationFailed``
 (robot/errors.py) says why too few views were usable.
 """
@@ -240,8 +244,8 @@ class BaseCalibrationConfig:
     )  # fmt: skip
     """Where the ball goes in each view: image position (shares of the width and height) and range (m). Nearer
     than the stems (about 43 cm from the camera) and within the localiser's range, but among the leaves and fruit in
-    front of a row, which the arm then touches (the README's "Base camera calibration"): calibrate facing open
-    space."""
+    front of a row: ``plant_margin_m`` keeps the arm off what the camera sees of them, and most poses there are
+    refused (the README's "Base camera calibration"): calibrate facing open space."""
     rolls: int = 12
     """Turns of the gripper about the camera's line of sight tried for each point (the fingers stay across it)."""
     speed_scale: float = 0.3

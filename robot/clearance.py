@@ -7,7 +7,9 @@ cloud in the base frame; ``corridor_hits`` counts the cloud's points that the ha
 by joint 6: flange, distal link, gripper and fingers, as the collision model's capsules) would sweep
 through on its way along an approach line, leaving out the target berry itself. The planner ranks its
 candidate approaches by that count, so among the reachable ones it takes the clearest, and the calibrated
-angle whenever it is as clear as any. Pure functions over numpy arrays, plus one small accumulator.
+angle whenever it is as clear as any. The base camera's calibration keeps the whole arm's poses and paths off the
+surfaces it saw with ``SurfaceIndex`` (and ``capsule_hits``, the exact count, to leave out the robot's own pixels).
+Pure functions over numpy arrays, plus one small accumulator and one k-d tree.
 """
 
 from __future__ import annotations

@@ -127,8 +127,8 @@ def harvest(
         bool,
         typer.Option(
             "--calibrate-base-camera",
-            help="Calibrate the base camera in each row first, with a ball between the fingers (about 15 s a row "
-            "here; `detect2grasp calibrate base-camera`).",
+            help="Calibrate the base camera in each row first, with a ball between the fingers and the plants "
+            "taken away (about 5 s a row here; `detect2grasp calibrate base-camera`).",
         ),
     ] = False,
 ) -> None:
