@@ -539,7 +539,7 @@ class ConsoleService:
                 "poses_total": config.poses,
                 "poses_done": 0,
                 "ball_seen": 0,
-                "detail": "moving the ball through its poses",
+                "detail": "looking at the views with the arm still, then moving the ball through its poses",
                 "arm_away": False,
                 "started_s": self.session.backend.clock.now(),
             }
