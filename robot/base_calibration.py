@@ -259,7 +259,9 @@ class BaseCalibrationConfig:
     """The line from the camera to the ball keeps this far from the arm's links."""
     plant_margin_m: float | None = 0.015
     """The arm, the ball and their paths keep this far from every surface the base camera sees in the views, looked
-    at once with the arm still before it moves (None: no such check, for a space known to be clear)."""
+    at once with the arm still before it moves (None: no such check, for a space known to be clear). The surfaces
+    are placed by the camera's pose before this calibration, which may be a centimetre or so off at 40 cm (what the
+    calibration is for): part of the margin goes to that."""
     plant_points: int = 3
     """... a path runs into them when this many of those surface points lie within the margin (fewer are taken for
     depth noise and flying pixels)."""
