@@ -54,7 +54,7 @@ from server.session import RobotSession
 from server.settings import Settings
 from server.store import FINISHED, Store
 from server.tip import KEYFRAME_EVERY, Keyframe, TipPublisher, TipStream, encode_tip_jpeg
-from sim.calibration import pose_error
+from sim.calibration import facing_open_space, pose_error
 
 log = logging.getLogger(__name__)
 STOP_SETTLE_S = 1.0
@@ -684,9 +684,12 @@ class ConsoleService:
 
         def go() -> None:
             backend = self.session.backend
+            simulator = self.session.simulator
             with self.session.driving():
                 try:
-                    return_arm(backend, q_start, self.calibration_config, self._calibration_stop.is_set)
+                    # The simulator calibrated as if facing open space: the way back is part of that.
+                    with facing_open_space(simulator):
+                        return_arm(backend, q_start, self.calibration_config, self._calibration_stop.is_set)
                     if self.session.simulator is None:
                         backend.arm.open_gripper()  # let go of the ball, as a finished calibration does
                     run.update(status=previous, arm_away=False, detail="the arm is back where the calibration began")

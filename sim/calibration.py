@@ -6,7 +6,8 @@ and knows where the camera really is.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+from collections.abc import Callable, Iterator, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -55,14 +56,25 @@ def calibrate_with_ball(
     if the robot faced open space, as the real one should for its calibration; the row comes back as it was.
     Without it the arm works in front of the row, clear of what the base camera sees (``plant_margin_m``)."""
     holder.hold_ball()
-    if open_space:
-        holder.hide_plants()
     try:
-        return calibrate_base_camera(backend, detector, config or BaseCalibrationConfig(), on_pose, should_stop)
+        with facing_open_space(holder if open_space else None):
+            return calibrate_base_camera(backend, detector, config or BaseCalibrationConfig(), on_pose, should_stop)
     finally:
         holder.drop_ball()
-        if open_space:
-            holder.show_plants()
+
+
+@contextlib.contextmanager
+def facing_open_space(holder: BallHolder | None) -> Iterator[None]:
+    """The plants out of the scene while the block runs (``hide_plants``) and back afterwards, whatever ends it; no
+    simulator (None), nothing."""
+    if holder is None:
+        yield
+        return
+    holder.hide_plants()
+    try:
+        yield
+    finally:
+        holder.show_plants()
 
 
 def judge_points(K: Intrinsics, range_m: float = JUDGE_RANGE_M) -> FloatArray:
