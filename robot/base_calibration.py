@@ -352,19 +352,51 @@ def _wait(
         clock.sleep(0.02)
 
 
+@dataclass
+class Trail:
+    """The way a calibration's arm went: the poses it stopped at, from where it began, and the surfaces it kept
+    clear of (with the model of the arm and ball it checked), so that it can come back the same way, at the end or
+    after a stop (``return_arm``). ``collect_observations`` fills it as it goes."""
+
+    visited: list[FloatArray] = field(default_factory=list)
+    surfaces: SurfaceIndex | None = None
+    sweep: CollisionModel | None = None
+
+    def leads_back_to(self, q_start: FloatArray) -> bool:
+        """It began at ``q_start`` and has surfaces to keep clear of."""
+        return (
+            bool(self.visited)
+            and np.allclose(self.visited[0], q_start, atol=1e-4)
+            and self.surfaces is not None
+            and len(self.surfaces) > 0
+            and self.sweep is not None
+        )
+
+
 def return_arm(
     backend: RobotBackend,
     q_start: FloatArray,
     config: BaseCalibrationConfig = BaseCalibrationConfig(),
     should_stop: Callable[[], bool] = lambda: False,
     collisions: CollisionModel | None = None,
+    trail: Trail | None = None,
 ) -> None:
-    """Take the arm back to ``q_start`` (where a calibration began), by a joint path clear of the robot itself at
-    the pan-tilt's angles, as the calibration's own moves are: at the end of a calibration, or after a stop or a
-    fault left it among the calibration's poses. A stop halts it again (``CalibrationStopped``)."""
+    """Take the arm back to ``q_start`` (where a calibration began): at the end of a calibration, or after a stop or
+    a fault left it among the calibration's poses. With the calibration's ``trail`` (and surfaces in it), the way
+    it came, clear of the robot and of the surfaces (``Trail``); otherwise by one joint path clear of the robot
+    itself at the pan-tilt's angles. A stop halts it again (``CalibrationStopped``)."""
     collisions = collisions or CollisionModel.from_urdf(RobotModel.from_urdf())
     arm = backend.arm
     q_now = arm.joint_state().positions_rad.copy()
+    if trail is not None and trail.leads_back_to(q_start) and config.plant_margin_m is not None:
+        assert trail.surfaces is not None and trail.sweep is not None
+        poses = trail.visited if np.allclose(q_now, trail.visited[-1], atol=1e-4) else [*trail.visited, q_now]
+        try:
+            _retrace(backend, poses, config, collisions, trail.sweep, trail.surfaces, should_stop)
+        except BaseException:
+            arm.stop()
+            raise
+        return
     pan, tilt = backend.pan_tilt.angles()
     path = collisions.check_path(q_now, np.asarray(q_start, float), {PAN_JOINT: pan, "camera_tilt": tilt})
     if not path.free:
@@ -445,6 +477,7 @@ def collect_observations(
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     ball_radius_m: float = BALL_RADIUS_M,
+    trail: Trail | None = None,
 ) -> list[PoseReport]:
     """Move the ball (already between the fingers) through the configured points, one view after another, and
     see it with the base camera each time; the arm returns to where it started. Each motion is a joint-space
@@ -452,15 +485,18 @@ def collect_observations(
     camera saw in the views before the arm moved (``look_around``): a point whose every pose would run into them
     is moved (``config.alternates``). What no view shows, the check cannot keep the arm from.
     ``should_stop`` is asked between poses and while anything moves: once it says yes, the arm halts where it is
-    and ``CalibrationStopped`` is raised (as a fault or Ctrl-C leaves it, it does not return)."""
+    and ``CalibrationStopped`` is raised (as a fault or Ctrl-C leaves it, it does not return); ``trail`` (a fresh
+    one unless given) then holds the way back for ``return_arm``."""
     model = RobotModel.from_urdf()
     kinematics = ArmKinematics(model, tool_frame=GRASP_FRAME)
     collisions = CollisionModel.from_urdf(model)
-    sweep = _with_ball(collisions, ball_radius_m)
+    sweep = with_ball(collisions, ball_radius_m)
     arm, pan_tilt, camera, clock = backend.arm, backend.pan_tilt, backend.base_camera, backend.clock
     q_start = arm.joint_state().positions_rad.copy()
     q_now = q_start.copy()
-    visited = [q_start]
+    trail = trail if trail is not None else Trail()
+    trail.visited[:] = [q_start]
+    trail.surfaces, trail.sweep = None, sweep
     reports: list[PoseReport] = []
 
     def check_stop() -> None:
@@ -477,6 +513,7 @@ def collect_observations(
         surfaces = SurfaceIndex(np.zeros((0, 3)))
         if config.plant_margin_m is not None:
             surfaces = SurfaceIndex(look_around(backend, config, sweep, q_start, should_stop))
+        trail.surfaces = surfaces
         for v, (pan, tilt) in enumerate(config.views_rad):
             check_stop()
             pan_tilt.move_to(pan, tilt)
@@ -513,16 +550,13 @@ def collect_observations(
                 else:
                     move_arm(chosen)
                     q_now = arm.joint_state().positions_rad.copy()
-                    visited.append(q_now)
+                    trail.visited.append(q_now)
                     clock.sleep(config.settle_s)
                     report = _observe(camera.capture(), detector, kinematics.fk(q_now), config, v, i)
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)
-        if len(surfaces) == 0 or config.plant_margin_m is None:
-            return_arm(backend, q_start, config, should_stop, collisions)
-        else:
-            _retrace(backend, visited, config, collisions, sweep, surfaces, should_stop)
+        return_arm(backend, q_start, config, should_stop, collisions, trail)
     except BaseException:  # a fault, a timeout, a stop, Ctrl-C: the arm stays where it halted
         arm.stop()
         raise
@@ -561,7 +595,7 @@ def _retrace(
         k = j
 
 
-def _with_ball(collisions: CollisionModel, ball_radius_m: float) -> CollisionModel:
+def with_ball(collisions: CollisionModel, ball_radius_m: float) -> CollisionModel:
     """The robot's collision model with the ball between the fingers as one more (round) capsule."""
     T = collisions.model.relative({}, "gripper_base", GRASP_FRAME)
     ball = Capsule("gripper_base", T[:3, 3].copy(), T[:3, 3].copy(), ball_radius_m)
@@ -649,10 +683,11 @@ def calibrate_base_camera(
     config: BaseCalibrationConfig = BaseCalibrationConfig(),
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
+    trail: Trail | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """Collect the ball's views and fit; ``CalibrationFailed`` says why when too few are usable
-    (``CalibrationStopped`` when ``should_stop`` ended it)."""
-    reports = collect_observations(backend, detector, config, on_pose, should_stop)
+    (``CalibrationStopped`` when ``should_stop`` ended it; ``trail`` then holds the way back)."""
+    reports = collect_observations(backend, detector, config, on_pose, should_stop, trail=trail)
     observations = [r.observation for r in reports if r.observation is not None]
     if len(observations) < 6:
         reasons = skipped_reasons(reports)

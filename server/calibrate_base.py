@@ -19,7 +19,7 @@ import typer
 
 if TYPE_CHECKING:
     from perception.detection import Detector
-    from robot.base_calibration import BaseCalibrationConfig, BaseCameraCalibration, PoseReport
+    from robot.base_calibration import BaseCalibrationConfig, BaseCameraCalibration, PoseReport, Trail
     from robot.interfaces import RobotBackend
     from server.settings import Settings
 
@@ -180,6 +180,7 @@ def calibrate_on(
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     open_space: bool = True,
+    trail: Trail | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """The calibration on any backend (the command's and the console's). A simulator puts the ball between the
     fingers itself (``sim.calibration.calibrate_with_ball``) and, with ``open_space``, takes the plants away
@@ -190,12 +191,12 @@ def calibrate_on(
     from sim.calibration import calibrate_with_ball
 
     if simulator is not None:
-        return calibrate_with_ball(robot, simulator, detector, config, on_pose, should_stop, open_space)
+        return calibrate_with_ball(robot, simulator, detector, config, on_pose, should_stop, open_space, trail)
     q_start = robot.arm.joint_state().positions_rad.copy()
     robot.arm.close_gripper()
     robot.clock.sleep(GRIP_S)
     try:
-        return calibrate_base_camera(robot, detector, config, on_pose, should_stop)
+        return calibrate_base_camera(robot, detector, config, on_pose, should_stop, trail)
     finally:
         if np.allclose(robot.arm.joint_state().positions_rad, q_start, atol=0.01):
             robot.arm.open_gripper()

@@ -27,6 +27,7 @@ from robot.base_calibration import (
     BaseCameraCalibration,
     CalibratedBaseCamera,
     PoseReport,
+    Trail,
     ball_residuals,
     return_arm,
     skipped_reasons,
@@ -139,6 +140,8 @@ class ConsoleService:
         """What the start said of the saved calibration; a finished calibration clears it, its undo brings it back."""
         self._calibration_stop = threading.Event()
         self._calibration_start_q: np.ndarray | None = None
+        self._calibration_trail = Trail()
+        """The way the last calibration's arm went, for Back out after a stop (``robot.base_calibration.Trail``)."""
         """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
         self._calibration_undo: tuple[Any, Path | None, str | None, bool | None] | None = None
         """What the last finished calibration replaced: the base camera, its file, the note, and whether the data
@@ -558,6 +561,7 @@ class ConsoleService:
         simulator = self.session.simulator
         q_start = backend.arm.joint_state().positions_rad.copy()
         reports: list[PoseReport] = []
+        self._calibration_trail = Trail()
 
         def on_pose(report: PoseReport) -> None:
             reports.append(report)
@@ -569,7 +573,7 @@ class ConsoleService:
             try:
                 calibration, _ = calibrate_on(
                     uncorrected, simulator, self.pipeline.detector, self.calibration_config, on_pose,
-                    self._calibration_stop.is_set,
+                    self._calibration_stop.is_set, trail=self._calibration_trail,
                 )  # fmt: skip
                 calibration = stamped(calibration, self._robot_identity)
                 target = self.settings.data_dir / SAVED_FILE
@@ -689,7 +693,10 @@ class ConsoleService:
                 try:
                     # The simulator calibrated as if facing open space: the way back is part of that.
                     with facing_open_space(simulator):
-                        return_arm(backend, q_start, self.calibration_config, self._calibration_stop.is_set)
+                        return_arm(
+                            backend, q_start, self.calibration_config, self._calibration_stop.is_set,
+                            trail=self._calibration_trail,
+                        )  # fmt: skip
                     if self.session.simulator is None:
                         backend.arm.open_gripper()  # let go of the ball, as a finished calibration does
                     run.update(status=previous, arm_away=False, detail="the arm is back where the calibration began")

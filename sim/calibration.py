@@ -18,6 +18,7 @@ from robot.base_calibration import (
     BaseCalibrationConfig,
     BaseCameraCalibration,
     PoseReport,
+    Trail,
     calibrate_base_camera,
 )
 from robot.interfaces import RobotBackend
@@ -50,6 +51,7 @@ def calibrate_with_ball(
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     open_space: bool = True,
+    trail: Trail | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """``calibrate_base_camera`` (default poses unless ``config``) with the ball between the fingers while it runs,
     and gone afterwards. ``open_space``: the plants are out of the scene meanwhile (``SimWorld.hide_plants``), as
@@ -58,7 +60,8 @@ def calibrate_with_ball(
     holder.hold_ball()
     try:
         with facing_open_space(holder if open_space else None):
-            return calibrate_base_camera(backend, detector, config or BaseCalibrationConfig(), on_pose, should_stop)
+            config = config or BaseCalibrationConfig()
+            return calibrate_base_camera(backend, detector, config, on_pose, should_stop, trail)
     finally:
         holder.drop_ball()
 

@@ -18,19 +18,26 @@ from typer.testing import CliRunner
 from perception.camera import Intrinsics, deproject
 from perception.learned import LearnedDetector
 from robot.base_calibration import (
+    BALL_RADIUS_M,
     INTO_PLANTS,
     BallObservation,
     BaseCalibrationConfig,
     BaseCameraCalibration,
     CalibratedBaseCamera,
+    Trail,
     ball_orientations,
     calibrate_base_camera,
     collect_observations,
     fit_base_camera,
     pan_rotation,
+    return_arm,
     skipped_reasons,
+    with_ball,
 )
+from robot.clearance import SurfaceIndex
+from robot.collision import CollisionModel
 from robot.errors import CalibrationFailed
+from robot.kinematics import GRASP_FRAME, ArmKinematics
 from robot.model import RobotModel
 from robot.scan import ScanConfig
 from robot.transforms import axis_angle_to_matrix, make_transform
@@ -345,5 +352,50 @@ def test_an_arm_fault_stops_the_calibration_where_the_arm_halted() -> None:
         assert np.abs(q_halted - q_start).max() > 0.1  # it halted on the way to the second pose ...
         backend.clock.sleep(1.0)
         assert np.allclose(backend.arm.joint_state().positions_rad, q_halted, atol=1e-6)  # ... and no way back began
+    finally:
+        world.close()
+
+
+@dataclass
+class _MoveLog:
+    """The simulated arm, noting every joint move it is sent."""
+
+    arm: Any
+    moves: list[np.ndarray] = field(default_factory=list)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.arm, name)
+
+    def move_to_joints(self, q_rad: np.ndarray, speed_scale: float = 1.0) -> None:
+        self.moves.append(np.asarray(q_rad, float).copy())
+        self.arm.move_to_joints(q_rad, speed_scale)
+
+
+def test_the_way_back_is_the_way_the_arm_came_when_the_straight_one_would_cross_a_surface() -> None:
+    """The arm went from where it began (q0) to qa, then to qb. A surface lies on the straight joint path from qb
+    back to q0 and on neither leg it came by: with the calibration's trail the arm goes back by qa; without one,
+    or with nothing in the way, straight."""
+    backend, world = make_sim_backend("base", 2)
+    try:
+        world.hide_plants()
+        q0 = backend.arm.joint_state().positions_rad.copy()
+        qa = q0 + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
+        qb = qa + np.array([0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
+        model = RobotModel.from_urdf()
+        sweep = with_ball(CollisionModel.from_urdf(model), BALL_RADIUS_M)
+        halfway = ArmKinematics(model, tool_frame=GRASP_FRAME).fk(0.5 * (q0 + qb))[:3, 3]
+        in_the_way = SurfaceIndex(halfway[None] + np.random.default_rng(0).normal(0.0, 0.003, (10, 3)))
+        config = BaseCalibrationConfig()
+        for trail, route in (
+            (Trail([q0, qa, qb], in_the_way, sweep), [qa, q0]),
+            (Trail([q0, qa, qb], SurfaceIndex(np.zeros((0, 3))), sweep), [q0]),
+            (None, [q0]),
+        ):
+            world.teleport(arm_q=qb)
+            log = _MoveLog(backend.arm)
+            return_arm(replace(backend, arm=log), q0, config, trail=trail)
+            assert len(log.moves) == len(route), log.moves
+            assert all(np.allclose(a, b) for a, b in zip(log.moves, route, strict=True)), log.moves
+            assert np.allclose(backend.arm.joint_state().positions_rad, q0, atol=1e-3)
     finally:
         world.close()
