@@ -530,18 +530,15 @@ def collect_observations(
                 state: dict[str, str] = {}
                 # From where the arm is first; the random restarts (most of the solving time, spent on the turns
                 # that cannot be reached from here) only when none of those will do. Elsewhere only when the
-                # plants are in the way: the nearest alternates first, again from here before the restarts.
+                # plants are in the way, the nearest alternates first, from here only: in front of seeds 1-3's rows
+                # the restarts found no alternate that the solutions from here did not, at three times the time.
                 here = (fu, fv, range_m)
                 chosen = plan.pose_at(here, IK_FROM_HERE, q_now, state)
                 if chosen is None:
                     chosen = plan.pose_at(here, IK, q_now, state)
                 if chosen is None and "plants" in state:
-                    elsewhere = [(fu + du, fv + dv, range_m + dr) for du, dv, dr in config.alternates]
-                    for opts in (IK_FROM_HERE, IK):
-                        for at in elsewhere:
-                            chosen = plan.pose_at(at, opts, q_now, state)
-                            if chosen is not None:
-                                break
+                    for du, dv, dr in config.alternates:
+                        chosen = plan.pose_at((fu + du, fv + dv, range_m + dr), IK_FROM_HERE, q_now, state)
                         if chosen is not None:
                             break
                 why = state.get("plants") or state.get("blocked") or NO_SOLUTION
