@@ -326,6 +326,12 @@ def _sight_clear(
     return True
 
 
+def head_joints(backend: RobotBackend) -> dict[str, float]:
+    """The pan-tilt unit's joints at the angles it reports, for the collision checks of the arm beside it."""
+    pan, tilt = backend.pan_tilt.angles()
+    return {PAN_JOINT: pan, "camera_tilt": tilt}
+
+
 def _check_stop(should_stop: Callable[[], bool]) -> None:
     if should_stop():
         raise CalibrationStopped("the calibration was stopped; the arm halted where it was")
@@ -397,8 +403,7 @@ def return_arm(
             arm.stop()
             raise
         return
-    pan, tilt = backend.pan_tilt.angles()
-    path = collisions.check_path(q_now, np.asarray(q_start, float), {PAN_JOINT: pan, "camera_tilt": tilt})
+    path = collisions.check_path(q_now, np.asarray(q_start, float), head_joints(backend))
     if not path.free:
         raise CalibrationFailed(f"the way back to the calibration's starting pose: {path.pair} would collide")
     try:
@@ -519,8 +524,7 @@ def collect_observations(
             pan_tilt.move_to(pan, tilt)
             wait(pan_tilt.is_moving, "pan-tilt unit")
             clock.sleep(config.settle_s)
-            reported_pan, reported_tilt = pan_tilt.angles()
-            q_other = {PAN_JOINT: reported_pan, "camera_tilt": reported_tilt}
+            q_other = head_joints(backend)
             first = camera.capture()
             K, T_view = first.intrinsics, first.T_base_camera
 
@@ -572,8 +576,7 @@ def _retrace(
     """Back to the first of the ``visited`` poses (where the calibration began) by the way the arm came, each move
     to the earliest visited pose whose path is clear of the robot itself and of the surfaces; the step back to the
     pose before is the way the arm came, kept clear of them on the way out."""
-    pan, tilt = backend.pan_tilt.angles()
-    q_other = {PAN_JOINT: pan, "camera_tilt": tilt}
+    q_other = head_joints(backend)
     margin = float(config.plant_margin_m or 0.0)
     k = len(visited) - 1
     while k > 0:
@@ -638,10 +641,7 @@ def look_around(
         _wait(backend, backend.pan_tilt.is_moving, "pan-tilt unit", config, should_stop)
         backend.clock.sleep(config.settle_s)
         cloud.add_frame(backend.base_camera.capture(), despeckle=True)
-    reported_pan, reported_tilt = backend.pan_tilt.angles()
-    ends = _arm_capsule_ends(
-        sweep, np.asarray(q_arm, float)[None], {PAN_JOINT: reported_pan, "camera_tilt": reported_tilt}
-    )
+    ends = _arm_capsule_ends(sweep, np.asarray(q_arm, float)[None], head_joints(backend))
     points = cloud.points_m
     return points[~capsule_hits(points, ends, self_margin_m)]
 

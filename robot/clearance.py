@@ -165,8 +165,9 @@ def capsule_hits(
 
 class SurfaceIndex:
     """Surface points (base frame) in a k-d tree, for asking how many of them a moving arm comes near: each capsule
-    at each pose of a motion is covered by spheres along its axis (half its radius apart, each a few per cent
-    larger than the capsule, so a little more than the capsule is counted) and the tree counts the points in them."""
+    at each pose of a motion is covered by spheres along its axis (half its reach, radius and margin, apart, each a
+    few per cent larger than that reach, so a little more than the capsule is counted) and the tree counts the points
+    in them."""
 
     def __init__(self, points_m: FloatArray) -> None:
         self.points_m = np.asarray(points_m, float).reshape(-1, 3)
@@ -184,12 +185,11 @@ class SurfaceIndex:
         for a, b, r in ends:
             a2, b2 = np.atleast_2d(a), np.atleast_2d(b)
             reach = r + margin_m
-            step = reach / 2.0
-            n = max(2, int(np.ceil(float(np.max(np.linalg.norm(b2 - a2, axis=1))) / step)) + 1)
+            length = float(np.max(np.linalg.norm(b2 - a2, axis=1)))
+            n = max(2, int(np.ceil(length / (reach / 2.0))) + 1)
             s = np.linspace(0.0, 1.0, n)
             centres.append((a2[:, None, :] + (b2 - a2)[:, None, :] * s[None, :, None]).reshape(-1, 3))
-            gap = float(np.max(np.linalg.norm(b2 - a2, axis=1))) / (n - 1)
-            radii.append(np.full(len(centres[-1]), float(np.hypot(reach, gap / 2.0))))
+            radii.append(np.full(len(centres[-1]), float(np.hypot(reach, length / (n - 1) / 2.0))))
         found = self._tree.query_ball_point(np.concatenate(centres), np.concatenate(radii))
         hit = [k for row in found for k in row]
         return len(set(hit))

@@ -183,10 +183,10 @@ def calibrate_on(
     trail: Trail | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """The calibration on any backend (the command's and the console's). A simulator puts the ball between the
-    fingers itself (``sim.calibration.calibrate_with_ball``) and, with ``open_space``, takes the plants away
-    while it runs. On the real robot the fingers close on the ball the
-    operator put there, and open again once the arm is back where it started (over the bin, where a harvest lets
-    go of its berries), also when too few views end it; a stop or a fault leaves them closed where the arm halted."""
+    fingers itself (``sim.calibration.calibrate_with_ball``) and, with ``open_space``, takes the plants away while
+    it runs. On the real robot the fingers close on the ball the operator put there, and open again once the arm is
+    back where it started (over the bin, where a harvest lets go of its berries), also when too few views end it; a
+    stop or a fault leaves them closed where the arm halted. ``trail`` keeps the way the arm went (``Trail``)."""
     from robot.base_calibration import calibrate_base_camera
     from sim.calibration import calibrate_with_ball
 
@@ -237,9 +237,8 @@ def base_camera(
     came. The detector and the localiser find the ball, and a least-squares fit corrects the pan encoder's zero and
     the camera's mount. What the camera cannot see the check cannot keep the arm from: face open space. The simulator
     holds the ball itself, takes the plants away while it runs (--keep-plants: not), and reports, from its truth, how
-    far the camera's pose was off before and after. A console on the same robot
-    whose data folder holds OUT as base_camera.json starts with it (the default: data/); otherwise `detect2grasp
-    serve --base-calibration OUT`."""
+    far the camera's pose was off before and after. A console on the same robot whose data folder holds OUT as
+    base_camera.json starts with it (the default: data/); otherwise `detect2grasp serve --base-calibration OUT`."""
     from tqdm import tqdm
 
     from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
