@@ -483,6 +483,7 @@ def collect_observations(
     should_stop: Callable[[], bool] = lambda: False,
     ball_radius_m: float = BALL_RADIUS_M,
     trail: Trail | None = None,
+    on_look: Callable[[int], None] | None = None,
 ) -> list[PoseReport]:
     """Move the ball (already between the fingers) through the configured points, one view after another, and
     see it with the base camera each time; the arm returns to where it started. Each motion is a joint-space
@@ -491,7 +492,8 @@ def collect_observations(
     is moved (``config.alternates``). What no view shows, the check cannot keep the arm from.
     ``should_stop`` is asked between poses and while anything moves: once it says yes, the arm halts where it is
     and ``CalibrationStopped`` is raised (as a fault or Ctrl-C leaves it, it does not return); ``trail`` (a fresh
-    one unless given) then holds the way back for ``return_arm``."""
+    one unless given) then holds the way back for ``return_arm``. ``on_look`` is told how many of the views the
+    camera has looked at with the arm still, after each (not called when the check is off)."""
     model = RobotModel.from_urdf()
     kinematics = ArmKinematics(model, tool_frame=GRASP_FRAME)
     collisions = CollisionModel.from_urdf(model)
@@ -517,7 +519,7 @@ def collect_observations(
     try:
         surfaces = SurfaceIndex(np.zeros((0, 3)))
         if config.plant_margin_m is not None:
-            surfaces = SurfaceIndex(look_around(backend, config, sweep, q_start, should_stop))
+            surfaces = SurfaceIndex(look_around(backend, config, sweep, q_start, should_stop, on_look=on_look))
         trail.surfaces = surfaces
         for v, (pan, tilt) in enumerate(config.views_rad):
             check_stop()
@@ -630,17 +632,21 @@ def look_around(
     should_stop: Callable[[], bool] = lambda: False,
     self_margin_m: float = 0.02,
     voxel_m: float = 0.005,
+    on_look: Callable[[int], None] | None = None,
 ) -> FloatArray:
     """The surfaces in the calibration's views, seen with the arm still: each view's depth as points in the base
     frame, merged on a ``voxel_m`` grid, less those within ``self_margin_m`` of the arm and the ball where they
-    are (the robot's own pixels). The views are looked at last to first, so the pan-tilt unit ends at the first."""
+    are (the robot's own pixels). The views are looked at last to first, so the pan-tilt unit ends at the first;
+    ``on_look`` is told after each how many have been looked at."""
     cloud = ObstacleCloud(voxel_m)
-    for pan, tilt in reversed(config.views_rad):
+    for looked, (pan, tilt) in enumerate(reversed(config.views_rad), start=1):
         _check_stop(should_stop)
         backend.pan_tilt.move_to(pan, tilt)
         _wait(backend, backend.pan_tilt.is_moving, "pan-tilt unit", config, should_stop)
         backend.clock.sleep(config.settle_s)
         cloud.add_frame(backend.base_camera.capture(), despeckle=True)
+        if on_look is not None:
+            on_look(looked)
     ends = _arm_capsule_ends(sweep, np.asarray(q_arm, float)[None], head_joints(backend))
     points = cloud.points_m
     return points[~capsule_hits(points, ends, self_margin_m)]
@@ -681,10 +687,12 @@ def calibrate_base_camera(
     on_pose: Callable[[PoseReport], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     trail: Trail | None = None,
+    on_look: Callable[[int], None] | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """Collect the ball's views and fit; ``CalibrationFailed`` says why when too few are usable
-    (``CalibrationStopped`` when ``should_stop`` ended it; ``trail`` then holds the way back)."""
-    reports = collect_observations(backend, detector, config, on_pose, should_stop, trail=trail)
+    (``CalibrationStopped`` when ``should_stop`` ended it; ``trail`` then holds the way back). ``on_pose`` and
+    ``on_look`` follow the progress (``collect_observations``)."""
+    reports = collect_observations(backend, detector, config, on_pose, should_stop, trail=trail, on_look=on_look)
     observations = [r.observation for r in reports if r.observation is not None]
     if len(observations) < 6:
         reasons = skipped_reasons(reports)

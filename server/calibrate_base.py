@@ -85,9 +85,10 @@ def instructions(real_robot: bool, poses: int) -> str:
             "the arm cannot avoid: is the robot facing open space?"
         )
     return (
-        "The simulator puts a red ball between the fingers and takes the plants away while the calibration runs, "
-        "as if the robot faced open space, as a real one should; the row comes back as it was. The arm moves the "
-        f"ball through up to {poses} poses in front of the base camera and comes back to where it started."
+        "The simulator puts a red ball between the fingers and, unless the plants are kept, takes them away while "
+        "the calibration runs, as if the robot faced open space, as a real one should; the row comes back as it "
+        "was. The base camera first looks at its views with the arm still; the arm then moves the ball through up "
+        f"to {poses} poses in front of it and comes back to where it started."
     )
 
 
@@ -181,22 +182,26 @@ def calibrate_on(
     should_stop: Callable[[], bool] = lambda: False,
     open_space: bool = True,
     trail: Trail | None = None,
+    on_look: Callable[[int], None] | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """The calibration on any backend (the command's and the console's). A simulator puts the ball between the
     fingers itself (``sim.calibration.calibrate_with_ball``) and, with ``open_space``, takes the plants away while
     it runs. On the real robot the fingers close on the ball the operator put there, and open again once the arm is
     back where it started (over the bin, where a harvest lets go of its berries), also when too few views end it; a
-    stop or a fault leaves them closed where the arm halted. ``trail`` keeps the way the arm went (``Trail``)."""
+    stop or a fault leaves them closed where the arm halted. ``trail`` keeps the way the arm went (``Trail``);
+    ``on_pose`` and ``on_look`` follow the progress (``robot.base_calibration.collect_observations``)."""
     from robot.base_calibration import calibrate_base_camera
     from sim.calibration import calibrate_with_ball
 
     if simulator is not None:
-        return calibrate_with_ball(robot, simulator, detector, config, on_pose, should_stop, open_space, trail)
+        return calibrate_with_ball(
+            robot, simulator, detector, config, on_pose, should_stop, open_space, trail, on_look
+        )  # fmt: skip
     q_start = robot.arm.joint_state().positions_rad.copy()
     robot.arm.close_gripper()
     robot.clock.sleep(GRIP_S)
     try:
-        return calibrate_base_camera(robot, detector, config, on_pose, should_stop, trail)
+        return calibrate_base_camera(robot, detector, config, on_pose, should_stop, trail, on_look)
     finally:
         if np.allclose(robot.arm.joint_state().positions_rad, q_start, atol=0.01):
             robot.arm.open_gripper()
@@ -268,8 +273,17 @@ def base_camera(
     robot, simulator = BACKENDS[backend](settings)
     sim: Any = simulator
     try:
-        with tqdm(total=total, unit="pose", desc="ball poses") as bar:
+        views = len(config.views_rad) if config.plant_margin_m is not None else 0
+        with (
+            tqdm(total=views, unit="view", desc="views, arm still") as looks,
+            tqdm(total=total, unit="pose", desc="ball poses") as bar,
+        ):
             seen = 0
+
+            def looked(n: int) -> None:
+                looks.update(n - looks.n)
+                if n == views:  # done: its time stays the look's own
+                    looks.close()
 
             def advance(report: PoseReport) -> None:
                 nonlocal seen
@@ -277,7 +291,9 @@ def base_camera(
                 bar.set_postfix(seen=seen)
                 bar.update(1)
 
-            calibration, reports = calibrate_on(robot, sim, detector, config, advance, open_space=not keep_plants)
+            calibration, reports = calibrate_on(
+                robot, sim, detector, config, advance, open_space=not keep_plants, on_look=looked
+            )  # fmt: skip
         calibration = stamped(calibration, made_for)
         replaced = save_keeping_previous(calibration, out)
         d = calibration.as_dict()

@@ -52,6 +52,7 @@ def calibrate_with_ball(
     should_stop: Callable[[], bool] = lambda: False,
     open_space: bool = True,
     trail: Trail | None = None,
+    on_look: Callable[[int], None] | None = None,
 ) -> tuple[BaseCameraCalibration, list[PoseReport]]:
     """``calibrate_base_camera`` (default poses unless ``config``) with the ball between the fingers while it runs,
     and gone afterwards. ``open_space``: the plants are out of the scene meanwhile (``SimWorld.hide_plants``), as
@@ -61,7 +62,7 @@ def calibrate_with_ball(
     try:
         with facing_open_space(holder if open_space else None):
             config = config or BaseCalibrationConfig()
-            return calibrate_base_camera(backend, detector, config, on_pose, should_stop, trail)
+            return calibrate_base_camera(backend, detector, config, on_pose, should_stop, trail, on_look)
     finally:
         holder.drop_ball()
 

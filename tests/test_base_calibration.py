@@ -168,9 +168,11 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         )
         seen: list[str] = []
         calibration, reports = calibrate_base_camera(
-            backend, LearnedDetector(), config, lambda r: seen.append(r.skipped or "ok")
-        )
-        assert len(reports) == len(seen) == 12
+            backend, LearnedDetector(), config, lambda r: seen.append(r.skipped or "ok"),
+            on_look=lambda n: seen.append(f"looked at {n}"),
+        )  # fmt: skip
+        assert seen[:4] == [f"looked at {n}" for n in (1, 2, 3, 4)]  # every view, before the arm moves
+        assert len(reports) == len(seen) - 4 == 12
         assert calibration.n_used >= 9
         assert np.allclose(calibration.ball_offset_m, [0.0, 0.0, 0.006], atol=0.002)
         assert np.allclose(backend.arm.joint_state().positions_rad, q_start, atol=1e-3)  # back where it started
