@@ -145,7 +145,8 @@ const AFTER_TRIAL = ["done", "failed"];
 // The base camera's calibration, while it runs: the pill says so (the pipeline's own state does not change).
 const calibrating = (run) => run && ["running", "returning"].includes(run.status);
 const calibrationProgress = (run) => run.status === "returning" ? "calibration: bringing the arm back"
-  : `calibrating the base camera: pose ${run.poses_done} of ${run.poses_total}, ball seen at ${run.ball_seen}`;
+  : run.poses_done === 0 && run.views_looked < run.views_total ? `calibrating the base camera: looking at view ${run.views_looked + 1} of ${run.views_total} with the arm still`
+  : `calibrating the base camera: pose ${run.poses_done} of ${run.poses_total}, ball seen at ${run.ball_seen}${run.plants === "kept" ? ", in front of the plants" : ""}`;
 // The base camera's calibration in the side panel: what is applied, the last run, and for a finished run the ball's
 // error at each pose it was seen, uncorrected (grey) and calibrated (green), so a bad pose or a bad fit shows at once.
 let shownRun = "";
@@ -209,11 +210,23 @@ $("undo-calibration").addEventListener("click", async () => {
   if (!confirm("Undo the last calibration? The base camera goes back to the pose it had before, the data folder to its earlier file, and the berries found so far are forgotten.")) return;
   showCalibration(await api("POST", "/api/calibration/base-camera/undo"));
 });
+// Calibrate camera opens a dialog with what will happen (and, in the simulator, whether to keep the plants);
+// Start begins the run, Cancel or Escape inside it starts nothing.
 $("calibrate").addEventListener("click", async () => {
   const info = await api("GET", "/api/calibration/base-camera");
-  if (!confirm(`${info.instructions}\n\nThe berries found so far will be forgotten: scan again afterwards. STOP halts the arm where it is.`)) return;
+  $("calibrate-instructions").textContent = info.instructions;
+  $("keep-plants-row").hidden = !info.simulated;
+  $("keep-plants").checked = false;
+  $("calibrate-dialog").show();
+  $("calibrate-cancel").focus();
+});
+$("calibrate-cancel").addEventListener("click", () => $("calibrate-dialog").close("cancel"));
+$("calibrate-dialog").addEventListener("close", async () => {
+  if ($("calibrate-dialog").returnValue !== "start") return;
+  $("calibrate-dialog").returnValue = "";
   $("calibrate").disabled = true;
-  showCalibration(await api("POST", "/api/calibration/base-camera").catch((e) => { $("calibrate").disabled = false; throw e; }));
+  const body = { keep_plants: $("keep-plants").checked };
+  showCalibration(await api("POST", "/api/calibration/base-camera", body).catch((e) => { $("calibrate").disabled = false; throw e; }));
 });
 
 $("scan").addEventListener("click", async () => { $("scan").disabled = true; flash("scanning…"); try { renderBerries((await api("POST", "/api/scan")).berries); flash("scan done"); } finally { $("scan").disabled = false; } });
@@ -225,11 +238,12 @@ $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showStat
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
 }));
 // Escape stops the arm, as the button does, from anywhere on the page and from the 3D view (its frame is served from
-// this origin, so it can be listened to); inside the tag form it means what it means in a form, cancel, so that
-// someone labelling an earlier trial does not stop the one running.
+// this origin, so it can be listened to); inside the tag form and the calibration's dialog it means what it means in
+// a form, cancel, so that someone labelling an earlier trial does not stop the one running.
 const escapeStops = (e) => {
   if (e.key !== "Escape" || e.repeat) return;
   if (!$("tag").hidden && e.target instanceof Element && e.target.closest("#tag")) { $("tag").hidden = true; return; }
+  if ($("calibrate-dialog").open && e.target instanceof Element && e.target.closest("#calibrate-dialog")) { $("calibrate-dialog").close("cancel"); return; }
   $("stop").click();
 };
 document.addEventListener("keydown", escapeStops);

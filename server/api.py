@@ -29,6 +29,15 @@ class ReplanIn(BaseModel):
     offset_m: float | None = Field(None, description="Initial tip distance from the berry (0.04-0.25 m).")
 
 
+class CalibrationIn(BaseModel):
+    keep_plants: bool = Field(
+        False,
+        description="Simulator only: calibrate in front of the row as it stands, the arm kept off the leaves and "
+        "fruit the camera sees (it may refuse many poses), instead of taking the plants away while it runs. The real "
+        "robot calibrates wherever it stands.",
+    )
+
+
 class FocusIn(BaseModel):
     berry_id: str
 
@@ -109,15 +118,16 @@ def get_calibration(request: Request) -> dict[str, Any]:
         "On the real robot, put a red ball of about 25 mm (or a ripe cherry tomato) between the open fingers first, "
         "and face the robot to open space: the arm's paths are kept clear of the robot and of what the base camera "
         "sees, not of what it cannot. The simulator places the ball itself and takes the plants away while the "
-        "calibration runs. The camera first looks at the scan's views with the arm still; the arm then holds the "
-        "ball at up to 30 poses across them and comes back the way it went; on success every later base frame "
-        "carries the corrected pose, the file is written to the data folder (a restart on the same robot applies "
-        "it again), and the berries found so far are forgotten: scan again. POST /api/stop halts it where the arm "
-        "is; POST /api/retreat then brings it back."
+        "calibration runs (unless keep_plants). The camera first looks at the scan's views with the arm still "
+        "(views_looked of views_total); the arm then holds the ball at up to 30 poses across them (poses_done of "
+        "poses_total) and comes back the way it went; on success every later base frame carries the corrected "
+        "pose, the file is written to the data folder (a restart on the same robot applies it again), and the "
+        "berries found so far are forgotten: scan again. POST /api/stop halts it where the arm is; POST "
+        "/api/retreat then brings it back."
     ),
 )
-def post_calibration(request: Request) -> dict[str, Any]:
-    return service(request).calibrate_base_camera()
+def post_calibration(request: Request, body: CalibrationIn | None = None) -> dict[str, Any]:
+    return service(request).calibrate_base_camera(keep_plants=body is not None and body.keep_plants)
 
 
 @router.post(

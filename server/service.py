@@ -23,6 +23,7 @@ import numpy as np
 
 from perception.detection import Detector
 from robot.base_calibration import (
+    INTO_PLANTS,
     BaseCalibrationConfig,
     BaseCameraCalibration,
     CalibratedBaseCamera,
@@ -514,13 +515,16 @@ class ConsoleService:
             "note": self.base_calibration_note,
             "last_run": None if self.calibration_run is None else dict(self.calibration_run),
             "instructions": instructions(self.session.simulator is None, self.calibration_config.poses),
+            "simulated": self.session.simulator is not None,
         }
 
-    def calibrate_base_camera(self) -> dict[str, Any]:
+    def calibrate_base_camera(self, keep_plants: bool = False) -> dict[str, Any]:
         """Start calibrating the base camera with a ball between the fingers (``robot.base_calibration``); returns
         the run at once, which goes on in a worker (stoppable). On success the frames carry the new pose at once,
         the file is written to the data folder, and the berries found so far are forgotten: they were placed with
-        the old pose, so the next step is a scan."""
+        the old pose, so the next step is a scan. The simulator takes the plants away while it runs unless
+        ``keep_plants``, which calibrates in front of the row as it stands (the real robot calibrates wherever it
+        stands, so there it changes nothing)."""
         with self._lock:
             self._require_idle("calibrate the base camera")
             if self._calibration_start_q is not None:
@@ -537,11 +541,15 @@ class ConsoleService:
                 )
             config = self.calibration_config
             self._calibration_stop.clear()
+            simulated = self.session.simulator is not None
             self.calibration_run = {
                 "status": "running",
                 "poses_total": config.poses,
                 "poses_done": 0,
                 "ball_seen": 0,
+                "views_total": len(config.views_rad) if config.plant_margin_m is not None else 0,
+                "views_looked": 0,
+                "plants": ("kept" if keep_plants else "taken away") if simulated else None,
                 "detail": "looking at the views with the arm still, then moving the ball through its poses",
                 "arm_away": False,
                 "started_s": self.session.backend.clock.now(),
@@ -569,11 +577,16 @@ class ConsoleService:
             run["ball_seen"] += report.observation is not None
             self._emit("calibration", dict(run))
 
+        def on_look(views: int) -> None:
+            run["views_looked"] = views
+            self._emit("calibration", dict(run))
+
         with self.session.driving():
             try:
                 calibration, _ = calibrate_on(
                     uncorrected, simulator, self.pipeline.detector, self.calibration_config, on_pose,
-                    self._calibration_stop.is_set, trail=self._calibration_trail,
+                    self._calibration_stop.is_set, open_space=run["plants"] != "kept",
+                    trail=self._calibration_trail, on_look=on_look,
                 )  # fmt: skip
                 calibration = stamped(calibration, self._robot_identity)
                 target = self.settings.data_dir / SAVED_FILE
@@ -609,7 +622,10 @@ class ConsoleService:
             except CalibrationStopped:
                 run.update(status="stopped", detail="the arm halted where it was; Back out brings it to where it began")
             except CalibrationFailed as exc:
-                run.update(status="failed", detail=str(exc))
+                detail, skipped = str(exc), dict(skipped_reasons(reports))
+                if run["plants"] == "kept" and skipped.get(INTO_PLANTS):
+                    detail += " In the simulator: calibrate again without keeping the plants."
+                run.update(status="failed", detail=detail, skipped=skipped)
             except Exception as exc:  # the run must end with its reason whatever happened
                 log.exception("the base camera's calibration failed")
                 run.update(status="failed", detail=f"internal error: {exc!r}")
@@ -691,8 +707,9 @@ class ConsoleService:
             simulator = self.session.simulator
             with self.session.driving():
                 try:
-                    # The simulator calibrated as if facing open space: the way back is part of that.
-                    with facing_open_space(simulator):
+                    # The way back is in the world the calibration went out in: facing open space in the
+                    # simulator, unless it ran in front of the row.
+                    with facing_open_space(None if run["plants"] == "kept" else simulator):
                         return_arm(
                             backend, q_start, self.calibration_config, self._calibration_stop.is_set,
                             trail=self._calibration_trail,

@@ -238,7 +238,8 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
     """Calibrate camera, the whole run: the dialog says what will happen (cancelling it starts nothing), the header
     follows the ball's poses and at the end says how well the camera is calibrated. Judged by the simulator's truth;
     the file replaces the one in the data folder (kept beside it), the berries of the old pose are gone, the arm is
-    back. Saves tests/artifacts/console-calibration.png and console-calibration-panel.png."""
+    back. Saves tests/artifacts/console-calibration-dialog.png, console-calibration.png and
+    console-calibration-panel.png."""
     from robot.base_calibration import BaseCameraCalibration
 
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
@@ -249,13 +250,15 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         httpx.Client(base_url=url, headers=AUTH, timeout=60) as api,
     ):
         page = open_page(browser, errors)
-        answers, messages = ["dismiss", "accept"], []
+        answers, messages = [], []
 
         def on_dialog(dialog) -> None:  # type: ignore[no-untyped-def]
             messages.append(dialog.message)
             dialog.accept() if answers.pop(0) == "accept" else dialog.dismiss()
 
         page.on("dialog", on_dialog)
+        posted: list[str] = []
+        page.on("request", lambda r: posted.append(r.url) if r.method == "POST" else None)
         page.goto(f"{url}/?token={TOKEN}")
         page.get_by_test_id("scan").click()
         page.wait_for_selector("#berries tbody tr", timeout=60_000)
@@ -270,13 +273,23 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
             text = status.inner_text()
             return text if what in text else None
 
+        dialog = page.get_by_test_id("calibrate-dialog")
         page.get_by_test_id("calibrate").click()
-        until(lambda: page.wait_for_timeout(100) or messages, 10, "the calibration's dialog")
-        assert "red ball" in messages[0] and "forgotten" in messages[0], messages
+        dialog.wait_for(state="visible", timeout=10_000)
+        said = dialog.inner_text()
+        assert "red ball" in said and "unless the plants are kept" in said and "forgotten" in said, said
+        keep = page.get_by_test_id("keep-plants")
+        assert keep.is_visible() and not keep.is_checked()  # the simulator offers to keep them; not by default
+        page.screenshot(path=str(ARTIFACTS / "console-calibration-dialog.png"))
+        page.keyboard.press("Escape")  # inside the dialog: cancel, not STOP
+        dialog.wait_for(state="hidden", timeout=10_000)
         page.wait_for_timeout(500)
         assert api.get("/api/state").json()["calibration"] is None  # cancelled: nothing started
+        assert not [u for u in posted if u.endswith("/api/stop")], posted
         page.get_by_test_id("calibrate").click()
+        page.get_by_test_id("calibrate-start").click()
         until(lambda: seen("calibrating the base camera: pose"), 30, "the header to follow the ball's poses")
+        assert api.get("/api/state").json()["calibration"]["plants"] == "taken away"
         # (a state poll sent just before the start may still land and show the old state for a moment)
         until(lambda: page.get_by_test_id("state").inner_text() == "calibrating", 10, "the pill to say so")
         assert page.get_by_test_id("calibrate").is_disabled()

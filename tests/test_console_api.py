@@ -10,6 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
+from robot.base_calibration import INTO_PLANTS
 from server.settings import Settings
 from tests.live_server import live_server
 
@@ -301,6 +302,7 @@ def test_a_stop_halts_the_consoles_calibration_where_the_arm_is_and_back_out_ret
         q_scan = arm_joints(c.get("/api/state").json())
         r = c.post("/api/calibration/base-camera")
         assert r.status_code == 202 and r.json()["status"] == "running" and r.json()["poses_total"] == 30
+        assert r.json()["plants"] == "taken away" and r.json()["views_total"] == 6
         busy = c.post("/api/scan")
         assert busy.status_code == 409 and "calibration" in busy.json()["detail"]
         assert c.post("/api/calibration/base-camera").status_code == 409
@@ -326,3 +328,27 @@ def test_a_stop_halts_the_consoles_calibration_where_the_arm_is_and_back_out_ret
         assert trial["base_calibration"] == {
             "file": str(served), "made_at": None, "rms_m": None, "n_used": 0, "pan_offset_rad": 0.0
         }  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_console_can_calibrate_in_front_of_the_row_and_says_why_it_failed_there(tmp_path: Path) -> None:
+    """``keep_plants``: seed 1's row stays in the scene. The camera looks at its six views first (the run counts
+    them), the check refuses most poses among the leaves and fruit, the run fails saying so and how to do it instead,
+    nothing is written, and the arm is back where it started."""
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        info = c.get("/api/calibration/base-camera").json()
+        assert info["simulated"] and "unless the plants are kept" in info["instructions"]
+        q_start = arm_joints(c.get("/api/state").json())
+        bad = c.post("/api/calibration/base-camera", json={"keep_plants": "often"})
+        assert bad.status_code == 422 and c.get("/api/state").json()["calibration"] is None  # nothing started
+        r = c.post("/api/calibration/base-camera", json={"keep_plants": True})
+        assert r.status_code == 202 and r.json()["plants"] == "kept" and r.json()["views_looked"] == 0
+        state = wait_not_busy(c, timeout_s=120)
+        run = state["calibration"]
+        assert run["status"] == "failed" and run["views_looked"] == run["views_total"] == 6, run
+        assert run["skipped"][INTO_PLANTS] * 2 >= run["poses_done"] - run["ball_seen"], run["skipped"]
+        assert "turn the robot to face open space" in run["detail"], run["detail"]
+        assert run["detail"].endswith("In the simulator: calibrate again without keeping the plants.")
+        assert not run["arm_away"] and np.abs(arm_joints(state) - q_start).max() < 0.01
+        assert state["base_calibration"] is None and not (tmp_path / "base_camera.json").exists()
