@@ -217,9 +217,17 @@ $("calibrate").addEventListener("click", async () => {
   $("calibrate-instructions").textContent = info.instructions;
   $("keep-plants-row").hidden = !info.simulated;
   $("keep-plants").checked = false;
+  placeBelowHeader($("calibrate-dialog"));
   $("calibrate-dialog").show();
   $("calibrate-cancel").focus();
 });
+// Below the header, however tall it is (on a phone it wraps), so STOP is never covered; scrolls within the rest.
+function placeBelowHeader(dialog) {
+  const top = Math.max(0, document.querySelector("header").getBoundingClientRect().bottom) + 8;
+  dialog.style.top = `${top}px`;
+  dialog.style.maxHeight = `calc(100vh - ${top + 16}px)`;
+}
+window.addEventListener("resize", () => { if ($("calibrate-dialog").open) placeBelowHeader($("calibrate-dialog")); });
 $("calibrate-cancel").addEventListener("click", () => $("calibrate-dialog").close("cancel"));
 $("calibrate-dialog").addEventListener("close", async () => {
   if ($("calibrate-dialog").returnValue !== "start") return;

@@ -229,6 +229,17 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 assert stop is not None and stop["x"] >= 0 and stop["x"] + stop["width"] <= 390, stop
                 assert stop["y"] >= 0 and stop["y"] + stop["height"] <= 844, (y, stop)
             page.screenshot(path=str(ARTIFACTS / "console-phone.png"))
+            # The calibration's dialog opens below the header: STOP is not covered and still takes a tap.
+            page.evaluate("window.scrollTo(0, 0)")
+            page.get_by_test_id("calibrate").click()
+            dialog = page.get_by_test_id("calibrate-dialog")
+            dialog.wait_for(state="visible", timeout=10_000)
+            box, stop = dialog.bounding_box(), page.get_by_test_id("stop").bounding_box()
+            assert box is not None and stop is not None and box["y"] >= stop["y"] + stop["height"], (box, stop)
+            assert box["y"] + box["height"] <= 844 and page.get_by_test_id("calibrate-start").is_visible()
+            page.get_by_test_id("stop").click(trial=True, timeout=5_000)  # nothing lies over it
+            page.get_by_test_id("calibrate-cancel").click()
+            dialog.wait_for(state="hidden", timeout=10_000)
             page.close()
 
 
