@@ -150,6 +150,8 @@ const calibrationProgress = (run) => run.status === "returning" ? "calibration: 
 // The base camera's calibration in the side panel: what is applied, the last run, and for a finished run the ball's
 // error at each pose it was seen, uncorrected (grey) and calibrated (green), so a bad pose or a bad fit shows at once.
 let shownRun = "";
+const BALL_OUTCOMES = [["seen", "seen", "rgb(85, 210, 122)"], ["not seen", "not seen", "rgb(255, 200, 60)"],
+  ["plants", "refused for the plants", "rgb(230, 60, 60)"], ["unreachable", "out of reach", "rgb(150, 150, 150)"]];
 // ``note``: what the console said at start of the calibration saved in its data folder (applied, or why not), less
 // the command-line flag it ends with.
 const sentence = (t) => t.charAt(0).toUpperCase() + t.slice(1);
@@ -166,6 +168,11 @@ function renderCalibration(run, applied, note) {
   if (run && run.status === "undone") text += ` The last calibration was undone${run.undone_file ? ` (kept as ${run.undone_file})` : ""}.`;
   $("calibration").textContent = text;
   $("undo-calibration").hidden = !(run && run.undoable);
+  // What became of the ball's positions, coloured as the 3D view marks them (server/scene.py, BALL_COLORS).
+  const targets = (run && run.targets) || [], legend = $("ball-legend");
+  legend.hidden = !targets.length;
+  legend.innerHTML = !targets.length ? "" : "In the 3D view, where the ball was taken: " + BALL_OUTCOMES.map(([outcome, words, color]) =>
+    `<span class="ball" style="color: ${color}">●</span> ${targets.filter((t) => t.outcome === outcome).length} ${words}`).join(", ") + ".";
   const svg = $("residuals"), poses = (run && run.status === "done" && run.poses) || [];
   svg.hidden = !poses.length;
   if (!poses.length) return;

@@ -289,6 +289,23 @@ class PoseReport:
     point: int
     observation: BallObservation | None
     skipped: str = ""
+    target_m: tuple[float, float, float] | None = None
+    """Where the ball was to be held, in the base frame by the camera's pose before this calibration (after
+    ``moved``, the alternate taken); where the arm held it, by its kinematics, when it got there. None when the
+    point lies outside the image."""
+    moved: bool = False
+    """Whether the point was moved off the plants (``BaseCalibrationConfig.alternates``)."""
+
+    @property
+    def outcome(self) -> str:
+        """In a word: "seen", "not seen" (held there, the ball not found or not where it should be), "plants"
+        (refused: every way there ran into what the camera saw) or "unreachable" (no pose, or the robot itself in
+        the way)."""
+        if self.observation is not None:
+            return "seen"
+        if self.skipped == INTO_PLANTS:
+            return "plants"
+        return "unreachable" if self.skipped in (NO_SOLUTION, INTO_ROBOT, HIDES_BALL) else "not seen"
 
 
 def ball_orientations(ray: FloatArray, n: int) -> list[FloatArray]:
@@ -417,6 +434,8 @@ def return_arm(
 
 NO_SOLUTION = "no joint solution holds the ball there with the fingers across the view"
 INTO_PLANTS = "every way there would run the arm into the leaves or fruit the camera sees"
+INTO_ROBOT = "every path there would bring the arm against itself or the base"
+HIDES_BALL = "the arm would hide the ball from the camera"
 
 
 @dataclass(frozen=True)
@@ -443,30 +462,37 @@ class _ViewPlan:
         hits = swept_surface_points(self.sweep, q_from, q_to, self.q_other, self.surfaces, margin)
         return hits >= self.config.plant_points
 
+    def target_at(self, at: tuple[float, float, float]) -> FloatArray | None:
+        """The ball's position in the base frame for ``at`` (shares of the image's width and height, range); None
+        outside the image's inner 90% or nearer than ``min_range_m``."""
+        K = self.K
+        if not (0.05 <= at[0] <= 0.95 and 0.05 <= at[1] <= 0.95) or at[2] < self.config.min_range_m:
+            return None
+        ray_camera = deproject(K, np.array([[at[0] * K.width_px, at[1] * K.height_px]]), np.array([1.0]))[0]
+        p_camera = ray_camera / np.linalg.norm(ray_camera) * at[2]
+        return np.asarray((self.T_view @ np.append(p_camera, 1.0))[:3], float)
+
     def pose_at(
         self, at: tuple[float, float, float], opts: IKOptions, q_now: FloatArray, why: dict[str, str]
     ) -> FloatArray | None:
         """A clear pose holding the ball at ``at`` (shares of the image's width and height, range), the shortest
         motion from ``q_now`` first; None, with the reason in ``why`` ("blocked" or "plants"), when none is."""
-        config, K, T_view = self.config, self.K, self.T_view
-        if not (0.05 <= at[0] <= 0.95 and 0.05 <= at[1] <= 0.95) or at[2] < config.min_range_m:
+        config, T_view = self.config, self.T_view
+        p_target = self.target_at(at)
+        if p_target is None:
             return None
-        uv = np.array([[at[0] * K.width_px, at[1] * K.height_px]])
-        ray_camera = deproject(K, uv, np.array([1.0]))[0]
-        p_camera = ray_camera / np.linalg.norm(ray_camera) * at[2]
-        p_target = (T_view @ np.append(p_camera, 1.0))[:3]
-        rotations = ball_orientations(T_view[:3, :3] @ p_camera, config.rolls)
+        rotations = ball_orientations(p_target - T_view[:3, 3], config.rolls)
         targets = np.array([make_transform(R, p_target) for R in rotations])
         solved = [ik.q for ik in self.kinematics.ik_many(targets, q_now, opts) if ik.ok]
         for q in sorted(solved, key=lambda q: float(np.max(np.abs(q - q_now)))):
             if not self.collisions.check_path(q_now, q, self.q_other).free:
-                why.setdefault("blocked", "every path there would bring the arm against itself or the base")
+                why.setdefault("blocked", INTO_ROBOT)
                 continue
             if not _sight_clear(
                 self.collisions, q, self.q_other, T_view[:3, 3], p_target, self.ball_radius_m,
                 config.sight_clearance_m,
             ):  # fmt: skip
-                why.setdefault("blocked", "the arm would hide the ball from the camera")
+                why.setdefault("blocked", HIDES_BALL)
                 continue
             if self.into_plants(q_now, q):
                 why["plants"] = INTO_PLANTS
@@ -538,24 +564,33 @@ def collect_observations(
                 # that cannot be reached from here) only when none of those will do. Elsewhere only when the
                 # plants are in the way, the nearest alternates first, from here only: in front of seeds 1-3's rows
                 # the restarts found no alternate that the solutions from here did not, at three times the time.
-                here = (fu, fv, range_m)
+                here = at = (fu, fv, range_m)
                 chosen = plan.pose_at(here, IK_FROM_HERE, q_now, state)
                 if chosen is None:
                     chosen = plan.pose_at(here, IK, q_now, state)
                 if chosen is None and "plants" in state:
                     for du, dv, dr in config.alternates:
-                        chosen = plan.pose_at((fu + du, fv + dv, range_m + dr), IK_FROM_HERE, q_now, state)
+                        instead = (fu + du, fv + dv, range_m + dr)
+                        chosen = plan.pose_at(instead, IK_FROM_HERE, q_now, state)
                         if chosen is not None:
+                            at = instead
                             break
                 why = state.get("plants") or state.get("blocked") or NO_SOLUTION
                 if chosen is None:
-                    report = PoseReport(v, i, None, why)
+                    target = plan.target_at(here)
+                    where = None if target is None else (float(target[0]), float(target[1]), float(target[2]))
+                    report = PoseReport(v, i, None, why, where)
                 else:
                     move_arm(chosen)
                     q_now = arm.joint_state().positions_rad.copy()
                     trail.visited.append(q_now)
                     clock.sleep(config.settle_s)
-                    report = _observe(camera.capture(), detector, kinematics.fk(q_now), config, v, i)
+                    T_grasp = kinematics.fk(q_now)
+                    report = replace(
+                        _observe(camera.capture(), detector, T_grasp, config, v, i),
+                        target_m=(float(T_grasp[0, 3]), float(T_grasp[1, 3]), float(T_grasp[2, 3])),
+                        moved=at != here,
+                    )
                 reports.append(report)
                 if on_pose is not None:
                     on_pose(report)

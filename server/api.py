@@ -120,10 +120,10 @@ def get_calibration(request: Request) -> dict[str, Any]:
         "sees, not of what it cannot. The simulator places the ball itself and takes the plants away while the "
         "calibration runs (unless keep_plants). The camera first looks at the scan's views with the arm still "
         "(views_looked of views_total); the arm then holds the ball at up to 30 poses across them (poses_done of "
-        "poses_total) and comes back the way it went; on success every later base frame carries the corrected "
-        "pose, the file is written to the data folder (a restart on the same robot applies it again), and the "
-        "berries found so far are forgotten: scan again. POST /api/stop halts it where the arm is; POST "
-        "/api/retreat then brings it back."
+        "poses_total; targets: where each was, base frame, and what became of it) and comes back the way it "
+        "went; on success every later base frame carries the corrected pose, the file is written to the data "
+        "folder (a restart on the same robot applies it again), and the berries found so far are forgotten: scan "
+        "again. POST /api/stop halts it where the arm is; POST /api/retreat then brings it back."
     ),
 )
 def post_calibration(request: Request, body: CalibrationIn | None = None) -> dict[str, Any]:

@@ -136,12 +136,17 @@ class Console:
                 q = self.session.joint_positions()
                 q.update(zip(ARM_JOINTS, data["q_rad"], strict=True))
             self.scene.show_plan(data, q)
-        elif kind == "calibration" and data["status"] in ("done", "undone") and self.service.scan_frames:
-            self.scene.show_point_cloud(self.service.scan_frames)  # the old cloud was placed with the old pose
+        elif kind == "calibration":
+            if "targets" in data:  # where the ball went, as it goes; a run undone keeps its markers
+                self.scene.show_calibration_targets(data["targets"])
+            if data["status"] in ("done", "undone") and self.service.scan_frames:
+                self.scene.show_point_cloud(self.service.scan_frames)  # the old cloud was placed with the old pose
         elif kind == "state" and (
             data["state"] == "scan" or (data["state"], data["previous"]) == ("select", "retreat")
         ):
             self.scene.clear_plan()  # a new scan, or back from a trial: no plan is pending
+            if data["state"] == "scan":
+                self.scene.show_calibration_targets([])  # the calibration's markers go with the old scene
 
     def _idle_tip_frame(self, frame: TipFrame) -> None:
         """The live view between trials (boxes are added by the publisher, from every third frame)."""

@@ -25,6 +25,15 @@ STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "reached": (40, 200, 80),
     "failed": (200, 40, 40),
 }
+BALL_COLORS: dict[str, tuple[int, int, int]] = {
+    "seen": (85, 210, 122),  # green, as the side panel's calibrated bars
+    "not seen": (255, 200, 60),
+    "plants": (230, 60, 60),
+    "unreachable": (150, 150, 150),
+}
+"""The base camera calibration's ball positions by outcome (``robot.base_calibration.PoseReport.outcome``)."""
+BALL_MARKER_M = 0.025
+"""The calibration's ball markers are the ball's own size (about 25 mm)."""
 OVERVIEW_POSITION = (-0.75, -0.55, 1.15)
 OVERVIEW_LOOK_AT = (0.05, 0.35, 0.5)
 """The initial view: from behind, beside and above the robot, looking at the row and the approach planes."""
@@ -181,6 +190,22 @@ class ConsoleScene:
         self._ghost = None
         for name in ("/plan/ghost", "/plan/plane", "/plan/plane_edge", "/plan/line", "/plan/stalks"):
             self.server.scene.remove_by_name(name)
+
+    # ----------------------------------------------------------------- the base camera's calibration
+    def show_calibration_targets(self, targets: list[dict[str, Any]]) -> int:
+        """The calibration's ball positions so far (``server.service.ball_target``), coloured by outcome
+        (``BALL_COLORS``); none clears them. Returns how many were drawn."""
+        placed = [t for t in targets if t.get("p_base_m") is not None]
+        if not placed:
+            self.server.scene.remove_by_name("/calibration/balls")
+            return 0
+        points = np.array([t["p_base_m"] for t in placed], np.float32)
+        colors = np.array([BALL_COLORS.get(t["outcome"], BALL_COLORS["not seen"]) for t in placed], np.uint8)
+        self.server.scene.add_point_cloud(
+            "/calibration/balls", points=points, colors=colors, point_size=BALL_MARKER_M, point_shape="circle",
+            precision="float32",
+        )  # fmt: skip
+        return len(points)
 
     def show_tip_frustum(self, T_base_tip: FloatArray, image: np.ndarray, hfov_rad: float) -> None:
         """The tip camera's frustum at its pose, showing its latest frame."""

@@ -78,6 +78,16 @@ class InvalidInput(ValueError):
     """Well-formed but unacceptable input (HTTP 422)."""
 
 
+def ball_target(report: PoseReport) -> dict[str, Any]:
+    """One ball position of a calibration run, for the 3D view and API clients: where (base frame, m; see
+    ``PoseReport.target_m``) and what became of it (``PoseReport.outcome``)."""
+    where = None if report.target_m is None else [round(c, 4) for c in report.target_m]
+    return {
+        "view": report.view, "point": report.point, "p_base_m": where, "outcome": report.outcome,
+        "moved": report.moved,
+    }  # fmt: skip
+
+
 def pose_residuals(reports: list[PoseReport], calibration: BaseCameraCalibration) -> list[dict[str, Any]]:
     """Each pose where the ball was seen: how far the camera put it from where the arm held it, uncorrected and
     calibrated (the page draws them; a pose the fit dropped as an outlier stands out by its calibrated bar)."""
@@ -549,6 +559,7 @@ class ConsoleService:
                 "ball_seen": 0,
                 "views_total": len(config.views_rad) if config.plant_margin_m is not None else 0,
                 "views_looked": 0,
+                "targets": [],
                 "plants": ("kept" if keep_plants else "taken away") if simulated else None,
                 "detail": "looking at the views with the arm still, then moving the ball through its poses",
                 "arm_away": False,
@@ -575,6 +586,7 @@ class ConsoleService:
             reports.append(report)
             run["poses_done"] += 1
             run["ball_seen"] += report.observation is not None
+            run["targets"] = [*run["targets"], ball_target(report)]  # a new list: emitted copies keep theirs
             self._emit("calibration", dict(run))
 
         def on_look(views: int) -> None:

@@ -173,6 +173,10 @@ def test_a_ball_between_the_fingers_calibrates_the_simulated_base_camera() -> No
         )  # fmt: skip
         assert seen[:4] == [f"looked at {n}" for n in (1, 2, 3, 4)]  # every view, before the arm moves
         assert len(reports) == len(seen) - 4 == 12
+        for r in reports:  # where the ball went: the arm's own grasp centre where it got there
+            assert r.outcome in ("seen", "not seen", "unreachable") and not r.moved  # nothing in the way here
+            if r.observation is not None:
+                assert np.allclose(r.target_m, r.observation.T_base_grasp[:3, 3]) and r.outcome == "seen"
         assert calibration.n_used >= 9
         assert np.allclose(calibration.ball_offset_m, [0.0, 0.0, 0.006], atol=0.002)
         assert np.allclose(backend.arm.joint_state().positions_rad, q_start, atol=1e-3)  # back where it started
@@ -227,6 +231,8 @@ def test_in_front_of_the_row_the_arm_keeps_off_the_leaves_and_fruit_the_camera_s
                 continue
             assert touched[margin] == set(), touched[margin]
             assert skipped[INTO_PLANTS] >= 1, skipped
+            assert sum(r.outcome == "plants" for r in reports) == skipped[INTO_PLANTS]
+            assert any(r.moved and r.outcome == "seen" for r in reports)  # moved off the plants and seen there
             assert sum(r.observation is not None for r in reports) >= 5
 
             colours = [pb.getVisualShapeData(b, physicsClientId=world.client)[0][7] for b in world.truth.kinds]

@@ -333,6 +333,11 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         after = [p["after_m"] for p in run["poses"]]
         heights = [float(bars.nth(2 * i + 1).get_attribute("height") or 0) for i in range(len(after))]
         assert heights.index(max(heights)) == after.index(max(after))  # the worst pose's bar is the tallest
+        # Where the ball was taken: marked in the 3D view, counted by outcome under the panel's text.
+        outcomes = [t["outcome"] for t in run["targets"]]
+        legend = page.get_by_test_id("ball-legend").inner_text()
+        assert len(outcomes) == 30 and f"{outcomes.count('seen')} seen" in legend, legend
+        assert f"{outcomes.count('unreachable')} out of reach" in legend and "0 refused for the plants" in legend
         panel.scroll_into_view_if_needed()
         panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
         # Undo: back to the uncorrected pose and the earlier file, the undone one kept beside it.

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from robot.base_calibration import INTO_PLANTS
+from robot.model import RobotModel
 from server.settings import Settings
 from tests.live_server import live_server
 
@@ -352,3 +353,12 @@ def test_the_console_can_calibrate_in_front_of_the_row_and_says_why_it_failed_th
         assert run["detail"].endswith("In the simulator: calibrate again without keeping the plants.")
         assert not run["arm_away"] and np.abs(arm_joints(state) - q_start).max() < 0.01
         assert state["base_calibration"] is None and not (tmp_path / "base_camera.json").exists()
+        # Where the ball was taken, for the 3D view: every pose, by outcome, 20-35 cm in front of the camera.
+        targets, outcomes = run["targets"], [t["outcome"] for t in run["targets"]]
+        assert len(targets) == run["poses_done"] == 30
+        assert outcomes.count("plants") == run["skipped"][INTO_PLANTS] and outcomes.count("seen") == run["ball_seen"]
+        placed = np.array([t["p_base_m"] for t in targets if t["p_base_m"] is not None])
+        model = RobotModel.from_urdf()
+        camera = model.relative(state["joints_rad"], model.root, "base_camera_color_optical")[:3, 3]
+        ranges = np.linalg.norm(placed - camera, axis=1)
+        assert len(placed) >= 25 and ranges.min() > 0.15 and ranges.max() < 0.4, ranges

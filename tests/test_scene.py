@@ -66,3 +66,27 @@ def test_a_plan_shows_its_plane_line_and_ghost_until_cleared() -> None:
         scene.clear_plan()  # with nothing shown: harmless
     finally:
         server.stop()
+
+
+def test_the_calibrations_ball_positions_are_drawn_by_outcome_until_cleared() -> None:
+    from server.scene import BALL_COLORS
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scene = ConsoleScene(server)
+        targets = [
+            {"p_base_m": [0.3, 0.1, 0.5], "outcome": "seen"},
+            {"p_base_m": [0.3, 0.2, 0.5], "outcome": "plants"},
+            {"p_base_m": None, "outcome": "unreachable"},  # outside the image: nothing to draw
+            {"p_base_m": [0.3, 0.3, 0.5], "outcome": "unreachable"},
+        ]
+        assert scene.show_calibration_targets(targets) == 3
+        handle = server.scene._handle_from_node_name["/calibration/balls"]
+        assert np.allclose(handle.points, [t["p_base_m"] for t in targets if t["p_base_m"]], atol=1e-6)
+        colors = [BALL_COLORS["seen"], BALL_COLORS["plants"], BALL_COLORS["unreachable"]]
+        assert np.array_equal(handle.colors, np.array(colors, np.uint8))
+        assert scene.show_calibration_targets([]) == 0
+        assert "/calibration/balls" not in server.scene._handle_from_node_name
+    finally:
+        server.stop()
