@@ -227,6 +227,12 @@ def test_the_configuration_file_loads_and_names_what_it_does_not_know(tmp_path: 
         bad.write_text(f"[extrinsics]\nT_camera_correction = {matrix}\n")  # not 4x4; a scale, not a rotation
         with pytest.raises(ValueError, match="4x4 rigid transform"):
             load_hardware_config(bad)
+    good = tmp_path / "good.toml"  # what calibrate-tip prints, pasted in
+    good.write_text("[tip_camera]\nintrinsics_px = [150.0, 150.0, 160.0, 120.0]\ndistortion = [-0.28, 0.07, 0, 0, 0]\n")
+    assert load_hardware_config(good).tip_camera.distortion == (-0.28, 0.07, 0, 0, 0)
+    bad.write_text("[tip_camera]\ndistortion = [-0.28, 0.07, 0, 0, 0]\n")
+    with pytest.raises(ValueError, match=r"bad.toml: distortion needs the intrinsics_px"):
+        load_hardware_config(bad)
     bad.write_text("[arm\n")
     with pytest.raises(ValueError, match="not valid TOML"):
         load_hardware_config(bad)
@@ -315,9 +321,13 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
     assert opened and opened[0].closed
 
 
-def _board_views(folder: Path, K: np.ndarray, n: int, size: tuple[int, int] = (640, 480)) -> list[Path]:
+def _board_views(
+    folder: Path, K: np.ndarray, n: int, size: tuple[int, int] = (640, 480),
+    distortion: tuple[float, ...] | None = None, spread_m: tuple[float, float] = (0.04, 0.03),
+) -> list[Path]:  # fmt: skip
     """Pictures of a 10x7-square board (9x6 inner corners, 25 mm squares) seen by a pinhole camera ``K`` from ``n``
-    poses, each the board's texture warped by the plane's homography."""
+    poses, each the board's texture warped by the plane's homography, moved up to ``spread_m`` across and down;
+    with ``distortion`` (OpenCV's k1, k2, p1, p2, k3), then bent by that lens."""
     from scipy.spatial.transform import Rotation
 
     s_px, margin, square_m = 40, 40, 0.025
@@ -334,9 +344,16 @@ def _board_views(folder: Path, K: np.ndarray, n: int, size: tuple[int, int] = (6
     for v in range(n):
         R = Rotation.from_euler("xyz", rng.uniform(-0.45, 0.45, 3)).as_matrix()
         centre = np.array([0.1, 0.0625, 0.0])  # the board's middle, in its own frame
-        t = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.26, 0.36)]) - R @ centre
+        sx, sy = spread_m
+        t = np.array([rng.uniform(-sx, sx), rng.uniform(-sy, sy), rng.uniform(0.26, 0.36)]) - R @ centre
         H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
         image = cv2.warpPerspective(texture, H, size, flags=cv2.INTER_AREA, borderValue=150)
+        if distortion is not None:  # each pixel of the bent picture takes the pinhole picture's where the lens saw
+            grid = np.stack(np.meshgrid(np.arange(size[0]), np.arange(size[1])), -1).reshape(-1, 1, 2)
+            source = cv2.undistortPoints(grid.astype(np.float64), K, np.asarray(distortion), P=K).reshape(
+                size[1], size[0], 2
+            )
+            image = cv2.remap(image, source.astype(np.float32), None, cv2.INTER_LINEAR, borderValue=150)
         paths.append(folder / f"board_{v:02d}.png")
         cv2.imwrite(str(paths[-1]), image)
     return paths
@@ -400,3 +417,69 @@ def test_a_device_that_does_not_open_ends_the_command_with_one_line(
         main()
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "Error: the tip camera" in err and "Traceback" not in err
+
+
+def _board_corners(image: np.ndarray) -> np.ndarray:
+    """The 9x6 board's inner corners found in an RGB image (54 x 2, px)."""
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    found, corners = cv2.findChessboardCorners(gray, (9, 6))
+    assert found
+    return cv2.cornerSubPix(gray, corners, (3, 3), (-1, -1), (cv2.TERM_CRITERIA_EPS, 30, 1e-3)).reshape(-1, 2)
+
+
+BOARD_M = np.column_stack([np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 0.025, np.zeros(54)])
+"""The board's inner corners in its own plane (m), in the order OpenCV finds them."""
+
+
+def _pinhole_fit_px(corners: np.ndarray, K: Intrinsics) -> float:
+    """RMS of the board's corners against the board posed best (``solvePnP``) through the pinhole camera ``K``
+    (``Intrinsics``): small only when the picture is a pinhole's and ``K`` is its camera."""
+    M = np.array([[K.fx_px, 0, K.cx_px], [0, K.fy_px, K.cy_px], [0, 0, 1]])
+    ok, rvec, tvec = cv2.solvePnP(BOARD_M, corners, M, None)
+    assert ok
+    mapped = cv2.projectPoints(BOARD_M, rvec, tvec, M, None)[0].reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum((mapped - corners) ** 2, axis=1))))
+
+
+def test_a_wide_lens_is_calibrated_and_its_frames_come_undistorted(tmp_path: Path) -> None:
+    """A barrel-distorted camera: the calibration finds the distortion and says so; with its two lines in
+    [tip_camera], the camera's frames are undistorted: the board seen is a pinhole's picture of it, through the
+    intrinsics the camera then reports (the undistorted frame's)."""
+    from robot.hardware.calibrate import calibrate_tip_camera
+    from server.cli import app
+
+    K = np.array([[300.0, 0, 320.0], [0, 300.0, 240.0], [0, 0, 1]])  # at 640x480
+    lens = (-0.28, 0.07, 0.0, 0.0, 0.0)
+    paths = _board_views(tmp_path, K, 16, distortion=lens, spread_m=(0.1, 0.07))
+    result = calibrate_tip_camera(paths, (9, 6), 0.025, (320, 240))
+    assert len(result.used) >= 12 and result.rms_px < 0.5, result
+    assert np.allclose(result.distortion[:2], lens[:2], atol=0.02) and result.distortion_shift_px > 3, result
+    out = CliRunner().invoke(app, ["hardware", "calibrate-tip", "--images", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    assert "keep the distortion line" in out.output and "    distortion = [" in out.output
+    fitted = result.intrinsics
+    fx, fy, cx, cy = fitted.fx_px, fitted.fy_px, fitted.cx_px, fitted.cy_px
+
+    def frame(path: Path) -> np.ndarray:
+        return cv2.cvtColor(
+            cv2.resize(cv2.imread(str(path)), (320, 240), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB
+        )
+
+    # The view whose board reaches furthest from the centre, where the lens bends it most.
+    path = max(paths, key=lambda p: float(np.abs(_board_corners(frame(p)) - [160, 120]).max()))
+    config = TipCameraConfig(source=str(path), intrinsics_px=(fx, fy, cx, cy), distortion=result.distortion)
+    camera = VideoTipCamera(config, WallClock())
+    try:
+        image, undistorted = camera.latest().image, camera.intrinsics
+    finally:
+        camera.close()
+    assert image.shape == (240, 320, 3) and undistorted != fitted
+    bent_px, straight_px = (
+        _pinhole_fit_px(_board_corners(frame(path)), fitted),
+        _pinhole_fit_px(_board_corners(image), undistorted),
+    )
+    assert straight_px < 0.3 and straight_px < bent_px / 4, (bent_px, straight_px)
+    with pytest.raises(ValueError, match="needs the intrinsics_px"):
+        TipCameraConfig(distortion=result.distortion)
+    with pytest.raises(ValueError, match="4 or 5 numbers"):
+        TipCameraConfig(intrinsics_px=(fx, fy, cx, cy), distortion=(0.1, 0.2))

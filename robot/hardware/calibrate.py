@@ -1,8 +1,9 @@
 """The tip camera's intrinsics from photos of a printed chessboard (OpenCV's calibration), at the size the robot
 uses its frames (320x240): what ``[tip_camera] intrinsics_px`` in the hardware file takes.
 
-The pipeline models the tip camera as a pinhole. The calibration also fits lens distortion, and reports it, so that
-a lens too wide for that model shows up here rather than as a servo that drifts.
+The pipeline models the tip camera as a pinhole. The calibration also fits the lens's distortion and reports how far
+it bends the corners seen; ``[tip_camera] distortion`` then has every frame undistorted before the pipeline sees it
+(``robot.hardware.cameras.undistortion``), so a wide lens does not bend the boxes near the edges.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ class TipCalibration:
         K = self.intrinsics
         values = ", ".join(f"{v:.2f}" for v in (K.fx_px, K.fy_px, K.cx_px, K.cy_px))
         return f"intrinsics_px = [{values}]  # at {K.width_px}x{K.height_px}, RMS {self.rms_px:.2f} px"
+
+    def distortion_line(self) -> str:
+        """``[tip_camera] distortion``: the frames undistorted with it, as the pinhole model needs."""
+        values = ", ".join(f"{v:.5f}" for v in self.distortion)
+        return f"distortion = [{values}]  # k1, k2, p1, p2, k3: frames are undistorted"
 
 
 MIN_VIEWS = 5

@@ -3,7 +3,7 @@ through OpenCV from a capture device, a video stream or a file.
 
 The paper's tip camera is an AKK BA2, an analog camera: its picture reaches the computer through a USB video
 grabber, which OpenCV opens as a device. Frames are resized to the configured size (320x240, what the detector and
-the servo were tuned on).
+the servo were tuned on) and, given the lens's distortion, undistorted.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -132,12 +132,37 @@ class TipCameraConfig:
     """The horizontal field of view, for the intrinsics until the camera is calibrated."""
     intrinsics_px: tuple[float, float, float, float] | None = None
     """(fx, fy, cx, cy) at width_px x height_px from a calibration; None: from hfov_deg, centred."""
+    distortion: tuple[float, ...] | None = None
+    """OpenCV's lens distortion (k1, k2, p1, p2[, k3]) fitted with ``intrinsics_px`` (``hardware calibrate-tip``
+    prints both). Given, every frame is undistorted before anyone sees it, so the pipeline's pinhole model holds
+    out to the corners; the camera's intrinsics are then those of the undistorted frame (``undistortion``)."""
     loop: bool = False
     """A video file starts again at its end (for demos); otherwise its last frame stays the latest."""
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.width_px <= 0 or self.height_px <= 0:
             raise ValueError("the tip camera's rate and size must be above 0")
+        if self.distortion is not None:
+            if len(self.distortion) not in (4, 5):
+                raise ValueError(f"distortion takes 4 or 5 numbers (k1, k2, p1, p2[, k3]), got {len(self.distortion)}")
+            if self.intrinsics_px is None:
+                raise ValueError("distortion needs the intrinsics_px it was fitted with (hardware calibrate-tip)")
+
+
+def undistortion(
+    K: Intrinsics, distortion: Sequence[float]
+) -> tuple[Intrinsics, tuple[NDArray[np.int16], NDArray[np.uint16]]]:
+    """The pinhole camera of a distorted one's undistorted frames, and the maps that make them (``cv2.remap``).
+    The frame keeps its size and only pixels the lens saw (OpenCV's ``alpha=0``): no black corners for the
+    detector, at the cost of the widest rim."""
+    size = (K.width_px, K.height_px)
+    M = np.array([[K.fx_px, 0.0, K.cx_px], [0.0, K.fy_px, K.cy_px], [0.0, 0.0, 1.0]])
+    dist = np.asarray(distortion, float)
+    M_new, _ = cv2.getOptimalNewCameraMatrix(M, dist, size, 0.0, size)
+    maps = cv2.initUndistortRectifyMap(M, dist, None, M_new, size, cv2.CV_16SC2)
+    fx, fy, cx, cy = (float(M_new[0, 0]), float(M_new[1, 1]), float(M_new[0, 2]), float(M_new[1, 2]))
+    map_xy, map_fine = np.asarray(maps[0], np.int16), np.asarray(maps[1], np.uint16)
+    return Intrinsics(K.width_px, K.height_px, fx, fy, cx, cy), (map_xy, map_fine)
 
 
 class VideoTipCamera:
@@ -162,6 +187,9 @@ class VideoTipCamera:
             self._intrinsics = Intrinsics.from_horizontal_fov(
                 config.width_px, config.height_px, math.radians(config.hfov_deg)
             )
+        self._maps: tuple[NDArray[np.int16], NDArray[np.uint16]] | None = None
+        if config.distortion is not None:
+            self._intrinsics, self._maps = undistortion(self._intrinsics, config.distortion)
         self._lock = threading.Lock()
         self._index = -1
         self._frame: TipFrame | None = None
@@ -190,6 +218,8 @@ class VideoTipCamera:
         size = (self.config.width_px, self.config.height_px)
         if (bgr.shape[1], bgr.shape[0]) != size:
             bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
+        if self._maps is not None:
+            bgr = cv2.remap(bgr, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
         rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8)
         with self._lock:
             self._index += 1

@@ -116,8 +116,9 @@ def calibrate_tip(
     width: Annotated[int, typer.Option(help="The width the robot uses the frames at.")] = 320,
     height: Annotated[int, typer.Option(help="The height the robot uses the frames at.")] = 240,
 ) -> None:
-    """Fit the tip camera's intrinsics from chessboard photos (15-30, the board tilted and moved about the view),
-    and print the line for \\[tip_camera] in the hardware file."""
+    """Fit the tip camera's intrinsics and lens distortion from chessboard photos (15-30, the board tilted and
+    moved about the view, into the corners too), and print the lines for \\[tip_camera] in the hardware file: with
+    them each frame is undistorted before the pipeline sees it."""
     from tqdm import tqdm
 
     from robot.hardware.calibrate import calibrate_tip_camera
@@ -144,9 +145,13 @@ def calibrate_tip(
         f"{result.distortion_shift_px:.1f} px"
     )
     if result.distortion_shift_px > 3:
-        typer.echo("  the pipeline models the tip camera as a pinhole: a lens this wide bends boxes near the edges")
+        typer.echo(
+            "  the pipeline models the tip camera as a pinhole: keep the distortion line below, so that each frame is "
+            "undistorted (a lens this wide bends boxes near the edges)"
+        )
     typer.echo("For [tip_camera] in the hardware file:")
     typer.echo(f"    {result.toml_line()}")
+    typer.echo(f"    {result.distortion_line()}")
 
 
 def _next_index(out: Path, stem: str) -> int:
