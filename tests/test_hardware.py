@@ -479,6 +479,19 @@ def test_a_wide_lens_is_calibrated_and_its_frames_come_undistorted(tmp_path: Pat
         _pinhole_fit_px(_board_corners(image), undistorted),
     )
     assert straight_px < 0.3 and straight_px < bent_px / 4, (bent_px, straight_px)
+    # The printed lines pasted into the file: a --tip-only snapshot (for calibrating again) is the lens's own picture.
+    lines = [
+        line.strip() for line in out.output.splitlines() if line.strip().startswith(("intrinsics_px", "distortion ="))
+    ]
+    robot_toml = tmp_path / "robot.toml"
+    robot_toml.write_text(f'[tip_camera]\nsource = "{path}"\n' + "\n".join(lines) + "\n")
+    assert load_hardware_config(robot_toml).tip_camera.distortion is not None
+    shot = CliRunner().invoke(
+        app, ["hardware", "snapshot", "--config", str(robot_toml), "--out", str(tmp_path / "shots"), "--tip-only"]
+    )
+    assert shot.exit_code == 0 and "as the lens gives it" in shot.output, shot.output
+    written = cv2.cvtColor(cv2.imread(str(tmp_path / "shots" / "tip_000.png")), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(written, frame(path)) and not np.array_equal(written, image)
     with pytest.raises(ValueError, match="needs the intrinsics_px"):
         TipCameraConfig(distortion=result.distortion)
     with pytest.raises(ValueError, match="4 or 5 numbers"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -163,11 +164,18 @@ def _next_index(out: Path, stem: str) -> int:
 def snapshot(
     config: Annotated[Path, typer.Option("--config", help="The hardware TOML file (robot/hardware/backend.py).")],
     out: Annotated[Path, typer.Option(help="Folder to write into (made if missing).")],
-    tip_only: Annotated[bool, typer.Option(help="Only the tip camera (chessboard photos for calibrate-tip).")] = False,
+    tip_only: Annotated[
+        bool,
+        typer.Option(
+            help="Only the tip camera, as the lens gives it (chessboard photos for calibrate-tip: not undistorted, "
+            "even with [tip_camera] distortion)."
+        ),
+    ] = False,
 ) -> None:
     """Write what the cameras see now, moving nothing: tip_NNN.png, and unless --tip-only base_rgb_NNN.png and
     base_depth_NNN.png (16-bit, millimetres). NNN counts up from the files already there, so that repeated runs
-    collect a series (to calibrate the tip camera, or to run `detector predict` on real frames)."""
+    collect a series (to calibrate the tip camera, or to run `detector predict` on real frames). The tip frame is
+    the pipeline's (undistorted, when the file gives the lens's distortion), but with --tip-only the lens's own."""
     import cv2
 
     from perception.camera import depth_millimetres
@@ -177,11 +185,15 @@ def snapshot(
 
     hardware = _load(config)
     out.mkdir(parents=True, exist_ok=True)
-    tip = VideoTipCamera(hardware.tip_camera, WallClock())
+    tip_config = hardware.tip_camera
+    lens = tip_only and tip_config.distortion is not None
+    if lens:  # a calibration must see the lens's own picture, not one already undistorted
+        tip_config = dataclasses.replace(tip_config, distortion=None)
+    tip = VideoTipCamera(tip_config, WallClock())
     try:
         path = out / f"tip_{_next_index(out, 'tip'):03d}.png"
         cv2.imwrite(str(path), cv2.cvtColor(tip.latest().image, cv2.COLOR_RGB2BGR))
-        typer.echo(f"tip camera -> {path}")
+        typer.echo(f"tip camera -> {path}" + (" (as the lens gives it, not undistorted)" if lens else ""))
     finally:
         tip.close()
     if tip_only:
