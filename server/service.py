@@ -63,6 +63,11 @@ STOP_SETTLE_S = 1.0
 """How long a stop waits for the arm to come to rest before it answers."""
 
 
+FINISHING_S = 2.0
+"""How long a request waits for a calibration whose outcome is already out to finish telling its listeners (the 3D
+view), rather than answer 409 to a client that saw the outcome and went on at once."""
+
+
 class ConflictError(RuntimeError):
     """The action does not fit what the robot is doing now (HTTP 409)."""
 
@@ -337,9 +342,12 @@ class ConsoleService:
 
     # ----------------------------------------------------------------- actions
     def _require_idle(self, action: str) -> None:
-        if self.busy:
+        worker, run = self._worker, self.calibration_run
+        if worker is not None and worker.name == "calibration" and run is not None and run["status"] != "running":
+            worker.join(timeout=FINISHING_S)  # its outcome is out; what is left is telling the listeners (no lock)
+        if worker is not None and worker.is_alive():
             doing = "a trial, or the retreat after one"
-            if self.calibration_run is not None and self.calibration_run["status"] in ("running", "returning"):
+            if worker.name.startswith("calibration"):  # running, bringing the arm back, or telling its outcome
                 doing = "the base camera's calibration"
             raise ConflictError(
                 f"cannot {action} while the arm is busy (state {self.pipeline.state.value}: {doing}); wait for it"
@@ -613,7 +621,7 @@ class ConsoleService:
                 self._calibration_file = path
                 self.base_calibration_note = None  # what the start said is stale now
                 assert calibration.rms_m is not None and calibration.rms_before_m is not None
-                run.update(
+                done: dict[str, Any] = dict(
                     status="done",
                     file=None if path is None else str(path),
                     calibration=calibration.as_dict(),
@@ -623,14 +631,15 @@ class ConsoleService:
                         f"calibrated; {where}. The berries found before were forgotten: scan again"
                     ),
                     undoable=True,
+                    skipped=dict(skipped_reasons(reports)),
+                    poses=pose_residuals(reports, calibration),
                 )
-                run["skipped"] = dict(skipped_reasons(reports))
-                run["poses"] = pose_residuals(reports, calibration)
                 if simulator is not None:  # the simulator knows where the camera really is
                     before, after = pose_error(uncorrected, simulator.T_base_camera_true, calibration)
-                    run["sim_pose_error_m"] = {"before": before, "after": after}
+                    done["sim_pose_error_m"] = {"before": before, "after": after}
                 self._forget_berries()
                 self.scan_frames = [backend.base_camera.capture()]  # the 3D view's cloud, with the new pose
+                run.update(done)  # "done" once nothing is left to do but tell the listeners
             except CalibrationStopped:
                 run.update(status="stopped", detail="the arm halted where it was; Back out brings it to where it began")
             except CalibrationFailed as exc:

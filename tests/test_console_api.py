@@ -345,8 +345,10 @@ def test_the_console_can_calibrate_in_front_of_the_row_and_says_why_it_failed_th
         assert bad.status_code == 422 and c.get("/api/state").json()["calibration"] is None  # nothing started
         r = c.post("/api/calibration/base-camera", json={"keep_plants": True})
         assert r.status_code == 202 and r.json()["plants"] == "kept" and r.json()["views_looked"] == 0
-        state = wait_not_busy(c, timeout_s=120)
-        run = state["calibration"]
+        run = wait_calibration_progress(c, poses=31, timeout_s=120)  # to its outcome
+        # A client that saw the outcome goes on at once: not refused while the run still tells its listeners.
+        assert c.post("/api/scan").status_code == 200
+        state = c.get("/api/state").json()
         assert run["status"] == "failed" and run["views_looked"] == run["views_total"] == 6, run
         assert run["skipped"][INTO_PLANTS] * 2 >= run["poses_done"] - run["ball_seen"], run["skipped"]
         assert "turn the robot to face open space" in run["detail"], run["detail"]
@@ -362,3 +364,32 @@ def test_the_console_can_calibrate_in_front_of_the_row_and_says_why_it_failed_th
         camera = model.relative(state["joints_rad"], model.root, "base_camera_color_optical")[:3, 3]
         ranges = np.linalg.norm(placed - camera, axis=1)
         assert len(placed) >= 25 and ranges.min() > 0.15 and ranges.max() < 0.4, ranges
+
+
+@pytest.mark.slow
+def test_a_request_right_after_a_calibrations_outcome_waits_for_it_to_finish(tmp_path: Path) -> None:
+    """A client that sees the run's outcome and goes on at once is not refused while the run still tells a slow
+    listener (a 3D viewer) about it: the request waits for it (``FINISHING_S``)."""
+    from robot.base_calibration import BaseCalibrationConfig
+    from server.app import Console
+
+    console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
+    try:
+        service = console.service
+        service.calibration_config = BaseCalibrationConfig(views_rad=((0.0, 0.30),))  # 5 poses: too few, it fails
+
+        def slow_viewer(message: dict) -> None:
+            if message["kind"] == "calibration" and message["data"]["status"] == "failed":
+                time.sleep(0.5)
+
+        service.add_listener(slow_viewer)
+        service.calibrate_base_camera()
+        t0 = time.monotonic()
+        while service.calibration()["last_run"]["status"] == "running":
+            assert time.monotonic() - t0 < 60
+            time.sleep(0.005)
+        assert service.busy  # still telling the slow viewer ...
+        assert service.scan()  # ... and the scan waits for it instead of answering 409
+        assert "need at least 6" in service.calibration()["last_run"]["detail"]
+    finally:
+        console.close()
