@@ -180,11 +180,15 @@ function renderCalibration(run, applied, note) {
   const top = Math.max(...poses.map((p) => Math.max(p.before_m, p.after_m))), h = 100, base = 118, w = 330 / poses.length;
   const y = (m) => base - (m / top) * h;
   let out = `<text class="axis" x="0" y="11">${mm(top)} mm</text><text class="axis" x="130" y="11"><tspan class="before">■</tspan> uncorrected  <tspan class="after">■</tspan> calibrated</text>`;
+  let labelEnd = -Infinity;  // a view with one or two poses seen would put its label over the next one's
   poses.forEach((p, i) => {
     const x = 4 + i * w, where = `view ${p.view + 1}, point ${p.point + 1}`;
     out += `<rect class="before" x="${x}" y="${y(p.before_m)}" width="${w * 0.45}" height="${base - y(p.before_m)}"><title>${where}: ${mm(p.before_m)} mm uncorrected</title></rect>`;
     out += `<rect class="after" x="${x + w * 0.45}" y="${Math.min(y(p.after_m), base - 1)}" width="${w * 0.45}" height="${Math.max(1, base - y(p.after_m))}"><title>${where}: ${mm(p.after_m)} mm calibrated</title></rect>`;
-    if (i === 0 || poses[i - 1].view !== p.view) out += `<text class="axis" x="${Math.min(x, 300)}" y="${base + 13}">view ${p.view + 1}</text>`;
+    if ((i === 0 || poses[i - 1].view !== p.view) && Math.min(x, 300) >= labelEnd) {
+      out += `<text class="axis" x="${Math.min(x, 300)}" y="${base + 13}">view ${p.view + 1}</text>`;
+      labelEnd = Math.min(x, 300) + 40;
+    }
   });
   svg.innerHTML = out;
 }
