@@ -47,7 +47,11 @@ def service(request: Request) -> ConsoleService:
     return svc
 
 
-@router.get("/state", summary="Pipeline state, joints, current plan and trial")
+@router.get(
+    "/state",
+    summary="Pipeline state, joints, current plan and trial; busy: whether the arm is working (wait for false "
+    "before the next action)",
+)
 async def get_state(request: Request) -> dict[str, Any]:
     # On the event loop: state() only reads (no lock, no I/O), and pollers call it most.
     return service(request).state()
