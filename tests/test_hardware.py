@@ -252,6 +252,7 @@ def test_hardware_check_reports_each_device_and_fails_when_one_does(tmp_path: Pa
     assert result.exit_code == 1, out
     assert "arm: FAILED: " in out and "base camera: FAILED: " in out  # nothing answers here
     assert "tip camera: ok" in out and "320x240" in out and "frames/s" in out and "pan-tilt: fixed" in out
+    assert "frames as the lens gives them" in out and "(from hfov_deg 100: not calibrated)" in out
     missing = CliRunner().invoke(app, ["hardware", "check", "--config", str(tmp_path / "none.toml")])
     assert missing.exit_code == 2 and "no hardware configuration" in missing.output
     serve = CliRunner().invoke(app, ["serve", "--backend", "hardware"])

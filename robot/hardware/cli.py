@@ -80,7 +80,13 @@ def _tip_camera(hardware: HardwareConfig) -> list[str]:
         last = camera.latest()
         rate = (last.index - first.index) / max(last.time_s - first.time_s, 1e-6) if last.index > first.index else 0.0
         h, w = last.image.shape[:2]
-        return [f"source {config.source!r}: {w}x{h}, {rate:.1f} frames/s over a second (expected {config.rate_hz:g})"]
+        K = camera.intrinsics
+        lens = "as the lens gives them" if config.distortion is None else "undistorted with the file's distortion"
+        return [
+            f"source {config.source!r}: {w}x{h}, {rate:.1f} frames/s over a second (expected {config.rate_hz:g})",
+            f"frames {lens}; intrinsics fx {K.fx_px:.1f}, fy {K.fy_px:.1f}, cx {K.cx_px:.1f}, cy {K.cy_px:.1f} px"
+            + ("" if config.intrinsics_px is not None else f" (from hfov_deg {config.hfov_deg:g}: not calibrated)"),
+        ]
     finally:
         camera.close()
 
