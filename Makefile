@@ -38,6 +38,7 @@ bench: setup
 	$(PY) bench/detector.py
 	$(PY) bench/localization.py
 	$(PY) bench/planning.py
+	$(PY) bench/calibration.py
 	$(PY) bench/console.py
 
 clean:
