@@ -217,8 +217,20 @@ function showCalibration(run) {
   else flash(`${run.status === "stopped" ? "Calibration stopped" : "Calibration failed"}: ${run.detail}.`);
   refresh().catch(() => {});
 }
+// A question with OK and Cancel, answered as a promise. Not the browser's confirm(): that blocks the whole page, STOP
+// and Esc included, for as long as it is open; this dialog is not modal and sits below the header.
+function ask(text) {
+  const dialog = $("ask-dialog");
+  $("ask-text").textContent = text;
+  placeBelowHeader(dialog);
+  dialog.returnValue = "";
+  dialog.show();
+  $("ask-no").focus();
+  return new Promise((resolve) => dialog.addEventListener("close", () => resolve(dialog.returnValue === "yes"), { once: true }));
+}
+$("ask-no").addEventListener("click", () => $("ask-dialog").close("no"));
 $("undo-calibration").addEventListener("click", async () => {
-  if (!confirm("Undo the last calibration? The base camera goes back to the pose it had before, the data folder to its earlier file, and the berries found so far are forgotten.")) return;
+  if (!await ask("Undo the last calibration? The base camera goes back to the pose it had before, the data folder to its earlier file, and the berries found so far are forgotten.")) return;
   showCalibration(await api("POST", "/api/calibration/base-camera/undo"));
 });
 // Calibrate camera opens a dialog with what will happen (and, in the simulator, whether to keep the plants);
@@ -238,7 +250,9 @@ function placeBelowHeader(dialog) {
   dialog.style.top = `${top}px`;
   dialog.style.maxHeight = `calc(100vh - ${top + 16}px)`;
 }
-window.addEventListener("resize", () => { if ($("calibrate-dialog").open) placeBelowHeader($("calibrate-dialog")); });
+window.addEventListener("resize", () => {
+  for (const id of ["calibrate-dialog", "ask-dialog"]) if ($(id).open) placeBelowHeader($(id));
+});
 $("calibrate-cancel").addEventListener("click", () => $("calibrate-dialog").close("cancel"));
 $("calibrate-dialog").addEventListener("close", async () => {
   if ($("calibrate-dialog").returnValue !== "start") return;
@@ -257,12 +271,14 @@ $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showStat
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
 }));
 // Escape stops the arm, as the button does, from anywhere on the page and from the 3D view (its frame is served from
-// this origin, so it can be listened to); inside the tag form and the calibration's dialog it means what it means in
-// a form, cancel, so that someone labelling an earlier trial does not stop the one running.
+// this origin, so it can be listened to); inside the tag form and the page's dialogs it means what it means in a
+// form, cancel, so that someone labelling an earlier trial does not stop the one running.
 const escapeStops = (e) => {
   if (e.key !== "Escape" || e.repeat) return;
   if (!$("tag").hidden && e.target instanceof Element && e.target.closest("#tag")) { $("tag").hidden = true; return; }
-  if ($("calibrate-dialog").open && e.target instanceof Element && e.target.closest("#calibrate-dialog")) { $("calibrate-dialog").close("cancel"); return; }
+  for (const id of ["calibrate-dialog", "ask-dialog"]) {
+    if ($(id).open && e.target instanceof Element && e.target.closest(`#${id}`)) { $(id).close("cancel"); return; }
+  }
   $("stop").click();
 };
 document.addEventListener("keydown", escapeStops);

@@ -261,11 +261,11 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         httpx.Client(base_url=url, headers=AUTH, timeout=60) as api,
     ):
         page = open_page(browser, errors)
-        answers, messages = [], []
+        native: list[str] = []  # the browser's own confirm() blocks the page, STOP included: none may open
 
         def on_dialog(dialog) -> None:  # type: ignore[no-untyped-def]
-            messages.append(dialog.message)
-            dialog.accept() if answers.pop(0) == "accept" else dialog.dismiss()
+            native.append(dialog.message)
+            dialog.dismiss()
 
         page.on("dialog", on_dialog)
         posted: list[str] = []
@@ -280,7 +280,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         assert note.startswith("Not calibrated") and "does not say which robot it was made on" in note, note
 
         def seen(what: str) -> str | None:
-            page.wait_for_timeout(100)  # lets playwright hand over the page's events (the dialogs)
+            page.wait_for_timeout(100)  # lets playwright hand over the page's events
             text = status.inner_text()
             return text if what in text else None
 
@@ -342,8 +342,12 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
         # Undo: back to the uncorrected pose and the earlier file, the undone one kept beside it.
         assert api.post("/api/scan").json()["berries"]
-        answers.append("accept")
         page.get_by_test_id("undo-calibration").click()
+        asked = page.get_by_test_id("ask-dialog")
+        asked.wait_for(state="visible", timeout=10_000)
+        assert "Undo the last calibration?" in asked.inner_text()
+        page.get_by_test_id("stop").click(trial=True, timeout=5_000)  # not modal: STOP stays within reach
+        page.get_by_test_id("ask-yes").click()
         until(lambda: seen("Calibration undone:"), 30, "the undo's outcome")
         state = api.get("/api/state").json()
         assert state["calibration"]["status"] == "undone" and state["base_calibration"] is None
@@ -356,4 +360,5 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         assert "The last calibration was undone" in page.get_by_test_id("calibration").inner_text()
         again = api.post("/api/calibration/base-camera/undo")
         assert again.status_code == 409 and "the last run is undone" in again.json()["detail"]
+        assert native == [], native
         page.close()
