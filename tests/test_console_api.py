@@ -380,7 +380,7 @@ def test_a_request_right_after_a_calibrations_outcome_waits_for_it_to_finish(tmp
 
         def slow_viewer(message: dict) -> None:
             if message["kind"] == "calibration" and message["data"]["status"] == "failed":
-                time.sleep(0.5)
+                time.sleep(1.0)  # well within FINISHING_S, and long enough to be caught at it on a busy host
 
         service.add_listener(slow_viewer)
         service.calibrate_base_camera()
