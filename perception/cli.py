@@ -154,13 +154,22 @@ def predict(
             "colour baseline, eval ranks from 0.05.",
         ),
     ] = None,
+    draw: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write each image with its boxes drawn into this folder, as NAME.jpg (ripe red, unripe "
+            "yellow, with scores), to look at."
+        ),
+    ] = None,
 ) -> None:
     """Detect berries in every image: one JSON line each, boxes as x1, y1, x2, y2, score, label in its pixels.
     An image that cannot be read gets no line: the others are still written, the unreadable ones are named at the
     end, and the command then exits with status 1."""
+    import cv2
     from tqdm import tqdm
 
     from perception.data import IMAGE_SUFFIXES, list_images, read_rgb
+    from perception.overlay import draw_detections
 
     det = make_detector(detector, weights, max_side, raw_scores)
     paths = list_images(images)
@@ -168,7 +177,15 @@ def predict(
         inner = images / "images"
         hint = f" (a YOLO dataset? its images are in {inner})" if inner.is_dir() and list_images(inner) else ""
         raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {images}{hint}")
+    if draw is not None and draw.resolve() == images.resolve():
+        raise typer.BadParameter("the images' own folder: drawing would overwrite them", param_hint="--draw")
     out.parent.mkdir(parents=True, exist_ok=True)
+    if draw is not None:
+        draw.mkdir(parents=True, exist_ok=True)
+    # Full-resolution colour (no 4:2:0 subsampling): a 1 px coloured outline stays its colour.
+    jpeg = [cv2.IMWRITE_JPEG_QUALITY, 90]
+    if hasattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR"):
+        jpeg += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
     unreadable: list[str] = []
     with out.open("w") as f:
         for path in tqdm(paths, unit="img"):
@@ -179,7 +196,9 @@ def predict(
                 continue
             boxes = [d.as_list() for d in det.detect(image, threshold=threshold)]
             f.write(json.dumps({"image": path.name, "boxes": boxes}) + "\n")
-    typer.echo(f"{len(paths) - len(unreadable)} images -> {out}")
+            if draw is not None:
+                cv2.imwrite(str(draw / f"{path.stem}.jpg"), draw_detections(image, boxes), jpeg)
+    typer.echo(f"{len(paths) - len(unreadable)} images -> {out}" + ("" if draw is None else f", drawn in {draw}"))
     if unreadable:
         shown = ", ".join(unreadable[:10]) + (f" and {len(unreadable) - 10} more" if len(unreadable) > 10 else "")
         message = f"{len(unreadable)} of {len(paths)} images could not be read, so they have no line: {shown}"

@@ -12,6 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from perception.overlay import draw_detections
 from server.store import Store
 
 log = logging.getLogger(__name__)
@@ -47,51 +48,9 @@ class TipStream:
             self.cond.notify_all()
 
 
-def score_label_positions(
-    boxes: list[tuple[float, float, float, float]], text_px: tuple[int, int], image_px: tuple[int, int]
-) -> list[tuple[int, int] | None]:
-    """Where each box's score goes (the text's bottom-left corner), or None where it would cover another's: above the
-    box, or below it when there is no room above (or that spot is taken), pulled inside the image's right edge. Boxes
-    are placed in the given order (the caller sorts them, highest score first), so in a dense cluster the surer boxes
-    keep their scores and the rest show only their outlines."""
-    (tw, th), (w, h) = text_px, image_px
-    taken: list[tuple[int, int, int, int]] = []
-    out: list[tuple[int, int] | None] = []
-    for x1, y1, _, y2 in boxes:
-        x = int(np.clip(x1, 0, max(w - tw - 1, 0)))
-        spots = [int(y1) - 3] if y1 >= th + 4 else []
-        spots.append(min(int(y2) + th + 3, h - 2))
-        placed = None
-        for y in spots:
-            rect = (x - 1, y - th - 1, x + tw + 1, y + 2)
-            if all(rect[2] <= a or b <= rect[0] or rect[3] <= c or d <= rect[1] for a, c, b, d in taken):
-                taken.append(rect)
-                placed = (x, y)
-                break
-        out.append(placed)
-    return out
-
-
 def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int = 80) -> bytes:
-    """The tip image with its detection boxes drawn (ripe red, unripe yellow), as JPEG. Each score is written above
-    its box, or below it when the box touches the image's top, outlined in black to read on the pale film; a score
-    that would cover another's is left out (``score_label_positions``)."""
-    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    h, w = bgr.shape[:2]
-    font, scale = cv2.FONT_HERSHEY_PLAIN, 0.8
-    ordered = sorted(detections, key=lambda d: -float(d[4]))
-    colors = [(60, 60, 255) if d[5] == "ripe" else (40, 220, 240) for d in ordered]
-    for (x1, y1, x2, y2, *_), color in zip(ordered, colors, strict=True):
-        cv2.rectangle(bgr, (int(x1), int(y1)), (int(x2), int(y2)), color, 1)
-    (tw, th), _ = cv2.getTextSize("0.00", font, scale, 1)
-    spots = score_label_positions([(d[0], d[1], d[2], d[3]) for d in ordered], (tw, th), (w, h))
-    for d, color, spot in zip(ordered, colors, spots, strict=True):
-        if spot is None:
-            continue
-        score = d[4]
-        for ink, thickness in (((0, 0, 0), 3), (color, 1)):
-            cv2.putText(bgr, f"{score:.2f}", spot, font, scale, ink, thickness, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    """The tip image with its detection boxes drawn (``perception.overlay.draw_detections``), as JPEG."""
+    ok, buf = cv2.imencode(".jpg", draw_detections(image, detections), [cv2.IMWRITE_JPEG_QUALITY, quality])
     return buf.tobytes() if ok else b""
 
 

@@ -257,7 +257,7 @@ def test_tip_overlay_writes_each_score_where_it_can_be_read() -> None:
 def test_scores_in_a_dense_cluster_do_not_cover_one_another() -> None:
     """Boxes side by side, closer than a score is wide: the surest keeps its score above it, the next takes the spot
     below its own box, and a score with no free spot is left out; no two written scores overlap."""
-    from server.tip import score_label_positions
+    from perception.overlay import score_label_positions
 
     text, image = (26, 9), (320, 240)
     boxes = [(100.0 + 12 * i, 100.0, 110.0 + 12 * i, 110.0) for i in range(4)]  # 10 px boxes, 2 px apart

@@ -300,6 +300,20 @@ def test_predict_and_eval_commands(tmp_path: Path) -> None:
     assert [line["image"] for line in lines] == ["im0.jpg", "im1.jpg", "im2.jpg"]
     box = lines[0]["boxes"][0]
     assert len(box) == 6 and box[5] == "ripe" and abs((box[0] + box[2]) / 2 - 80.5) < 3
+    # --draw: each image again with its boxes, to look at; the box's outline is drawn red where it was found.
+    drawn = tmp_path / "drawn"
+    result = runner.invoke(app, ["detector", "predict", "--images", str(data / "images"), "--out", str(out),
+                                 "--detector", "color", "--draw", str(drawn)])  # fmt: skip
+    assert result.exit_code == 0 and f"drawn in {drawn}" in result.output, result.output
+    assert sorted(p.name for p in drawn.iterdir()) == ["im0.jpg", "im1.jpg", "im2.jpg"]
+    picture, original = cv2.imread(str(drawn / "im0.jpg")), cv2.imread(str(data / "images" / "im0.jpg"))
+    x1, y1 = int(box[0]), int(box[1])  # the box's corner lies off the round fruit, on the green background
+    assert picture.shape == (240, 320, 3) and picture[y1, x1, 2] > 180 > picture[y1, x1, 1], picture[y1, x1]
+    assert original[y1, x1, 2] < 100  # green there before it was drawn
+    assert np.abs(picture[5:15, 250:300].astype(int) - original[5:15, 250:300]).max() < 12  # away from boxes: as it was
+    refused = runner.invoke(app, ["detector", "predict", "--images", str(data / "images"), "--out", str(out),
+                                  "--detector", "color", "--draw", str(data / "images")])  # fmt: skip
+    assert refused.exit_code == 2 and "would overwrite" in refused.output, refused.output
     strict = tmp_path / "strict.jsonl"
     result = runner.invoke(app, ["detector", "predict", "--images", str(data / "images"), "--out", str(strict),
                                  "--detector", "color", "--threshold", "0.99"])  # fmt: skip
