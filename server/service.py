@@ -64,8 +64,9 @@ STOP_SETTLE_S = 1.0
 
 
 FINISHING_S = 2.0
-"""How long a request waits for a calibration whose outcome is already out to finish telling its listeners (the 3D
-view), rather than answer 409 to a client that saw the outcome and went on at once."""
+"""How long a request waits for a worker (a trial the console leaves in place, a calibration) whose outcome is already
+out to finish telling its listeners (the 3D view), rather than answer 409 to a client that saw the outcome and went
+on at once."""
 
 
 class ConflictError(RuntimeError):
@@ -140,6 +141,9 @@ class ConsoleService:
         )
         self._lock = threading.RLock()
         self._worker: threading.Thread | None = None
+        self._finishing = threading.Event()
+        """The worker's outcome is out (the trial's record, the calibration's run) and all it has left is telling
+        the listeners: a request then waits for it (``FINISHING_S``) instead of answering 409."""
         self._trial_id: int | None = None
         self._frame_count = 0
         self._last_trial_frame: Keyframe | None = None
@@ -342,8 +346,8 @@ class ConsoleService:
 
     # ----------------------------------------------------------------- actions
     def _require_idle(self, action: str) -> None:
-        worker, run = self._worker, self.calibration_run
-        if worker is not None and worker.name == "calibration" and run is not None and run["status"] != "running":
+        worker = self._worker
+        if worker is not None and self._finishing.is_set():
             worker.join(timeout=FINISHING_S)  # its outcome is out; what is left is telling the listeners (no lock)
         if worker is not None and worker.is_alive():
             doing = "a trial, or the retreat after one"
@@ -410,6 +414,7 @@ class ConsoleService:
                 target=self._run_trial, args=(trial_id, plan_id, t_selected), name=f"trial-{trial_id}", daemon=True
             )
             self._emit("trial", {"id": trial_id, "status": "running", "plan_id": plan_id})
+            self._finishing.clear()
             self._worker.start()
             return trial_id
 
@@ -434,15 +439,18 @@ class ConsoleService:
         if last is not None and last.trial_id == trial_id and not self._last_trial_frame_kept:
             self.publisher.keyframe(last)
         self.publisher.flush()  # the trial's keyframes are in the store before it reads as finished
+        if self.pipeline.state != State.DONE:
+            self.session.backend.arm.open_gripper()  # let go of what a failed grasp closed on; a berry stays held
         self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
         self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"
         with self._lock:
             self._trial_id = None
-        if self.pipeline.state != State.DONE:
-            self.session.backend.arm.open_gripper()  # let go of what a failed grasp closed on; a berry stays held
+        retreat = self.settings.retreat_after_trial and self.pipeline.state in (State.DONE, State.FAILED)
+        if not retreat:
+            self._finishing.set()
         self._emit("trial", self.store.trial(trial_id))
         self._emit("berries", {"berries": self.berries()})
-        if self.settings.retreat_after_trial and self.pipeline.state in (State.DONE, State.FAILED):
+        if retreat:
             with self.session.driving():
                 self.pipeline.retreat()  # ends in SELECT, or FAILED with the reason in the state's detail
 
@@ -457,6 +465,7 @@ class ConsoleService:
             if state not in (State.DONE, State.FAILED):
                 raise ConflictError(f"the retreat follows a trial; the pipeline is {state.value}")
             self._worker = threading.Thread(target=self._run_retreat, name="retreat", daemon=True)
+            self._finishing.clear()
             self._worker.start()
             return self.state()
 
@@ -575,6 +584,7 @@ class ConsoleService:
             }
             self._worker = threading.Thread(target=self._run_calibration, name="calibration", daemon=True)
             self._emit("calibration", dict(self.calibration_run))
+            self._finishing.clear()
             self._worker.start()
             return dict(self.calibration_run)
 
@@ -656,6 +666,7 @@ class ConsoleService:
             run["arm_away"] = bool(away)
             self._calibration_start_q = q_start if away else None
             run["ended_s"] = backend.clock.now()
+        self._finishing.set()
         self._emit("calibration", dict(run))
         self._emit("berries", {"berries": self.berries()})
 
@@ -744,8 +755,10 @@ class ConsoleService:
                 except Exception as exc:  # the arm refused the move (its controller's fault): say so, stay returnable
                     log.exception("bringing the arm back after a calibration failed")
                     run.update(status=previous, detail=f"on the way back: {exc!r}")
+            self._finishing.set()
             self._emit("calibration", dict(run))
 
         self._worker = threading.Thread(target=go, name="calibration-return", daemon=True)
+        self._finishing.clear()
         self._worker.start()
         return self.state()

@@ -393,3 +393,33 @@ def test_a_request_right_after_a_calibrations_outcome_waits_for_it_to_finish(tmp
         assert "need at least 6" in service.calibration()["last_run"]["detail"]
     finally:
         console.close()
+
+
+@pytest.mark.slow
+def test_a_trial_left_in_place_takes_the_next_request_once_its_record_is_finished(tmp_path: Path) -> None:
+    """With the arm left where the trial ended (``--no-retreat``), a client that sees the trial finished and backs
+    the arm out at once is not refused while the trial still tells a slow listener about it."""
+    from server.app import Console
+
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN, retreat_after_trial=False)
+    console = Console.start(settings)
+    try:
+        service = console.service
+
+        def slow_viewer(message: dict) -> None:
+            if message["kind"] == "trial" and message["data"]["status"] != "running":
+                time.sleep(1.0)
+
+        service.add_listener(slow_viewer)
+        berries = [b for b in service.scan() if b["ripe"]]
+        plan = next(p for b in berries if (p := service.select_target(b["id"]))["status"] == "proposed")
+        trial_id = service.approve(plan["id"])
+        t0 = time.monotonic()
+        while service.trial(trial_id)["status"] == "running":
+            assert time.monotonic() - t0 < 120
+            time.sleep(0.005)
+        assert service.busy  # still telling the slow viewer ...
+        assert service.retreat()["busy"]  # ... and the retreat waits for it instead of answering 409
+        assert service.wait_idle(60)
+    finally:
+        console.close()
