@@ -240,6 +240,10 @@ $("calibrate").addEventListener("click", async () => {
   $("calibrate-instructions").textContent = info.instructions;
   $("keep-plants-row").hidden = !info.simulated;
   $("keep-plants").checked = false;
+  // On the real robot the operator says the ball is in place and the way is clear before Start will start.
+  $("ready-row").hidden = info.simulated;
+  $("ready").checked = false;
+  $("calibrate-start").disabled = !info.simulated;
   placeBelowHeader($("calibrate-dialog"));
   $("calibrate-dialog").show();
   $("calibrate-cancel").focus();
@@ -254,6 +258,7 @@ window.addEventListener("resize", () => {
   for (const id of ["calibrate-dialog", "ask-dialog"]) if ($(id).open) placeBelowHeader($(id));
 });
 $("calibrate-cancel").addEventListener("click", () => $("calibrate-dialog").close("cancel"));
+$("ready").addEventListener("change", () => { $("calibrate-start").disabled = !$("ready").checked; });
 $("calibrate-dialog").addEventListener("close", async () => {
   if ($("calibrate-dialog").returnValue !== "start") return;
   $("calibrate-dialog").returnValue = "";

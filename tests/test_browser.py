@@ -291,6 +291,8 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         assert "red ball" in said and "unless the plants are kept" in said and "forgotten" in said, said
         keep = page.get_by_test_id("keep-plants")
         assert keep.is_visible() and not keep.is_checked()  # the simulator offers to keep them; not by default
+        assert not page.get_by_test_id("calibrate-ready").is_visible()  # it holds the ball itself: Start is ready
+        assert page.get_by_test_id("calibrate-start").is_enabled()
         page.screenshot(path=str(ARTIFACTS / "console-calibration-dialog.png"))
         page.keyboard.press("Escape")  # inside the dialog: cancel, not STOP
         dialog.wait_for(state="hidden", timeout=10_000)

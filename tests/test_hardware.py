@@ -290,6 +290,7 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
     from server.session import BACKENDS
     from server.settings import Settings
     from tests.live_server import live_server
+    from tests.test_browser import chromium, open_page
 
     video = _video(tmp_path / "tip.avi", 30)
     opened: list[VideoTipCamera] = []
@@ -319,6 +320,22 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
         assert image.shape == (240, 320, 3) and image[5, 5, 2] > 150  # the video's red, in OpenCV's BGR
         scan = c.post("/api/scan", timeout=30)
         assert scan.status_code == 200 and scan.json()["berries"] == []  # a camera that sees nothing
+        # The page's calibration dialog on the real robot: Start waits until the operator says the ball is in place
+        # and the way is clear; there is no plants box (the plants are wherever the robot stands).
+        with chromium() as (browser, errors):
+            page = open_page(browser, errors)
+            page.goto(f"{url}/?token={token}")
+            page.get_by_test_id("calibrate").click()
+            page.get_by_test_id("calibrate-dialog").wait_for(state="visible", timeout=30_000)
+            assert "Put a red ball" in page.get_by_test_id("calibrate-instructions").inner_text()
+            start, ready = page.get_by_test_id("calibrate-start"), page.get_by_test_id("calibrate-ready")
+            assert not page.get_by_test_id("keep-plants").is_visible() and ready.is_visible()
+            assert start.is_disabled()
+            ready.check()
+            assert start.is_enabled()
+            page.get_by_test_id("calibrate-cancel").click()
+            page.close()
+        assert c.get("/api/calibration/base-camera").json()["last_run"] is None  # nothing started
     assert opened and opened[0].closed
 
 
