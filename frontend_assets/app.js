@@ -222,10 +222,8 @@ function showCalibration(run) {
 function ask(text) {
   const dialog = $("ask-dialog");
   $("ask-text").textContent = text;
-  placeBelowHeader(dialog);
   dialog.returnValue = "";
-  dialog.show();
-  $("ask-no").focus();
+  openDialog(dialog, $("ask-no"));
   return new Promise((resolve) => dialog.addEventListener("close", () => resolve(dialog.returnValue === "yes"), { once: true }));
 }
 $("ask-no").addEventListener("click", () => $("ask-dialog").close("no"));
@@ -244,18 +242,22 @@ $("calibrate").addEventListener("click", async () => {
   $("ready-row").hidden = info.simulated;
   $("ready").checked = false;
   $("calibrate-start").disabled = !info.simulated;
-  placeBelowHeader($("calibrate-dialog"));
-  $("calibrate-dialog").show();
-  $("calibrate-cancel").focus();
+  openDialog($("calibrate-dialog"), $("calibrate-cancel"));
 });
-// Below the header, however tall it is (on a phone it wraps), so STOP is never covered; scrolls within the rest.
+// The page's dialogs open below the header, however tall it is (on a phone it wraps), so STOP is never covered;
+// each scrolls within the rest. Not modal: the header stays within reach.
 function placeBelowHeader(dialog) {
   const top = Math.max(0, document.querySelector("header").getBoundingClientRect().bottom) + 8;
   dialog.style.top = `${top}px`;
   dialog.style.maxHeight = `calc(100vh - ${top + 16}px)`;
 }
+function openDialog(dialog, focus) {
+  placeBelowHeader(dialog);
+  dialog.show();
+  focus.focus();
+}
 window.addEventListener("resize", () => {
-  for (const id of ["calibrate-dialog", "ask-dialog"]) if ($(id).open) placeBelowHeader($(id));
+  for (const dialog of document.querySelectorAll("dialog[open]")) placeBelowHeader(dialog);
 });
 $("calibrate-cancel").addEventListener("click", () => $("calibrate-dialog").close("cancel"));
 $("ready").addEventListener("change", () => { $("calibrate-start").disabled = !$("ready").checked; });
@@ -281,9 +283,8 @@ $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showStat
 const escapeStops = (e) => {
   if (e.key !== "Escape" || e.repeat) return;
   if (!$("tag").hidden && e.target instanceof Element && e.target.closest("#tag")) { $("tag").hidden = true; return; }
-  for (const id of ["calibrate-dialog", "ask-dialog"]) {
-    if ($(id).open && e.target instanceof Element && e.target.closest(`#${id}`)) { $(id).close("cancel"); return; }
-  }
+  const dialog = e.target instanceof Element ? e.target.closest("dialog[open]") : null;
+  if (dialog) { dialog.close("cancel"); return; }
   $("stop").click();
 };
 document.addEventListener("keydown", escapeStops);

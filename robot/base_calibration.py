@@ -280,6 +280,12 @@ class BaseCalibrationConfig:
         """How many ball positions a run tries: every image point in every view."""
         return len(self.views_rad) * len(self.image_points)
 
+    @property
+    def looks(self) -> int:
+        """How many views the camera looks at with the arm still before it moves (``look_around``): every view,
+        none without the plant check."""
+        return len(self.views_rad) if self.plant_margin_m is not None else 0
+
 
 @dataclass(frozen=True)
 class PoseReport:

@@ -273,7 +273,7 @@ def base_camera(
     robot, simulator = BACKENDS[backend](settings)
     sim: Any = simulator
     try:
-        views = len(config.views_rad) if config.plant_margin_m is not None else 0
+        views = config.looks
         with (
             tqdm(total=views, unit="view", desc="views, arm still") as looks,
             tqdm(total=total, unit="pose", desc="ball poses") as bar,

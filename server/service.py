@@ -160,9 +160,9 @@ class ConsoleService:
         """What the start said of the saved calibration; a finished calibration clears it, its undo brings it back."""
         self._calibration_stop = threading.Event()
         self._calibration_start_q: np.ndarray | None = None
+        """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
         self._calibration_trail = Trail()
         """The way the last calibration's arm went, for Back out after a stop (``robot.base_calibration.Trail``)."""
-        """Where a stopped (or faulted) calibration began, while the arm is still where it halted."""
         self._calibration_undo: tuple[Any, Path | None, str | None, bool | None] | None = None
         """What the last finished calibration replaced: the base camera, its file, the note, and whether the data
         folder's file replaced one (None: it was not written)."""
@@ -345,6 +345,12 @@ class ConsoleService:
         return buf.getvalue()
 
     # ----------------------------------------------------------------- actions
+    def _launch(self, target: Callable[..., None], name: str, *args: Any) -> None:
+        """Run ``target(*args)`` as the console's worker, the one thread that drives the arm until it ends."""
+        self._finishing.clear()
+        self._worker = threading.Thread(target=target, args=args, name=name, daemon=True)
+        self._worker.start()
+
     def _require_idle(self, action: str) -> None:
         worker = self._worker
         if worker is not None and self._finishing.is_set():
@@ -410,12 +416,8 @@ class ConsoleService:
             self._frame_count = 0
             self._last_trial_frame, self._last_trial_frame_kept = None, False
             t_selected = self.session.backend.clock.now()
-            self._worker = threading.Thread(
-                target=self._run_trial, args=(trial_id, plan_id, t_selected), name=f"trial-{trial_id}", daemon=True
-            )
             self._emit("trial", {"id": trial_id, "status": "running", "plan_id": plan_id})
-            self._finishing.clear()
-            self._worker.start()
+            self._launch(self._run_trial, f"trial-{trial_id}", trial_id, plan_id, t_selected)
             return trial_id
 
     def _run_trial(self, trial_id: int, plan_id: str, t_selected: float) -> None:
@@ -464,9 +466,7 @@ class ConsoleService:
                 return self._start_calibration_return()
             if state not in (State.DONE, State.FAILED):
                 raise ConflictError(f"the retreat follows a trial; the pipeline is {state.value}")
-            self._worker = threading.Thread(target=self._run_retreat, name="retreat", daemon=True)
-            self._finishing.clear()
-            self._worker.start()
+            self._launch(self._run_retreat, "retreat")
             return self.state()
 
     def _run_retreat(self) -> None:
@@ -574,7 +574,7 @@ class ConsoleService:
                 "poses_total": config.poses,
                 "poses_done": 0,
                 "ball_seen": 0,
-                "views_total": len(config.views_rad) if config.plant_margin_m is not None else 0,
+                "views_total": config.looks,
                 "views_looked": 0,
                 "targets": [],
                 "plants": ("kept" if keep_plants else "taken away") if simulated else None,
@@ -582,10 +582,8 @@ class ConsoleService:
                 "arm_away": False,
                 "started_s": self.session.backend.clock.now(),
             }
-            self._worker = threading.Thread(target=self._run_calibration, name="calibration", daemon=True)
             self._emit("calibration", dict(self.calibration_run))
-            self._finishing.clear()
-            self._worker.start()
+            self._launch(self._run_calibration, "calibration")
             return dict(self.calibration_run)
 
     def _run_calibration(self) -> None:
@@ -758,7 +756,5 @@ class ConsoleService:
             self._finishing.set()
             self._emit("calibration", dict(run))
 
-        self._worker = threading.Thread(target=go, name="calibration-return", daemon=True)
-        self._finishing.clear()
-        self._worker.start()
+        self._launch(go, "calibration-return")
         return self.state()

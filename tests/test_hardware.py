@@ -452,10 +452,9 @@ BOARD_M = np.column_stack([np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 0.025, np.zeros
 def _pinhole_fit_px(corners: np.ndarray, K: Intrinsics) -> float:
     """RMS of the board's corners against the board posed best (``solvePnP``) through the pinhole camera ``K``
     (``Intrinsics``): small only when the picture is a pinhole's and ``K`` is its camera."""
-    M = np.array([[K.fx_px, 0, K.cx_px], [0, K.fy_px, K.cy_px], [0, 0, 1]])
-    ok, rvec, tvec = cv2.solvePnP(BOARD_M, corners, M, None)
+    ok, rvec, tvec = cv2.solvePnP(BOARD_M, corners, K.K, None)
     assert ok
-    mapped = cv2.projectPoints(BOARD_M, rvec, tvec, M, None)[0].reshape(-1, 2)
+    mapped = cv2.projectPoints(BOARD_M, rvec, tvec, K.K, None)[0].reshape(-1, 2)
     return float(np.sqrt(np.mean(np.sum((mapped - corners) ** 2, axis=1))))
 
 

@@ -156,10 +156,9 @@ def undistortion(
     The frame keeps its size and only pixels the lens saw (OpenCV's ``alpha=0``): no black corners for the
     detector, at the cost of the widest rim."""
     size = (K.width_px, K.height_px)
-    M = np.array([[K.fx_px, 0.0, K.cx_px], [0.0, K.fy_px, K.cy_px], [0.0, 0.0, 1.0]])
     dist = np.asarray(distortion, float)
-    M_new, _ = cv2.getOptimalNewCameraMatrix(M, dist, size, 0.0, size)
-    maps = cv2.initUndistortRectifyMap(M, dist, None, M_new, size, cv2.CV_16SC2)
+    M_new, _ = cv2.getOptimalNewCameraMatrix(K.K, dist, size, 0.0, size)
+    maps = cv2.initUndistortRectifyMap(K.K, dist, None, M_new, size, cv2.CV_16SC2)
     fx, fy, cx, cy = (float(M_new[0, 0]), float(M_new[1, 1]), float(M_new[0, 2]), float(M_new[1, 2]))
     map_xy, map_fine = np.asarray(maps[0], np.int16), np.asarray(maps[1], np.uint16)
     return Intrinsics(K.width_px, K.height_px, fx, fy, cx, cy), (map_xy, map_fine)
