@@ -75,8 +75,12 @@ function renderTrials(trials) {
   for (const t of trials.slice().reverse()) {
     const tr = document.createElement("tr");
     tr.dataset.trial = t.id;
-    const cause = t.failure ? `${t.failure.cause}${t.failure.source === "operator" ? " ✎" : ""}` : "";
-    tr.innerHTML = `<td>${t.id}</td><td>${t.berry_id}</td><td class="s-${t.status}">${t.status}</td>` +
+    // The operator's verdict decides the outcome; where it overrules the robot's judgement, the cell says so.
+    const byOperator = t.outcome_source === "operator";
+    const cause = t.failure ? `${t.failure.cause}${byOperator ? " ✎" : ""}` : (byOperator ? "none ✎" : "");
+    const overruled = byOperator && t.outcome !== t.status;
+    tr.innerHTML = `<td>${t.id}</td><td>${t.berry_id}</td>` +
+      `<td class="s-${t.outcome}"${overruled ? ` title="the robot judged it ${t.status}"` : ""}>${t.outcome}${overruled ? " ✎" : ""}</td>` +
       `<td>${fmt(t.time_to_reach_s, 1)}</td><td>${cause}</td>` +
       `<td>${t.status === "running" ? "" : `<button class="small" data-tag="${t.id}">tag</button>`}</td>`;
     tb.appendChild(tr);
@@ -88,7 +92,7 @@ function openTag(id) {
   const t = current.trials.find((x) => x.id === id);
   current.tagging = id;
   $("tag-trial").textContent = `#${id}`;
-  $("tag-cause").value = (t.failure && t.failure.cause) || t.auto_cause || CAUSES[0];
+  $("tag-cause").value = t.outcome_source === "operator" ? ((t.failure && t.failure.cause) || "") : (t.auto_cause || "");
   $("tag-note").value = (t.failure && t.failure.source === "operator" && t.failure.note) || "";
   $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}` + (t.detail ? ` – ${t.detail}` : "");
   $("tag").hidden = false;
@@ -297,7 +301,7 @@ $("tag-scrub").addEventListener("input", () => showKeyframe(Number($("tag-scrub"
 // Save the tag; with "next", open the next failure to review, going down the table (older trials), then from the top.
 async function saveTag(next) {
   const id = current.tagging;
-  await api("PUT", `/api/trials/${id}/failure`, { cause: $("tag-cause").value, note: $("tag-note").value });
+  await api("PUT", `/api/trials/${id}/failure`, { cause: $("tag-cause").value || null, note: $("tag-note").value });
   flash(`trial ${id} tagged`);
   const trials = await api("GET", "/api/trials");
   renderTrials(trials);
@@ -338,7 +342,7 @@ function showConnection() {
 
 (async () => {
   CAUSES = await api("GET", "/api/causes");
-  $("tag-cause").innerHTML = CAUSES.map((c) => `<option value="${c}">${c}</option>`).join("");
+  $("tag-cause").innerHTML = `<option value="">none: it did not fail</option>` + CAUSES.map((c) => `<option value="${c}">${c}</option>`).join("");
   await refresh();
   connectEvents();
   setInterval(() => api("GET", "/api/state").then((st) => { lastAnswer = Date.now(); showState(st); }).catch(() => {}), 1000);

@@ -21,7 +21,10 @@ class TargetIn(BaseModel):
 
 
 class FailureIn(BaseModel):
-    cause: str = Field(description=f"One of: {', '.join(CAUSES)}.")
+    cause: str | None = Field(
+        description=f"One of: {', '.join(CAUSES)}; or null: the trial did not fail. The operator's verdict decides "
+        "the trial's outcome and the summary, even against the robot's own judgement, which is kept."
+    )
     note: str = Field("", description="Free text: what the operator saw.")
 
 
@@ -162,7 +165,10 @@ def get_trial(trial_id: int, request: Request) -> dict[str, Any]:
     return service(request).trial(trial_id)
 
 
-@router.put("/trials/{trial_id}/failure", summary="Tag why a finished trial failed (the automatic cause is kept)")
+@router.put(
+    "/trials/{trial_id}/failure",
+    summary="Tag why a finished trial failed, or that it did not (the automatic cause is kept)",
+)
 def put_failure(trial_id: int, body: FailureIn, request: Request) -> dict[str, Any]:
     return service(request).tag_failure(trial_id, body.cause, body.note)
 

@@ -338,10 +338,22 @@ class ConsoleService:
         buf = io.StringIO()
         cols = ["id", "run_id", "scene", "berry_id", "plan_id", "status", "time_to_reach_s", "final_error_m"]
         w = csv.writer(buf)
-        w.writerow([*cols, "failure_cause", "failure_source", "auto_cause", "failure_note"])
+        w.writerow(
+            [*cols, "failure_cause", "failure_source", "auto_cause", "failure_note", "outcome", "outcome_source"]
+        )
         for t in self.store.trials():
             f = t["failure"] or {}
-            w.writerow([*(t[c] for c in cols), f.get("cause"), f.get("source"), t["auto_cause"], f.get("note")])
+            w.writerow(
+                [
+                    *(t[c] for c in cols),
+                    f.get("cause"),
+                    f.get("source"),
+                    t["auto_cause"],
+                    f.get("note"),
+                    t["outcome"],
+                    t["outcome_source"],
+                ]
+            )
         return buf.getvalue()
 
     # ----------------------------------------------------------------- actions
@@ -517,8 +529,10 @@ class ConsoleService:
             time.sleep(0.01)
         return self.state()
 
-    def tag_failure(self, trial_id: int, cause: str, note: str = "") -> dict[str, Any]:
-        if cause not in CAUSES:
+    def tag_failure(self, trial_id: int, cause: str | None, note: str = "") -> dict[str, Any]:
+        """The operator's verdict on a finished trial: ``cause`` the failure they saw, or None when it did not
+        fail. It decides the trial's ``outcome`` and the summary; the robot's own ``status`` and cause are kept."""
+        if cause is not None and cause not in CAUSES:
             raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}")
         trial = self.trial(trial_id)
         if trial["status"] not in FINISHED:

@@ -2,6 +2,10 @@
 
 Tables: runs (one per console start), berries, plans, trials, failure_tags (every tag ever given, with who,
 when and whether it was automatic or an operator's; a trial's current tag is its newest), keyframes.
+An operator's tag is their verdict: a cause says the trial failed so, even when the robot judged it a success, and
+"no failure" (``cause`` None, stored as an empty cause) says it succeeded, even when the robot judged otherwise.
+Each trial reads back with ``status`` (the robot's judgement, never changed) and ``outcome`` (the verdict that
+counts: the operator's where there is one).
 Everything survives a restart. One connection per call keeps it safe across the API's and the pipeline's
 threads; WAL lets readers run while a trial writes.
 """
@@ -50,12 +54,24 @@ CREATE TABLE IF NOT EXISTS keyframes (
 """
 
 FINISHED = ("succeeded", "failed", "aborted")
+NO_FAILURE = ""
+"""The cause stored for an operator's "it did not fail"; it reads back as None."""
 ADDED_COLUMNS = {"trials": {"base_calibration": "TEXT"}}
 """Columns added since the first schema: a store made before gains them when opened (older rows hold NULL)."""
 
 
 def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def outcome(status: str, current_tag: dict[str, Any] | None) -> str:
+    """The verdict that counts for a trial the robot judged ``status``: the operator's newest tag decides (a cause:
+    failed, or aborted for "aborted"; no cause: succeeded); without one, the robot's judgement."""
+    if status not in FINISHED or current_tag is None or current_tag["source"] != "operator":
+        return status
+    if current_tag["cause"] is None:
+        return "succeeded"
+    return "aborted" if current_tag["cause"] == "aborted" else "failed"
 
 
 class TrialNotFound(KeyError):
@@ -157,12 +173,13 @@ class Store:
                     (trial_id, auto_cause, detail, now_iso()),
                 )
 
-    def tag_failure(self, trial_id: int, cause: str, note: str, author: str = "operator") -> dict[str, Any]:
+    def tag_failure(self, trial_id: int, cause: str | None, note: str, author: str = "operator") -> dict[str, Any]:
+        """Record an operator's verdict: ``cause`` the failure they saw, or None for "it did not fail"."""
         with self._connect() as db:
             db.execute(
                 "INSERT INTO failure_tags (trial_id, cause, note, source, author, created_at) "
                 "VALUES (?, ?, ?, 'operator', ?, ?)",
-                (trial_id, cause, note, author, now_iso()),
+                (trial_id, NO_FAILURE if cause is None else cause, note, author, now_iso()),
             )
         return self.trial(trial_id)
 
@@ -184,8 +201,9 @@ class Store:
             "SELECT cause, note, source, author, created_at FROM failure_tags WHERE trial_id=? ORDER BY id",
             (row["id"],),
         ).fetchall()
-        history = [dict(t) for t in tags]
+        history = [{**dict(t), "cause": t["cause"] or None} for t in tags]
         auto = next((t for t in history if t["source"] == "auto"), None)
+        current = history[-1] if history else None
         n_frames = db.execute("SELECT COUNT(*) FROM keyframes WHERE trial_id=?", (row["id"],)).fetchone()[0]
         return {
             "id": row["id"],
@@ -199,7 +217,11 @@ class Store:
             "time_to_reach_s": row["time_to_reach_s"],
             "final_error_m": row["final_error_m"],
             "detail": row["detail"],
-            "failure": None if not history else {k: history[-1][k] for k in ("cause", "note", "source")},
+            "outcome": outcome(row["status"], current),
+            "outcome_source": "operator" if current is not None and current["source"] == "operator" else "robot",
+            "failure": None
+            if current is None or current["cause"] is None
+            else {k: current[k] for k in ("cause", "note", "source")},
             "auto_cause": None if auto is None else auto["cause"],
             "failure_history": history,
             "keyframes": n_frames,
@@ -258,7 +280,8 @@ class Store:
 
     def summary(self) -> dict[str, Any]:
         """Table I of the paper for the trials in this store: per scene, success rate, time to reach and the
-        failure causes (the current tag of each failed trial)."""
+        failure causes, by each trial's ``outcome`` (the operator's verdict where there is one) and current tag.
+        A trial the operator counts a success although the robot did not reach the berry adds no time."""
         rows: dict[str, dict[str, Any]] = {}
         for t in self.trials():
             if t["status"] == "running":
@@ -267,7 +290,7 @@ class Store:
                 t["scene"], {"scenario": t["scene"], "trials": 0, "succeeded": 0, "times": [], "failures": {}}
             )
             r["trials"] += 1
-            if t["status"] == "succeeded" and t["failure"] is None:  # an operator's tag overrides a success
+            if t["outcome"] == "succeeded":  # the operator's verdict where there is one
                 r["succeeded"] += 1
                 if t["time_to_reach_s"] is not None:
                     r["times"].append(t["time_to_reach_s"])

@@ -145,6 +145,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.wait_for_selector(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]', timeout=20_000)
             # Tag a failure from the page.
             page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
+            none = page.get_by_test_id("tag-cause").locator("option").first  # the operator may say it did not fail
+            assert none.get_attribute("value") == "" and none.inner_text() == "none: it did not fail"
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
             page.get_by_test_id("tag-note").press("Escape")  # in the form Esc cancels, and stops nothing
@@ -169,6 +171,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert info.inner_text().startswith(f"frame 1 of {len(kept)}")
             review = [t for t in api.get("/api/trials").json() if t["status"] in ("failed", "aborted")]
             assert page.get_by_test_id("to-review").inner_text() == f"{len(review)} failures to review"
+            none = page.get_by_test_id("tag-cause").locator("option").first  # the operator may say it did not fail
+            assert none.get_attribute("value") == "" and none.inner_text() == "none: it did not fail"
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
             # Save, next: the tag is stored and the next failure no one has reviewed opens, down the table.
@@ -189,6 +193,12 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert page.get_by_test_id("to-review").inner_text() == ""
             tags = [(t["id"], t["failure"]["cause"], t["failure"]["source"]) for t in api.get("/api/trials").json()]
             assert tags[:2] == [(1, "occlusion", "operator"), (2, "collision", "operator")]  # confirmed as given
+            verdict = page.locator(f'#trials tr[data-trial="{done["id"]}"] td').nth(2)
+            if done["status"] == "succeeded":  # the operator's tag overrules the robot's success, and the row says so
+                until(lambda: verdict.inner_text() == "failed ✎", 10, "the row to show the operator's verdict")
+                assert verdict.get_attribute("title") == "the robot judged it succeeded"
+            else:
+                assert verdict.inner_text() == "failed"
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
             box = canvas.bounding_box()

@@ -101,13 +101,20 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         # Tagging: the taxonomy only; the automatic cause is kept.
         bad = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "gremlins", "note": "?"})
         assert bad.status_code == 422 and "occlusion" in bad.json()["detail"]
+        # The operator's verdict counts, against the robot's judgement too: null says the trial did not fail.
+        cleared = c.put(f"/api/trials/{trial_id}/failure", json={"cause": None, "note": "held"}).json()
+        assert (cleared["outcome"], cleared["outcome_source"], cleared["failure"]) == ("succeeded", "operator", None)
+        assert cleared["status"] == trial["status"]  # the robot's own judgement is kept
+        assert c.get("/api/summary").json()["rows"][0]["succeeded"] == 1
+        assert c.get("/api/trials.csv").text.splitlines()[1].endswith(",succeeded,operator")
         tagged = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "obstruction_in_gripper", "note": "leaf"})
         assert tagged.status_code == 200
         t = tagged.json()
         assert t["failure"] == {"cause": "obstruction_in_gripper", "note": "leaf", "source": "operator"}
-        assert t["auto_cause"] == (None if auto is None else auto["cause"])
+        assert t["auto_cause"] == (None if auto is None else auto["cause"]) and t["outcome"] == "failed"
         summary = c.get("/api/summary").json()
         assert summary["rows"][0]["trials"] == 1 and summary["failures"] == {"obstruction_in_gripper": 1}
+        assert summary["rows"][0]["succeeded"] == 0
         csv = c.get("/api/trials.csv")
         assert csv.status_code == 200 and "obstruction_in_gripper" in csv.text
         stopped = c.post("/api/stop")

@@ -32,3 +32,42 @@ def test_a_store_made_before_the_calibration_column_keeps_its_trials_and_gains_i
     new = store.start_trial(1, "b4", "p2", "base", base_calibration=calibration)
     assert store.trial(new)["base_calibration"] == calibration
     assert Store(tmp_path).trial(new)["base_calibration"] == calibration  # opening it again changes nothing
+
+
+def test_the_operators_verdict_decides_the_outcome_and_the_summary_both_ways(tmp_path: Path) -> None:
+    store = Store(tmp_path)
+    run = store.new_run("sim", "base", 1)
+    grasped = store.start_trial(run, "b1", "p1", "base")
+    store.finish_trial(grasped, "succeeded", 3.0, 0.004, "selected berry between the fingers", None)
+    missed = store.start_trial(run, "b2", "p2", "base")
+    store.finish_trial(missed, "failed", None, None, "the servo lost the berry", "occlusion")
+    timed = store.start_trial(run, "b3", "p3", "base")
+    store.finish_trial(timed, "succeeded", 4.0, 0.005, "selected berry between the fingers", None)
+    robot = {t["id"]: (t["status"], t["outcome"], t["outcome_source"]) for t in store.trials()}
+    assert robot == {
+        1: ("succeeded", "succeeded", "robot"),
+        2: ("failed", "failed", "robot"),
+        3: ("succeeded", "succeeded", "robot"),
+    }
+    assert store.summary()["rows"][0]["succeeded"] == 2
+
+    # The robot's success was a leaf between the fingers; the robot's failure had the berry in the fingers after all.
+    leaf = store.tag_failure(grasped, "obstruction_in_gripper", "leaf with the berry")
+    assert (leaf["status"], leaf["outcome"], leaf["outcome_source"]) == ("succeeded", "failed", "operator")
+    assert leaf["failure"] == {"cause": "obstruction_in_gripper", "note": "leaf with the berry", "source": "operator"}
+    fine = store.tag_failure(missed, None, "it was between the fingers")
+    assert (fine["status"], fine["outcome"], fine["failure"]) == ("failed", "succeeded", None)
+    assert fine["auto_cause"] == "occlusion"  # the robot's own cause is kept
+    assert [h["cause"] for h in fine["failure_history"]] == ["occlusion", None]
+    row = store.summary()["rows"][0]
+    assert (row["trials"], row["succeeded"]) == (3, 2)
+    assert row["time_mean_s"] == 4.0  # the operator's success adds no time: the robot never reached the berry
+    assert store.summary()["failures"] == {"obstruction_in_gripper": 1}
+
+    # A verdict can be taken back: the newest tag counts, and it survives opening the store again.
+    store.tag_failure(grasped, None, "no: the leaf fell away, the berry was held")
+    again = Store(tmp_path).trial(grasped)
+    assert (again["outcome"], again["outcome_source"], again["failure"]) == ("succeeded", "operator", None)
+    assert Store(tmp_path).summary()["rows"][0]["succeeded"] == 3
+    aborted = store.tag_failure(timed, "aborted", "I stopped it, it only looked done")
+    assert aborted["outcome"] == "aborted"
