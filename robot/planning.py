@@ -335,12 +335,15 @@ class Planner:
                 return None
             return replace(c, min_clearance_m=min(path.min_distance_m, end.min_distance_m))
 
+        def named(plan: ApproachPlan) -> ApproachPlan:
+            return replace(plan, id=self.new_id())
+
         def propose(c: _Candidate, clear: bool) -> ApproachPlan:
             hits = None if cloud is None else clutter_of(c.key)
             gain = self._servo_line_gain(c.T_tip, c.T_grasp, c.q_start)
             note = "" if clear else ", near a scanned berry's stalk (every candidate is)"
             return ApproachPlan(
-                self.new_id(), berry_id, p, "proposed", None,
+                "", berry_id, p, "proposed", None,  # named once chosen (``named``): ids follow what operators see
                 f"angle {math.degrees(c.angle):.0f} deg"
                 + (f", turned {math.degrees(c.yaw):+.0f} deg from the camera's plane" if c.yaw else "")
                 + (f", gripper rolled {math.degrees(c.roll):+.0f} deg" if c.roll else "")
@@ -389,12 +392,12 @@ class Planner:
             for near_singular, found in enumerate(found_in_order, start=1):
                 plan = propose(found, clear)
                 if plan.servo_line_gain is not None and plan.servo_line_gain <= cfg.servo_line_max_gain:
-                    return plan
+                    return named(plan)
                 fallback = fallback or plan
                 if near_singular > cfg.servo_line_alternatives:
                     break
             if fallback is not None:  # every good candidate's line nears a singularity: the first of them, as before
-                return fallback
+                return named(fallback)
         # Name the most telling cause: a pose that was reachable but only through a collision, else the reason
         # the calibrated pose was out of reach.
         collided = [(c, d) for c, d in causes if "would collide" in d]

@@ -65,3 +65,12 @@ def test_when_every_line_nears_a_singularity_the_first_candidate_stands_and_says
     assert plan.detail.endswith("its servo line nears a singularity")
     assert (plan.angle_rad, plan.flipped) == (plain.angle_rad, plain.flipped)
     np.testing.assert_allclose(plan.q_rad, plain.q_rad)
+
+
+def test_plan_ids_count_the_plans_given_not_the_candidates_passed_over(kin: ArmKinematics) -> None:
+    # The berry far to the side passes over candidates whose lines near a singularity; the operator, who sees each
+    # plan's id, should still see p1, p2, p3 for three plans in a row.
+    p = planner(kin)
+    plans = [p.plan("b", berry, CAMERA, Q0) for berry in (np.array([-0.2, 0.55, 0.5]), BERRY, np.array([9.0, 0, 0]))]
+    assert [plan.id for plan in plans] == ["p1", "p2", "p3"]
+    assert [plan.status for plan in plans] == ["proposed", "proposed", "unreachable"]
