@@ -20,12 +20,16 @@ class TargetIn(BaseModel):
     berry_id: str = Field(description="A berry id from GET /api/berries, e.g. 'b3'.")
 
 
+NOTE_MAX_CHARS = 2000
+"""A tag's note is a sentence or a few: longer is refused (422), since every trial listing carries its notes."""
+
+
 class FailureIn(BaseModel):
     cause: str | None = Field(
         description=f"One of: {', '.join(CAUSES)}; or null: the trial did not fail. The operator's verdict decides "
         "the trial's outcome and the summary, even against the robot's own judgement, which is kept."
     )
-    note: str = Field("", description="Free text: what the operator saw.")
+    note: str = Field("", max_length=NOTE_MAX_CHARS, description="Free text: what the operator saw.")
 
 
 class ReplanIn(BaseModel):

@@ -101,6 +101,9 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         # Tagging: the taxonomy only; the automatic cause is kept.
         bad = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "gremlins", "note": "?"})
         assert bad.status_code == 422 and "occlusion" in bad.json()["detail"]
+        long = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion", "note": "x" * 2001})
+        assert long.status_code == 422 and "2000 characters" in long.text
+        assert c.get(f"/api/trials/{trial_id}").json()["failure_history"] == trial["failure_history"]  # nothing kept
         # The operator's verdict counts, against the robot's judgement too: null says the trial did not fail.
         cleared = c.put(f"/api/trials/{trial_id}/failure", json={"cause": None, "note": "held"}).json()
         assert (cleared["outcome"], cleared["outcome_source"], cleared["failure"]) == ("succeeded", "operator", None)

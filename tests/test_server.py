@@ -11,6 +11,7 @@ import pytest
 import viser
 from fastapi.testclient import TestClient
 
+from server.api import NOTE_MAX_CHARS
 from server.app import create_app
 from server.auth import COOKIE, load_or_create_token
 from server.session import RobotSession
@@ -89,6 +90,8 @@ def test_page_and_viser_client(client: TestClient) -> None:
     for path in linked:  # every file the page links is served (the browser asks for its icon too)
         assert client.get(path, headers=AUTH).status_code == 200, path
     assert client.get("/assets/favicon.svg", headers=AUTH).headers["content-type"].startswith("image/svg+xml")
+    # The tag form's note stops where the API would refuse it, so nothing typed there is lost to a 422.
+    assert re.search(rf'id="tag-note"[^>]*maxlength="{NOTE_MAX_CHARS}"', page)
 
 
 def test_relay_speaks_to_the_private_viser_server(client: TestClient) -> None:
