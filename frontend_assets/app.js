@@ -273,7 +273,13 @@ $("calibrate-dialog").addEventListener("close", async () => {
   showCalibration(await api("POST", "/api/calibration/base-camera", body).catch((e) => { $("calibrate").disabled = false; throw e; }));
 });
 
-$("scan").addEventListener("click", async () => { $("scan").disabled = true; flash("scanning…"); try { renderBerries((await api("POST", "/api/scan")).berries); flash("scan done"); } finally { $("scan").disabled = false; } });
+$("scan").addEventListener("click", async () => {
+  $("scan").disabled = true; flash("scanning…");
+  try {
+    const r = await api("POST", "/api/scan"); renderBerries(r.berries);
+    flash(r.stopped ? `scan stopped after ${r.views} of ${r.views_total} views: the berries seen so far are listed` : "scan done");
+  } finally { $("scan").disabled = false; }
+});
 $("approve").addEventListener("click", async () => { const r = await api("POST", `/api/plans/${current.plan.id}/approve`); flash(`trial ${r.trial_id} running`); $("approve").disabled = true; });
 $("reject").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/reject`)));
 $("replan").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/replan`, {})));

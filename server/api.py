@@ -64,9 +64,16 @@ async def get_state(request: Request) -> dict[str, Any]:
     return service(request).state()
 
 
-@router.post("/scan", summary="Sweep the base camera; answers when the scan is done, with the berries")
+@router.post(
+    "/scan",
+    summary="Sweep the base camera; answers when the scan is done, with the berries",
+    description="`berries`: every berry known (this scan's merged with earlier ones). `views` of `views_total`: the "
+    "views looked at; `stopped`: true when a stop cut the sweep short (the berries of the views it saw are kept).",
+)
 def post_scan(request: Request) -> dict[str, Any]:
-    return {"berries": service(request).scan()}
+    svc = service(request)
+    berries = svc.scan()
+    return {"berries": berries, **svc.last_scan}
 
 
 @router.get("/berries", summary="Berries found so far: id, position in the base frame, confidence, state")

@@ -128,7 +128,9 @@ class Console:
         kind, data = message["kind"], message["data"]
         if kind == "berries":
             self.scene.show_berries(data["berries"])
-            if self.service.scan_frames and self.service.pipeline.state.value == "select":
+            state = self.service.pipeline.state.value
+            stopped_scan = state == "failed" and self.service.last_scan["stopped"]  # the views it took, drawn
+            if self.service.scan_frames and (state == "select" or stopped_scan):
                 self.scene.show_point_cloud(self.service.scan_frames)
         elif kind == "plan":
             q = None

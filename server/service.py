@@ -135,6 +135,12 @@ class ConsoleService:
         self.berry_states: dict[str, str] = {}
         self.scan_frames: list[RGBDFrame] = []
         """The latest scan's views (the 3D scene draws their merged point cloud)."""
+        self.last_scan: dict[str, Any] = {
+            "views": 0,
+            "views_total": len(self.pipeline.config.scan.views_rad),
+            "stopped": False,
+        }
+        """How the latest scan went: views looked at, of how many, and whether a stop cut it short."""
         self.tip = TipStream()
         self.publisher = TipPublisher(
             self.tip, store, lambda image: [d.as_list() for d in self.pipeline.tip_detector.detect(image)]
@@ -219,6 +225,7 @@ class ConsoleService:
             if event.data["index"] == 0:
                 self.scan_frames = []
             self.scan_frames.append(event.data["frame"])
+            self.last_scan["views"] += 1
             self.session.last_scan = event.data["frame"]
             self._emit("scan_view", {k: v for k, v in event.data.items() if k != "frame"})
         else:
@@ -377,13 +384,16 @@ class ConsoleService:
             )
 
     def scan(self) -> list[dict[str, Any]]:
-        """Sweep the base camera; returns when finished, with every berry known."""
+        """Sweep the base camera; returns when finished (or stopped: ``last_scan`` says which), with every berry
+        known."""
         with self._lock:
             self._require_idle("scan")
             if self.pipeline.state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
                 self.pipeline.reject(self.pipeline.current_plan.id)
+            self.last_scan = {**self.last_scan, "views": 0, "stopped": False}
             with self.session.driving():
                 self.pipeline.scan()
+            self.last_scan["stopped"] = self.pipeline.state == State.FAILED  # where a stopped scan ends
             berries = self.berries()
             self.store.put_berries(self.run_id, berries)
             self._emit("berries", {"berries": berries})

@@ -56,6 +56,11 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert c.get("/api/state").json()["base_calibration"] is None  # no --base-calibration
         r = c.post("/api/scan")
         assert r.status_code == 200
+        assert {k: r.json()[k] for k in ("views", "views_total", "stopped")} == {
+            "views": 6,
+            "views_total": 6,
+            "stopped": False,
+        }
         berries = r.json()["berries"]
         q_scan = arm_joints(c.get("/api/state").json())
         assert berries and c.get("/api/berries").json() == berries
@@ -431,5 +436,37 @@ def test_a_trial_left_in_place_takes_the_next_request_once_its_record_is_finishe
         assert service.busy  # still telling the slow viewer ...
         assert service.retreat()["busy"]  # ... and the retreat waits for it instead of answering 409
         assert service.wait_idle(60)
+    finally:
+        console.close()
+
+
+@pytest.mark.slow
+def test_a_stopped_scan_says_so_and_keeps_what_it_saw(tmp_path: Path) -> None:
+    """STOP during the sweep ends it before the next view. The answer says how far it got, instead of reading
+    like a finished scan, and the berries of the views it saw can be chosen."""
+    from server.app import Console
+
+    console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
+    try:
+        service = console.service
+        stop_at = [1]
+
+        def operator(message: dict) -> None:  # listeners hear each view as it is taken: STOP after the second
+            if message["kind"] == "scan_view" and message["data"]["index"] in stop_at:
+                service.stop()
+
+        service.add_listener(operator)
+        drawn: list[int] = []  # the 3D view's point clouds, by the views each is made of
+        draw = console.scene.show_point_cloud
+        console.scene.show_point_cloud = lambda frames, **kw: drawn.append(len(frames)) or draw(frames, **kw)  # type: ignore[method-assign]
+        berries = service.scan()
+        assert service.last_scan == {"views": 2, "views_total": 6, "stopped": True}
+        assert drawn == [2]  # the views it took are in the 3D view
+        assert berries and service.berries() == berries and service.state()["state"] == "failed"
+        assert service.select_target(berries[0]["id"])["berry_id"] == berries[0]["id"]  # what it saw can be planned
+        stop_at.clear()
+        full = service.scan()
+        assert service.last_scan == {"views": 6, "views_total": 6, "stopped": False} and len(full) >= len(berries)
+        assert service.state()["state"] == "select" and drawn[-1] == 6
     finally:
         console.close()
