@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import sys
 import warnings
 from pathlib import Path
@@ -166,6 +167,12 @@ def serve(
         _, calibration_note = choose_base_calibration(settings, saved_calibration)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--base-calibration") from None
+    taken = port_in_use(host, port)  # before the robot starts (seconds) and before a URL to another server is printed
+    if taken is not None:
+        raise typer.BadParameter(
+            f"cannot listen on {host}:{port}: {taken} (another console running?); stop it or pick another --port",
+            param_hint="--port",
+        )
     token = load_or_create_token(data_dir, token)
     settings = replace(settings, token=token)
     if calibration_note is not None:
@@ -187,6 +194,21 @@ def serve(
 
 
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+def port_in_use(host: str, port: int) -> str | None:
+    """Why ``host``:``port`` cannot be listened on (the system's words), or None when it can. Bound the way uvicorn
+    binds (address reuse on), so a port left in TIME_WAIT by a console just stopped counts as free."""
+    if port == 0:
+        return None
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            return exc.strerror or str(exc)
+    return None
 
 
 def console_urls(host: str, port: int, token: str) -> list[str]:

@@ -47,6 +47,19 @@ def test_serve_rejects_a_missing_weights_file(tmp_path: Path) -> None:
     assert not (tmp_path / "d").exists()  # refused before anything was written
 
 
+def test_serve_refuses_a_port_in_use_before_starting_the_robot_or_printing_a_url(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as other:  # another console, say, already listening there
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        result = runner.invoke(app, ["serve", "--port", str(port), "--data-dir", str(tmp_path / "d")])
+    assert result.exit_code == 2, result.output
+    assert f"cannot listen on 127.0.0.1:{port}" in " ".join(result.output.split()) and "--port" in result.output
+    assert "token=" not in result.output and not (tmp_path / "d").exists()  # no URL to the other server, no files
+
+
 def test_max_side_applies_to_either_detector() -> None:
     """`detector eval --max-side N` compares both detectors on the same input size (the colour baseline once
     quietly kept 1280 px, which made "at 640 px" comparisons unfair to the learned detector)."""
