@@ -93,7 +93,8 @@ function openTag(id) {
   current.tagging = id;
   $("tag-trial").textContent = `#${id}`;
   $("tag-cause").value = t.outcome_source === "operator" ? ((t.failure && t.failure.cause) || "") : (t.auto_cause || "");
-  $("tag-note").value = (t.failure && t.failure.source === "operator" && t.failure.note) || "";
+  const verdict = t.outcome_source === "operator" ? t.failure_history[t.failure_history.length - 1] : null;
+  $("tag-note").value = (verdict && verdict.note) || "";  // the operator's own note, "it did not fail" ones too
   $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}` + (t.detail ? ` – ${t.detail}` : "");
   $("tag").hidden = false;
   showKeyframes(id);
