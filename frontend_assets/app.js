@@ -37,7 +37,11 @@ function renderBerries(berries) {
     });
     tb.appendChild(tr);
   }
+  updateNext();
 }
+
+// Next berry wants ripe berries and an arm at rest; both the berry list and the state decide it.
+function updateNext() { $("next-berry").disabled = current.busy !== false || !(current.berries || []).some((b) => b.ripe); }
 
 function renderPlan(plan) {
   current.plan = plan;
@@ -205,6 +209,7 @@ function showState(s) {
   $("retreat").disabled = s.busy || !(AFTER_TRIAL.includes(s.state) || (run && run.arm_away));
   $("calibrate").disabled = s.busy;
   $("undo-calibration").disabled = s.busy;
+  current.busy = s.busy; updateNext();
   const bc = s.base_calibration;
   const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
   if (Date.now() < flashUntil) return;
@@ -284,6 +289,14 @@ $("scan").addEventListener("click", async () => {
 $("approve").addEventListener("click", async () => { const r = await api("POST", `/api/plans/${current.plan.id}/approve`); flash(`trial ${r.trial_id} running`); $("approve").disabled = true; });
 $("reject").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/reject`)));
 $("replan").addEventListener("click", async () => renderPlan(await api("POST", `/api/plans/${current.plan.id}/replan`, {})));
+$("next-berry").addEventListener("click", async () => {
+  $("next-berry").disabled = true;
+  try {
+    const r = await api("POST", "/api/targets/next"); renderPlan(r.plan);
+    const passed = r.passed_over.map((p) => `${p.berry_id} (${p.why})`).join(", ");
+    flash(`berry ${r.plan.berry_id}: plan ${r.plan.id}` + (passed ? `; passed over ${passed}` : ""));
+  } catch { /* api() has shown why: no ripe berry left, or the arm is busy */ } finally { refresh().catch(() => {}); }
+});
 $("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error

@@ -86,6 +86,19 @@ def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
     return service(request).select_target(body.berry_id)
 
 
+@router.post(
+    "/targets/next",
+    status_code=201,
+    summary="Plan the next ripe berry, nearest the robot first",
+    description="Skips berries tried already (reached or failed) and those passed over since the last scan (their "
+    "plan unreachable, or rejected); a plan awaiting approval is rejected and passed over. Answers `plan` (as "
+    "`POST /api/targets` does) and `passed_over` (`berry_id`, `plan_id`, `why`); 404 with the counts when no ripe "
+    "berry is left to plan.",
+)
+def post_next_target(request: Request) -> dict[str, Any]:
+    return service(request).select_next()
+
+
 @router.get("/plans/{plan_id}", summary="One plan: plane polygon, approach line, tip pose, joints")
 def get_plan(plan_id: str, request: Request) -> dict[str, Any]:
     return service(request).plan(plan_id)

@@ -11,6 +11,7 @@ import asyncio
 import csv
 import io
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -141,6 +142,8 @@ class ConsoleService:
             "stopped": False,
         }
         """How the latest scan went: views looked at, of how many, and whether a stop cut it short."""
+        self._passed_over: set[str] = set()
+        """Berries ``select_next`` has passed over since the last scan (unreachable, or rejected)."""
         self.tip = TipStream()
         self.publisher = TipPublisher(
             self.tip, store, lambda image: [d.as_list() for d in self.pipeline.tip_detector.detect(image)]
@@ -391,6 +394,7 @@ class ConsoleService:
             if self.pipeline.state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
                 self.pipeline.reject(self.pipeline.current_plan.id)
             self.last_scan = {**self.last_scan, "views": 0, "stopped": False}
+            self._passed_over.clear()  # the plants may have moved: every berry is worth a plan again
             with self.session.driving():
                 self.pipeline.scan()
             self.last_scan["stopped"] = self.pipeline.state == State.FAILED  # where a stopped scan ends
@@ -414,6 +418,40 @@ class ConsoleService:
             self.store.put_plan(self.run_id, plan)
             self._emit("berries", {"berries": self.berries()})
             return plan
+
+    def select_next(self) -> dict[str, Any]:
+        """Plan the next ripe berry, nearest to the robot first, so an operator can work down a row with Next and
+        Approve. Skipped: berries already tried (reached or failed) and those passed over since the last scan
+        (their plan unreachable or rejected). A plan awaiting approval is rejected and passed over: Next is also
+        "not this one". Returns ``{"plan": ..., "passed_over": [...]}``; NotFoundError when no berry is left."""
+        with self._lock:
+            self._require_idle("plan the next berry")
+            passed: list[dict[str, Any]] = []
+            current = self.pipeline.current_plan
+            if self.pipeline.state == State.AWAIT_APPROVAL and current is not None:
+                self.reject(current.id)
+                self._passed_over.add(current.berry_id)
+                passed.append({"berry_id": current.berry_id, "plan_id": current.id, "why": "rejected"})
+            queue = sorted(
+                (b for b in self.berries() if b["ripe"] and b["state"] in ("candidate", "selected")),
+                key=lambda b: math.hypot(b["p_base_m"][0], b["p_base_m"][1]),
+            )
+            for b in queue:
+                if b["id"] in self._passed_over:
+                    continue
+                plan = self.select_target(b["id"])
+                if plan["status"] == "proposed":
+                    return {"plan": plan, "passed_over": passed}
+                self._passed_over.add(b["id"])
+                self.berry_states[b["id"]] = "candidate"
+                passed.append({"berry_id": b["id"], "plan_id": plan["id"], "why": f"unreachable: {plan['reason']}"})
+            states = [self.berry_states.get(b.id, "candidate") for b in self.pipeline.berries.all()]
+            left = f"{states.count('reached')} reached, {states.count('failed')} failed"
+            raise NotFoundError(
+                f"no ripe berry left to plan ({left}, {len(self._passed_over)} passed over since the last scan"
+                + (f": {', '.join(p['berry_id'] + ' ' + p['why'] for p in passed)}" if passed else "")
+                + "); scan again, or pick one in the 3D view"
+            )
 
     def approve(self, plan_id: str) -> int:
         """Start executing a proposed plan; returns the new trial's id at once (the trial runs on)."""

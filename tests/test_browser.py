@@ -199,6 +199,17 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 assert verdict.get_attribute("title") == "the robot judged it succeeded"
             else:
                 assert verdict.inner_text() == "failed"
+            # Next berry: the nearest ripe berry not tried yet gets its plan, from the page.
+            page.get_by_test_id("next-berry").click()
+            nxt = until(
+                lambda: (p := api.get("/api/state").json()["current_plan"]) and p["status"] == "proposed" and p,
+                60,
+                "a plan",
+            )
+            assert nxt["berry_id"] != done["berry_id"]
+            until(
+                lambda: f"for berry {nxt['berry_id']}" in page.get_by_test_id("plan").inner_text(), 10, "the plan shown"
+            )
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
             box = canvas.bounding_box()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from pathlib import Path
 
@@ -468,5 +469,51 @@ def test_a_stopped_scan_says_so_and_keeps_what_it_saw(tmp_path: Path) -> None:
         full = service.scan()
         assert service.last_scan == {"views": 6, "views_total": 6, "stopped": False} and len(full) >= len(berries)
         assert service.state()["state"] == "select" and drawn[-1] == 6
+    finally:
+        console.close()
+
+
+@pytest.mark.slow
+def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(tmp_path: Path) -> None:
+    """Next plans the nearest ripe berry not tried yet; with a plan waiting it passes that one over; a berry tried
+    in a trial is not offered again; at the end it says what became of them."""
+    from server.app import Console
+    from server.service import NotFoundError
+
+    console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
+    try:
+        service = console.service
+        with pytest.raises(NotFoundError, match="no ripe berry left"):
+            service.select_next()  # nothing scanned yet
+        ripe = {b["id"]: b for b in service.scan() if b["ripe"]}
+        reach = {i: math.hypot(*b["p_base_m"][:2]) for i, b in ripe.items()}
+        first = service.select_next()
+        plan = first["plan"]
+        assert plan["status"] == "proposed" and service.state()["current_plan"]["id"] == plan["id"]
+        passed = [p["berry_id"] for p in first["passed_over"]]
+        assert all(p["why"].startswith("unreachable: ") for p in first["passed_over"])
+        assert all(reach[b] <= reach[plan["berry_id"]] for b in passed)  # the nearer ones had no plan
+        offered = [*passed, plan["berry_id"]]
+        assert offered == sorted(ripe, key=reach.__getitem__)[: len(offered)]  # nearest first
+        # The trial: its berry is not offered again.
+        trial_id = service.approve(plan["id"])
+        assert service.wait_idle(120) and service.trial(trial_id)["status"] != "running"
+        tried = plan["berry_id"]
+        seen = {tried, *passed}
+        while True:  # Next with a plan waiting passes it over, down to the last ripe berry
+            try:
+                step = service.select_next()
+            except NotFoundError as exc:
+                assert "scan again" in str(exc) and ("1 reached" in str(exc) or "1 failed" in str(exc))
+                seen |= {b for b in ripe if f"{b} unreachable" in str(exc)}  # the last ones passed over
+                break
+            assert step["plan"]["berry_id"] not in seen
+            seen |= {step["plan"]["berry_id"], *(p["berry_id"] for p in step["passed_over"])}
+        assert seen == set(ripe)
+        again = passed[0] if passed else sorted(set(ripe) - {tried})[0]
+        assert service.select_target(again)["berry_id"] == again  # a click still plans a berry passed over
+        service.scan()  # a new scan offers every berry passed over again, and still not the one tried
+        after = service.select_next()["plan"]["berry_id"]
+        assert after in ripe and after != tried
     finally:
         console.close()
