@@ -415,6 +415,8 @@ class ConsoleService:
                     self.berry_states[b] = "candidate"
             self.berry_states[berry_id] = "selected"
             plan = self.pipeline.select(berry_id).as_dict()
+            if plan["status"] != "proposed":
+                self._passed_over.add(berry_id)  # Next berry need not plan it again before the next scan
             self.store.put_plan(self.run_id, plan)
             self._emit("berries", {"berries": self.berries()})
             return plan
@@ -422,15 +424,15 @@ class ConsoleService:
     def select_next(self) -> dict[str, Any]:
         """Plan the next ripe berry, nearest to the robot first, so an operator can work down a row with Next and
         Approve. Skipped: berries already tried (reached or failed) and those passed over since the last scan
-        (their plan unreachable or rejected). A plan awaiting approval is rejected and passed over: Next is also
-        "not this one". Returns ``{"plan": ..., "passed_over": [...]}``; NotFoundError when no berry is left."""
+        (their plan unreachable or rejected, whether Next or the operator's click planned it). A plan awaiting
+        approval is rejected and passed over: Next is also "not this one". Returns ``{"plan": ..., "passed_over":
+        [...]}``; NotFoundError when no berry is left."""
         with self._lock:
             self._require_idle("plan the next berry")
             passed: list[dict[str, Any]] = []
             current = self.pipeline.current_plan
             if self.pipeline.state == State.AWAIT_APPROVAL and current is not None:
                 self.reject(current.id)
-                self._passed_over.add(current.berry_id)
                 passed.append({"berry_id": current.berry_id, "plan_id": current.id, "why": "rejected"})
             queue = sorted(
                 (b for b in self.berries() if b["ripe"] and b["state"] in ("candidate", "selected")),
@@ -442,7 +444,6 @@ class ConsoleService:
                 plan = self.select_target(b["id"])
                 if plan["status"] == "proposed":
                     return {"plan": plan, "passed_over": passed}
-                self._passed_over.add(b["id"])
                 self.berry_states[b["id"]] = "candidate"
                 passed.append({"berry_id": b["id"], "plan_id": plan["id"], "why": f"unreachable: {plan['reason']}"})
             states = [self.berry_states.get(b.id, "candidate") for b in self.pipeline.berries.all()]
@@ -544,6 +545,7 @@ class ConsoleService:
                 raise ConflictError(str(exc)) from None
             plan = self.pipeline.plans[plan_id]
             self.berry_states[plan.berry_id] = "candidate"
+            self._passed_over.add(plan.berry_id)  # not offered by Next berry again before the next scan
             self.store.put_plan(self.run_id, plan.as_dict())
             return plan.as_dict()
 

@@ -513,7 +513,9 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
         again = passed[0] if passed else sorted(set(ripe) - {tried})[0]
         assert service.select_target(again)["berry_id"] == again  # a click still plans a berry passed over
         service.scan()  # a new scan offers every berry passed over again, and still not the one tried
-        after = service.select_next()["plan"]["berry_id"]
-        assert after in ripe and after != tried
+        after = service.select_next()["plan"]
+        assert after["berry_id"] in ripe and after["berry_id"] != tried
+        service.reject(after["id"])  # the operator's Reject passes it over as well
+        assert service.select_next()["plan"]["berry_id"] not in (after["berry_id"], tried)
     finally:
         console.close()
