@@ -346,6 +346,7 @@ function connectEvents() {
     else if (ev.kind === "servo") $("servo").textContent = `servo: ${ev.data.phase}, box ${(ev.data.box_fraction * 100).toFixed(0)}% of the width`;
     else if (ev.kind === "trial") refresh().catch(() => {});
     else if (ev.kind === "calibration") showCalibration(ev.data);
+    else if (ev.kind === "notice") flash(ev.data.text);  // e.g. a click in the 3D view that was refused
   };
   ws.onclose = () => setTimeout(connectEvents, 1000);
 }

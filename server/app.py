@@ -120,9 +120,12 @@ class Console:
         return console
 
     def _clicked(self, berry_id: str) -> None:
-        """A click on a berry sphere: the same service call as POST /api/targets."""
-        with contextlib.suppress(ConflictError, NotFoundError):
+        """A click on a berry sphere: the same service call as POST /api/targets. What refuses it (the arm busy, a
+        berry forgotten) goes to the page as a notice, since a click in the 3D view has no answer of its own."""
+        try:
             self.service.select_target(berry_id)
+        except (ConflictError, NotFoundError) as exc:
+            self.service.notify(f"berry {berry_id}: {exc}")
 
     def _on_event(self, message: dict[str, Any]) -> None:
         kind, data = message["kind"], message["data"]

@@ -192,6 +192,10 @@ class ConsoleService:
     def unsubscribe_async(self, q: asyncio.Queue[dict[str, Any]]) -> None:
         self._async_queues = [(lp, x) for lp, x in self._async_queues if x is not q]
 
+    def notify(self, text: str) -> None:
+        """A line for the operator's page (a ``notice`` event: the page shows it in its header)."""
+        self._emit("notice", {"text": text})
+
     def _emit(self, kind: str, data: dict[str, Any]) -> None:
         message = {"kind": kind, "time_s": self.session.backend.clock.now(), "data": data}
         for fn in list(self._listeners):

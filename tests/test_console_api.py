@@ -442,9 +442,10 @@ def test_a_trial_left_in_place_takes_the_next_request_once_its_record_is_finishe
 
 
 @pytest.mark.slow
-def test_a_stopped_scan_says_so_and_keeps_what_it_saw(tmp_path: Path) -> None:
+def test_a_stopped_scan_and_a_refused_click_say_so(tmp_path: Path) -> None:
     """STOP during the sweep ends it before the next view. The answer says how far it got, instead of reading
-    like a finished scan, and the berries of the views it saw can be chosen."""
+    like a finished scan, and the berries of the views it saw can be chosen. A click in the 3D view that is
+    refused tells the page why."""
     from server.app import Console
 
     console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
@@ -469,6 +470,11 @@ def test_a_stopped_scan_says_so_and_keeps_what_it_saw(tmp_path: Path) -> None:
         full = service.scan()
         assert service.last_scan == {"views": 6, "views_total": 6, "stopped": False} and len(full) >= len(berries)
         assert service.state()["state"] == "select" and drawn[-1] == 6
+        # A click on a sphere that is refused has no answer of its own: the page hears why as a notice.
+        notices: list[str] = []
+        service.add_listener(lambda m: notices.append(m["data"]["text"]) if m["kind"] == "notice" else None)
+        console._clicked("b999")
+        assert notices and notices[-1].startswith("berry b999: no berry 'b999'; known berries: b1")
     finally:
         console.close()
 
