@@ -585,7 +585,8 @@ class ConsoleService:
 
     def tag_failure(self, trial_id: int, cause: str | None, note: str = "") -> dict[str, Any]:
         """The operator's verdict on a finished trial: ``cause`` the failure they saw, or None when it did not
-        fail. It decides the trial's ``outcome`` and the summary; the robot's own ``status`` and cause are kept."""
+        fail. It decides the trial's ``outcome``, the summary and, for the berry's latest trial in this run, the
+        berry's state (its colour in the 3D view); the robot's own ``status`` and cause are kept."""
         if cause is not None and cause not in CAUSES:
             raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}")
         trial = self.trial(trial_id)
@@ -593,6 +594,14 @@ class ConsoleService:
             raise ConflictError(f"trial {trial_id} is still {trial['status']}; tag it once it has finished")
         updated = self.store.tag_failure(trial_id, cause, note)
         self._emit("trial", updated)
+        berry = updated["berry_id"]
+        latest = max(
+            (t["id"] for t in self.store.trials() if t["run_id"] == self.run_id and t["berry_id"] == berry),
+            default=None,
+        )
+        if latest == trial_id and self.berry_states.get(berry) in ("reached", "failed"):  # the sphere follows it
+            self.berry_states[berry] = "reached" if updated["outcome"] == "succeeded" else "failed"
+            self._emit("berries", {"berries": self.berries()})
         return updated
 
     def wait_idle(self, timeout_s: float = 60.0) -> bool:

@@ -505,6 +505,11 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
         trial_id = service.approve(plan["id"])
         assert service.wait_idle(120) and service.trial(trial_id)["status"] != "running"
         tried = plan["berry_id"]
+        # The operator overrules the robot's judgement: the berry's state (its sphere's colour) follows.
+        robot_said = service.trial(trial_id)["status"]
+        service.tag_failure(trial_id, "obstruction_in_gripper" if robot_said == "succeeded" else None)
+        state = {b["id"]: b["state"] for b in service.berries()}[tried]
+        assert state == ("failed" if robot_said == "succeeded" else "reached"), (robot_said, state)
         seen = {tried, *passed}
         while True:  # Next with a plan waiting passes it over, down to the last ripe berry
             try:
