@@ -452,10 +452,10 @@ class ConsoleService:
                 passed.append({"berry_id": b["id"], "plan_id": plan["id"], "why": f"unreachable: {plan['reason']}"})
             states = [self.berry_states.get(b.id, "candidate") for b in self.pipeline.berries.all()]
             left = f"{states.count('reached')} reached, {states.count('failed')} failed"
+            now = f"; this time {', '.join(p['berry_id'] + ' ' + p['why'] for p in passed)}" if passed else ""
             raise NotFoundError(
-                f"no ripe berry left to plan ({left}, {len(self._passed_over)} passed over since the last scan"
-                + (f": {', '.join(p['berry_id'] + ' ' + p['why'] for p in passed)}" if passed else "")
-                + "); scan again, or pick one in the 3D view"
+                f"no ripe berry left to plan ({left}, {len(self._passed_over)} passed over since the last scan{now});"
+                " scan again, or pick one in the 3D view"
             )
 
     def approve(self, plan_id: str) -> int:
