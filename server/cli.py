@@ -243,13 +243,23 @@ app.add_typer(export_app, name="export", help="Export the console's recordings (
 def export_dataset(
     out: Annotated[Path, typer.Option(help="Folder for the YOLO dataset (images/, labels/, classes.txt).")],
     data_dir: Annotated[Path, typer.Option(help="The console's data directory.")] = Path("data"),
+    outcome: Annotated[
+        str,
+        typer.Option(
+            help="Whose frames: all, succeeded or failed (aborted included), by each trial's outcome, the operator's "
+            "verdict where there is one. The failed trials' frames are where corrections help most."
+        ),
+    ] = "all",
 ) -> None:
-    """Write every trial's tip-camera keyframes with the detector's boxes as a YOLO dataset, to correct and
-    fine-tune on (`detect2grasp detector train --data OUT --init perception/weights/berrynet.pt`)."""
-    from server.export import export_yolo
+    """Write the trials' tip-camera keyframes with the detector's boxes as a YOLO dataset, to correct and
+    fine-tune on (`detect2grasp detector train --data OUT --init perception/weights/berrynet.pt`); OUT/manifest.csv
+    gives each image's trial, berry, time, outcome and failure cause."""
+    from server.export import OUTCOMES, export_yolo
 
-    n_images, n_boxes = export_yolo(data_dir, out)
-    typer.echo(f"wrote {n_images} images with {n_boxes} boxes to {out}")
+    if outcome not in OUTCOMES:
+        raise typer.BadParameter(f"unknown outcome {outcome!r}; use one of: {', '.join(OUTCOMES)}")
+    n_images, n_boxes = export_yolo(data_dir, out, outcome)
+    typer.echo(f"wrote {n_images} images with {n_boxes} boxes to {out} (trials: {outcome}; see {out / 'manifest.csv'})")
 
 
 TRACEBACK_ENV = "DETECT2GRASP_TRACEBACK"
