@@ -8,6 +8,7 @@ aborted. Everything that happens goes out on ``events`` (robot/events.py).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from collections.abc import Callable
@@ -179,6 +180,14 @@ class Pipeline:
 
     def _publish(self, kind: str, data: dict) -> None:
         self.events.publish(Event(kind, self.backend.clock.now(), data))
+
+    def _failed_midway(self, exc: Exception, step: str) -> None:
+        """Anything else escaping a step (the simulator's process gone, a device that stopped answering, a bug):
+        halt the arm if it still listens and leave the step for FAILED, so the pipeline is not left in a state that
+        refuses every later action; the caller re-raises."""
+        with contextlib.suppress(Exception):
+            self.backend.arm.stop()
+        self._enter(State.FAILED, f"{step} ended by an error: {exc}")
 
     def _tick(self, duration_s: float) -> None:
         self.backend.clock.sleep(duration_s)
@@ -376,6 +385,9 @@ class Pipeline:
             self.backend.arm.stop()
             outcome.cause, outcome.detail = FailureCause.COLLISION.value, f"arm fault: {fault}"
             self._enter(State.FAILED, f"{outcome.cause}: {outcome.detail}")
+        except Exception as exc:
+            self._failed_midway(exc, "trial")
+            raise
         self._publish("outcome", outcome.as_dict())
         return outcome
 
@@ -428,6 +440,9 @@ class Pipeline:
             self.backend.arm.stop()
             self._enter(State.FAILED, f"retreat: arm fault: {fault}")
             return False
+        except Exception as exc:
+            self._failed_midway(exc, "retreat")
+            raise
         self.current_plan = None  # executed and left behind: nothing is pending (``plans`` keeps it)
         released = ", fingers opened over the bin" if holding else ""
         self._enter(State.SELECT, f"backed out {back * 100:.0f} cm, at the ready pose{released}")

@@ -111,6 +111,7 @@ class Console:
         service.viewer_count = lambda: len(server.get_clients())
         service.add_listener(console._on_event)
         session.on_idle_tip_frame = console._idle_tip_frame
+        session.on_robot_error = service.robot_failed  # between actions too, the page hears of a robot gone
         service.publisher.on_image = console._update_frustum
         scene.update_joints(session.joint_positions())
         scene.show_point_cloud(session.scan())
@@ -306,6 +307,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(ConflictError)
     async def conflict(_: Request, exc: ConflictError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(RobotError)
+    async def robot_failed(request: Request, exc: RobotError) -> JSONResponse:
+        # The simulator's process exited, a device stopped answering: the operator needs the words, not a 500.
+        return JSONResponse({"detail": request.app.state.console.service.robot_failed(exc)}, status_code=503)
 
     @app.exception_handler(InvalidInput)
     async def invalid(_: Request, exc: InvalidInput) -> JSONResponse:

@@ -36,7 +36,7 @@ from robot.base_calibration import (
 )
 from robot.calibration import load as load_calibration
 from robot.collision import CollisionModel
-from robot.errors import CalibrationFailed, CalibrationStopped
+from robot.errors import CalibrationFailed, CalibrationStopped, RobotError
 from robot.events import Event
 from robot.interfaces import RGBDFrame
 from robot.kinematics import ArmKinematics
@@ -142,6 +142,9 @@ class ConsoleService:
             "stopped": False,
         }
         """How the latest scan went: views looked at, of how many, and whether a stop cut it short."""
+        self.robot_error: str | None = None
+        """What the robot (the simulator's process, a device) last failed with, until a scan or a trial goes through
+        again; the page shows it in a red bar. The API answers such a failure with 503 and the same words."""
         self._passed_over: set[str] = set()
         """Berries ``select_next`` has passed over since the last scan (unreachable, or rejected)."""
         self.tip = TipStream()
@@ -259,6 +262,7 @@ class ConsoleService:
             "trial_id": self._trial_id,
             "run_id": self.run_id,
             "viewers": self.viewer_count(),
+            "robot_error": self.robot_error,
         }
 
     def base_calibration(self) -> dict[str, Any] | None:
@@ -377,6 +381,13 @@ class ConsoleService:
         self._worker = threading.Thread(target=target, args=args, name=name, daemon=True)
         self._worker.start()
 
+    def robot_failed(self, exc: RobotError) -> str:
+        """Keep and announce what the robot failed with; returns the words for the operator."""
+        self.robot_error = f"the robot failed: {exc}"
+        log.error("%s", self.robot_error)
+        self.notify(self.robot_error)
+        return self.robot_error
+
     def _require_idle(self, action: str) -> None:
         worker = self._worker
         if worker is not None and self._finishing.is_set():
@@ -401,6 +412,7 @@ class ConsoleService:
             self._passed_over.clear()  # the plants may have moved: every berry is worth a plan again
             with self.session.driving():
                 self.pipeline.scan()
+            self.robot_error = None  # it answered a whole scan
             self.last_scan["stopped"] = self.pipeline.state == State.FAILED  # where a stopped scan ends
             berries = self.berries()
             self.store.put_berries(self.run_id, berries)
@@ -495,9 +507,12 @@ class ConsoleService:
         with self.session.driving():
             try:
                 outcome = self.pipeline.approve(plan_id)
+                self.robot_error = None  # it answered a whole trial
                 cause, detail = outcome.cause, outcome.detail
                 if self.judge is not None and cause != FailureCause.ABORTED.value:
                     cause, final_error, detail = self.judge(berry_id, p_base, t_selected, cause)
+            except RobotError as exc:  # the robot itself failed (a device, the simulator's process): not a cause
+                cause, detail = FailureCause.ABORTED.value, self.robot_failed(exc)  # of the taxonomy's; it ended it
             except Exception as exc:  # the trial must end in the store whatever happened; the error is kept there
                 detail = f"internal error: {exc!r}"
         status = "succeeded" if cause is None else ("aborted" if cause == FailureCause.ABORTED.value else "failed")
@@ -507,19 +522,29 @@ class ConsoleService:
             self.publisher.keyframe(last)
         self.publisher.flush()  # the trial's keyframes are in the store before it reads as finished
         if self.pipeline.state != State.DONE:
-            self.session.backend.arm.open_gripper()  # let go of what a failed grasp closed on; a berry stays held
+            try:
+                self.session.backend.arm.open_gripper()  # let go of what a failed grasp closed on; a berry stays held
+            except RobotError as exc:  # the trial is still written down
+                self.robot_failed(exc)
         self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
         self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"
         with self._lock:
             self._trial_id = None
-        retreat = self.settings.retreat_after_trial and self.pipeline.state in (State.DONE, State.FAILED)
+        retreat = (
+            self.settings.retreat_after_trial
+            and self.pipeline.state in (State.DONE, State.FAILED)
+            and self.robot_error is None  # a robot that failed is not driven further
+        )
         if not retreat:
             self._finishing.set()
         self._emit("trial", self.store.trial(trial_id))
         self._emit("berries", {"berries": self.berries()})
         if retreat:
             with self.session.driving():
-                self.pipeline.retreat()  # ends in SELECT, or FAILED with the reason in the state's detail
+                try:
+                    self.pipeline.retreat()  # ends in SELECT, or FAILED with the reason in the state's detail
+                except RobotError as exc:
+                    self.robot_failed(exc)
 
     def retreat(self) -> dict[str, Any]:
         """Back the arm out of the plant and return it to the pose it scanned from, after a trial (also one the

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -12,12 +13,15 @@ from typing import Protocol
 import numpy as np
 
 from robot.base_calibration import BaseCameraCalibration, calibrated_backend
+from robot.errors import RobotError
 from robot.interfaces import RGBDFrame, RobotBackend, TipFrame
 from server.settings import Settings
 from sim.backend import GroundTruth, make_sim_backend
 from sim.plants import PlantLayout
 from sim.process import make_sim_process_backend
 from sim.scorer import Score
+
+log = logging.getLogger(__name__)
 
 
 class Simulator(Protocol):
@@ -81,6 +85,8 @@ class RobotSession:
     _thread: threading.Thread | None = field(default=None, init=False)
     last_scan: RGBDFrame | None = field(default=None, init=False)
     on_idle_tip_frame: Callable[[TipFrame], None] | None = field(default=None, init=False)
+    on_robot_error: Callable[[RobotError], object] | None = field(default=None, init=False)
+    """Told when the idle clock finds the robot failing (once, until it answers again)."""
     """Called with each new tip frame while no trial runs and someone watches (see ``watchers``)."""
     watchers: int = field(default=0, init=False)
 
@@ -116,17 +122,28 @@ class RobotSession:
     def _run(self) -> None:
         last_index = -1
         due = time.monotonic()
+        failing = False
         while not self._stop.is_set():
             if self._driving.is_set():
                 time.sleep(0.005)
                 due = time.monotonic()
                 continue
-            self.backend.clock.sleep(self.tick_s)
-            if self.watchers > 0 and self.on_idle_tip_frame is not None:
-                frame = self.backend.tip_camera.latest()
-                if frame.index != last_index:
-                    last_index = frame.index
-                    self.on_idle_tip_frame(frame)
+            try:
+                self.backend.clock.sleep(self.tick_s)
+                frame = self.backend.tip_camera.latest() if self.watchers > 0 else None
+                failing = False
+            except RobotError as exc:  # the simulator's process gone, a camera unplugged: the next action says so
+                if not failing:
+                    log.error("the idle clock: %s (trying again each second)", exc)
+                    if self.on_robot_error is not None:
+                        self.on_robot_error(exc)
+                failing = True
+                time.sleep(1.0)
+                due = time.monotonic()
+                continue
+            if frame is not None and self.on_idle_tip_frame is not None and frame.index != last_index:
+                last_index = frame.index
+                self.on_idle_tip_frame(frame)
             # Idle time flows at the wall clock's pace even when trials run faster than real time: nothing is
             # gained by fast-forwarding a robot that waits, and a spinning idle loop (rendering tip frames for
             # the live view as fast as it can) starves the browser and the request handlers. Sleep at least a

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -530,3 +532,36 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
         assert service.select_next()["plan"]["berry_id"] not in (after["berry_id"], tried)
     finally:
         console.close()
+
+
+def sim_children() -> list[int]:
+    """This process's simulator children (``sim.process``), from /proc."""
+    pids = []
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        for pid in (task / "children").read_text().split():
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+            if b"sim.process" in cmdline:
+                pids.append(int(pid))
+    return pids
+
+
+@pytest.mark.slow
+def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> None:
+    """The simulator's process gone (or, on the robot, a device that stops answering): the API answers 503 with the
+    reason instead of a bare 500, /api/state carries it for the page's red bar, and a trial it cut short ends as
+    aborted with the reason, not stuck as running."""
+    settings = Settings(seed=1, realtime=True, data_dir=tmp_path, token=TOKEN)
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        assert c.get("/api/state").json()["robot_error"] is None
+        plan = first_proposed_plan(c, c.post("/api/scan").json()["berries"])
+        trial_id = c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"]
+        time.sleep(1.0)  # on its way to the approach pose, in real time
+        (pid,) = sim_children()
+        os.kill(pid, signal.SIGKILL)
+        trial = wait_finished(c, trial_id)
+        assert trial["status"] == "aborted" and trial["detail"].startswith("the robot failed: the simulator process")
+        state = wait_not_busy(c)
+        assert state["robot_error"] == trial["detail"] and state["state"] == "failed"  # not stuck mid-trial
+        scan = c.post("/api/scan")
+        assert scan.status_code == 503 and "restart the console" in scan.json()["detail"]
+        assert c.get("/api/state").json()["robot_error"].startswith("the robot failed: the simulator process exited")

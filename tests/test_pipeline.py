@@ -420,3 +420,34 @@ def test_an_arm_that_refuses_a_command_ends_the_trial_and_the_retreat_cleanly(
     assert any(e.kind == "state" and "retreat: arm fault" in str(e.data) for e in events)
     monkeypatch.setattr(arm, "move_to_joints", move)
     assert pipe.retreat(despite_stop=True) and pipe.state == State.SELECT
+
+
+def test_a_robot_that_fails_midway_leaves_the_pipeline_failed_not_stuck(
+    kin: ArmKinematics, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An error the pipeline cannot name (the simulator's process gone, a device that stopped answering) still
+    reaches the caller, but the pipeline leaves the step for FAILED: a later scan or retreat is not refused as an
+    illegal transition from the step it was in."""
+    from robot.errors import HardwareUnavailable
+
+    pipe, _ = make(kin)
+    (berry,) = pipe.scan()
+    arm = pipe.backend.arm
+    twist = arm.set_tip_velocity
+
+    def gone(_: np.ndarray) -> None:
+        raise HardwareUnavailable("the controller stopped answering")
+
+    monkeypatch.setattr(arm, "set_tip_velocity", gone)
+    with pytest.raises(HardwareUnavailable):
+        pipe.harvest(berry.id)
+    assert pipe.state == State.FAILED
+    monkeypatch.setattr(arm, "set_tip_velocity", twist)
+    move = arm.move_to_joints
+    monkeypatch.setattr(arm, "move_to_joints", lambda q, speed_scale=1.0: gone(q))
+    with pytest.raises(HardwareUnavailable):
+        pipe.retreat()
+    assert pipe.state == State.FAILED
+    monkeypatch.setattr(arm, "move_to_joints", move)
+    assert pipe.retreat(despite_stop=True) and pipe.state == State.SELECT
+    assert pipe.scan()  # and the robot works on
