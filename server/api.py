@@ -7,11 +7,12 @@ from collections.abc import Iterator
 from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import PlainTextResponse, Response, StreamingResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 
 from robot.outcomes import CAUSES
 from server.service import ConsoleService, NotFoundError
+from server.tip import placeholder_jpeg
 
 router = APIRouter(prefix="/api")
 
@@ -243,6 +244,8 @@ def overview(request: Request) -> dict[str, str]:
 def tip_jpeg(request: Request) -> Response:
     svc = service(request)
     _, jpeg = svc.tip.wait_newer(-1, timeout_s=2.0)
+    if not jpeg:  # nothing from the tip camera yet: say so rather than answer an empty image
+        return JSONResponse({"detail": "no tip-camera frame yet (it comes while a page watches, and in trials)"}, 503)
     return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
 
@@ -254,10 +257,12 @@ def tip_stream(request: Request) -> StreamingResponse:
     def frames() -> Iterator[bytes]:
         session.watchers += 1
         try:
-            index = -1
+            index, waiting = -1, False
             while not svc.tip.closed:  # closed at shutdown (server.app.ConsoleServer): the response then ends
                 new, jpeg = svc.tip.wait_newer(index, timeout_s=1.0)
-                if new == index or not jpeg:
+                if not jpeg and not waiting:  # none yet after a second: a picture that says so, until one comes
+                    new, jpeg, waiting = index, placeholder_jpeg(), True
+                elif new == index or not jpeg:
                     continue
                 index = new
                 yield b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg + b"\r\n"

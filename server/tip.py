@@ -3,6 +3,7 @@ keyframes written to the store, on a thread of their own so that the robot's loo
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 from collections.abc import Callable
@@ -46,6 +47,21 @@ class TipStream:
         with self.cond:
             self.closed = True
             self.cond.notify_all()
+
+
+@functools.cache
+def placeholder_jpeg(text: str = "no tip-camera frame yet", size: tuple[int, int] = (320, 240)) -> bytes:
+    """A dark picture that says ``text``, for a live view while the tip camera sends nothing (it keeps the page's
+    <img> from waiting for ever, and tells the operator why it is empty)."""
+    w, h = size
+    image = np.full((h, w, 3), 24, np.uint8)
+    scale = 0.5
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.putText(
+        image, text, ((w - tw) // 2, (h + th) // 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (200, 200, 200), 1, cv2.LINE_AA
+    )
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    return buf.tobytes() if ok else b""
 
 
 def encode_tip_jpeg(image: np.ndarray, detections: list[list[Any]], quality: int = 80) -> bytes:

@@ -289,6 +289,7 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
 
     from server.session import BACKENDS
     from server.settings import Settings
+    from server.tip import placeholder_jpeg
     from tests.live_server import live_server
     from tests.test_browser import chromium, open_page
 
@@ -313,9 +314,11 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
             data = b""
             for chunk in stream.iter_bytes():
                 data += chunk
-                if b"\xff\xd9" in data[data.find(b"\xff\xd8") :]:
+                jpeg = data[data.find(b"\xff\xd8") : data.find(b"\xff\xd9") + 2]
+                if jpeg == placeholder_jpeg():  # sent while no frame has come yet: wait for the camera's
+                    data = data[data.find(b"\xff\xd9") + 2 :]
+                elif b"\xff\xd9" in data[data.find(b"\xff\xd8") :]:
                     break
-        jpeg = data[data.find(b"\xff\xd8") : data.find(b"\xff\xd9") + 2]
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert image.shape == (240, 320, 3) and image[5, 5, 2] > 150  # the video's red, in OpenCV's BGR
         scan = c.post("/api/scan", timeout=30)

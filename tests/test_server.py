@@ -194,3 +194,35 @@ def test_an_open_mjpeg_view_does_not_hold_up_shutdown(tmp_path: Path) -> None:
     shutdown_s = time.monotonic() - t0
     assert shutdown_s < 2.5, shutdown_s  # the server's grace period is 3 s
     assert ended.wait(5), "the stream did not end"
+
+
+def test_a_tip_camera_that_sends_nothing_shows_a_picture_that_says_so() -> None:
+    """No tip frame yet (the camera unplugged, the simulator gone before a page watched): the live view's stream
+    sends a picture saying so after a second, so the page's <img> does not wait for ever (it held the page's load
+    event), and the single-frame route answers 503 instead of an empty image; the first real frame replaces it."""
+    import threading
+    from types import SimpleNamespace
+
+    import cv2
+    import numpy as np
+    from fastapi import FastAPI
+
+    from server.api import router
+    from server.tip import TipStream, placeholder_jpeg
+
+    tip = TipStream()
+    app = FastAPI()
+    app.state.console = SimpleNamespace(service=SimpleNamespace(tip=tip), session=SimpleNamespace(watchers=0))
+    app.include_router(router)
+    client = TestClient(app)
+    single = client.get("/api/tip.jpg")
+    assert single.status_code == 503 and "no tip-camera frame yet" in single.json()["detail"]
+    frame = cv2.imencode(".jpg", np.full((240, 320, 3), (0, 0, 200), np.uint8))[1].tobytes()
+    threading.Timer(1.5, tip.put, args=(frame,)).start()  # the camera comes back
+    threading.Timer(3.0, tip.close).start()  # then the server goes down, which ends the stream
+    with client.stream("GET", "/api/tip.mjpg") as r:
+        body = b"".join(r.iter_bytes())
+    parts = [p.split(b"\r\n\r\n", 1)[1].rstrip(b"\r\n") for p in body.split(b"--frame\r\n") if p]
+    assert parts[0] == placeholder_jpeg() and parts[1:] == [frame]
+    picture = cv2.imdecode(np.frombuffer(parts[0], np.uint8), cv2.IMREAD_COLOR)
+    assert picture.shape == (240, 320, 3) and picture.max() > 150 and np.median(picture) < 40  # light words on dark
