@@ -392,62 +392,47 @@ def test_a_known_neighbour_covers_its_radius_plus_the_estimate_margin(kin: ArmKi
     assert bare.center_px == disc.center_px and bare.radius_px == pytest.approx(K.fx_px * 0.012 / z)
 
 
-def test_an_arm_that_refuses_a_command_ends_the_trial_and_the_retreat_cleanly(
-    kin: ArmKinematics, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize("error", ["ArmFault", "HardwareUnavailable"])
+def test_an_arm_that_refuses_or_stops_answering_ends_the_trial_and_the_retreat_cleanly(
+    kin: ArmKinematics, monkeypatch: pytest.MonkeyPatch, error: str
 ) -> None:
     """A real arm's adapter raises ArmFault when its controller refuses a command (robot/hardware/lite6.py): the
-    trial ends FAILED with the fault named, and the console can still back the arm out."""
-    from robot.errors import ArmFault
+    trial ends FAILED with the fault named, and the console can still back the arm out. Any other robot error (the
+    simulator's process gone, a device that stopped answering) reaches the caller, but the pipeline leaves the step
+    for FAILED all the same: a later retreat or scan is not refused as an illegal transition from the step it was
+    in (it stayed in servo before)."""
+    from robot import errors
 
+    exc = getattr(errors, error)
     pipe, world = make(kin)
     (berry,) = pipe.scan()
     arm = pipe.backend.arm
-    twist = arm.set_tip_velocity
+    twist, move = arm.set_tip_velocity, arm.move_to_joints
 
-    def refuse(_: np.ndarray) -> None:
-        raise ArmFault("the Lite 6 refused to take a joint velocity (SDK code 9)")
+    def fail(_: np.ndarray) -> None:
+        raise exc("the Lite 6 refused to take a joint velocity (SDK code 9)")
 
-    monkeypatch.setattr(arm, "set_tip_velocity", refuse)
-    outcome = pipe.harvest(berry.id)
-    assert not outcome.reached and outcome.cause == "collision" and "arm fault: the Lite 6 refused" in outcome.detail
+    monkeypatch.setattr(arm, "set_tip_velocity", fail)
+    if exc is errors.ArmFault:
+        outcome = pipe.harvest(berry.id)
+        assert not outcome.reached and outcome.cause == "collision"
+        assert "arm fault: the Lite 6 refused" in outcome.detail
+    else:
+        with pytest.raises(exc):
+            pipe.harvest(berry.id)
     assert pipe.state == State.FAILED and world.stop_calls
     monkeypatch.setattr(arm, "set_tip_velocity", twist)
-    move = arm.move_to_joints
-    monkeypatch.setattr(arm, "move_to_joints", lambda q, speed_scale=1.0: refuse(q))
+    monkeypatch.setattr(arm, "move_to_joints", lambda q, speed_scale=1.0: fail(q))
     events: list[Event] = []
     pipe.events.subscribe(events.append)
-    assert not pipe.retreat() and pipe.state == State.FAILED  # the way back refused too: it says so and stays put
-    assert any(e.kind == "state" and "retreat: arm fault" in str(e.data) for e in events)
-    monkeypatch.setattr(arm, "move_to_joints", move)
-    assert pipe.retreat(despite_stop=True) and pipe.state == State.SELECT
-
-
-def test_a_robot_that_fails_midway_leaves_the_pipeline_failed_not_stuck(
-    kin: ArmKinematics, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """An error the pipeline cannot name (the simulator's process gone, a device that stopped answering) still
-    reaches the caller, but the pipeline leaves the step for FAILED: a later scan or retreat is not refused as an
-    illegal transition from the step it was in."""
-    from robot.errors import HardwareUnavailable
-
-    pipe, _ = make(kin)
-    (berry,) = pipe.scan()
-    arm = pipe.backend.arm
-    twist = arm.set_tip_velocity
-
-    def gone(_: np.ndarray) -> None:
-        raise HardwareUnavailable("the controller stopped answering")
-
-    monkeypatch.setattr(arm, "set_tip_velocity", gone)
-    with pytest.raises(HardwareUnavailable):
-        pipe.harvest(berry.id)
+    if exc is errors.ArmFault:
+        assert not pipe.retreat()  # the way back refused too: it says so and stays put
+    else:
+        with pytest.raises(exc):
+            pipe.retreat()
     assert pipe.state == State.FAILED
-    monkeypatch.setattr(arm, "set_tip_velocity", twist)
-    move = arm.move_to_joints
-    monkeypatch.setattr(arm, "move_to_joints", lambda q, speed_scale=1.0: gone(q))
-    with pytest.raises(HardwareUnavailable):
-        pipe.retreat()
-    assert pipe.state == State.FAILED
+    said = "retreat: arm fault" if exc is errors.ArmFault else "retreat ended by an error: the Lite 6 refused"
+    assert any(e.kind == "state" and said in str(e.data) for e in events)
     monkeypatch.setattr(arm, "move_to_joints", move)
     assert pipe.retreat(despite_stop=True) and pipe.state == State.SELECT
     assert pipe.scan()  # and the robot works on
