@@ -757,12 +757,16 @@ class ConsoleService:
                 if run["plants"] == "kept" and skipped.get(INTO_PLANTS):
                     detail += " In the simulator: calibrate again without keeping the plants."
                 run.update(status="failed", detail=detail, skipped=skipped)
+            except RobotError as exc:  # the robot itself failed (a device, the simulator's process)
+                run.update(status="failed", detail=self.robot_failed(exc))
             except Exception as exc:  # the run must end with its reason whatever happened
                 log.exception("the base camera's calibration failed")
                 run.update(status="failed", detail=f"internal error: {exc!r}")
-            away = run["status"] != "done" and not np.allclose(
-                backend.arm.joint_state().positions_rad, q_start, atol=0.01
-            )
+            try:
+                q_end = backend.arm.joint_state().positions_rad
+            except RobotError:  # no answer: Back out would not get one either
+                q_end = q_start
+            away = run["status"] != "done" and not np.allclose(q_end, q_start, atol=0.01)
             run["arm_away"] = bool(away)
             self._calibration_start_q = q_start if away else None
             run["ended_s"] = backend.clock.now()

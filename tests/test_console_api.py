@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import httpx
@@ -549,7 +550,7 @@ def sim_children() -> list[int]:
 def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> None:
     """The simulator's process gone (or, on the robot, a device that stops answering): the API answers 503 with the
     reason instead of a bare 500, /api/state carries it for the page's red bar, and a trial it cut short ends as
-    aborted with the reason, not stuck as running."""
+    aborted with the reason, not stuck as running; a calibration it cuts short ends failed with the reason."""
     settings = Settings(seed=1, realtime=True, data_dir=tmp_path, token=TOKEN)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
         assert c.get("/api/state").json()["robot_error"] is None
@@ -565,3 +566,16 @@ def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> 
         scan = c.post("/api/scan")
         assert scan.status_code == 503 and "restart the console" in scan.json()["detail"]
         assert c.get("/api/state").json()["robot_error"].startswith("the robot failed: the simulator process exited")
+
+    # The same in the middle of the base camera's calibration: its run ends failed, with the reason.
+    with (
+        live_server(replace(settings, data_dir=tmp_path / "2")) as url,
+        httpx.Client(base_url=url, headers=AUTH, timeout=60) as c,
+    ):
+        assert c.post("/api/calibration/base-camera").status_code == 202
+        wait_calibration_progress(c, poses=2, timeout_s=60)
+        (pid,) = sim_children()
+        os.kill(pid, signal.SIGKILL)
+        run = wait_calibration_progress(c, poses=31, timeout_s=60)
+        assert run["status"] == "failed" and run["detail"].startswith("the robot failed: the simulator process")
+        assert wait_not_busy(c)["robot_error"] == run["detail"]
