@@ -215,6 +215,7 @@ function showState(s) {
   const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
   if (Date.now() < flashUntil) return;
   $("status").textContent = calibrating(run) ? calibrationProgress(run)
+    : s.time_s == null ? `${s.backend} · not answering`  // robot_error says why, in the red bar
     : `${s.backend} · t = ${s.time_s.toFixed(1)} s · arm ${s.arm_moving ? "moving" : "still"}${cal}`;
 }
 function showCalibration(run) {

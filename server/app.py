@@ -174,6 +174,7 @@ class Console:
         event loop, which must stay free for requests); only joints that moved are sent."""
         period = 1.0 / self.settings.joint_update_hz
         due = time.monotonic()
+        silent = False  # a robot that does not answer is logged once (the page shows why), not at 30 Hz
         while True:
             due += period
             late = time.monotonic() - due
@@ -183,6 +184,11 @@ class Console:
                 return
             try:
                 self.scene.update_joints(self.session.joint_positions())
+                silent = False
+            except RobotError as exc:
+                if not silent:
+                    log.error("the 3D scene's joints: %s", exc)
+                silent = True
             except Exception:  # a broken viewer must not end the stream for good
                 log.exception("updating the robot in the 3D scene failed")
 

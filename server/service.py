@@ -245,6 +245,12 @@ class ConsoleService:
     def state(self) -> dict[str, Any]:
         s = self.session
         plan = self.pipeline.current_plan
+        try:  # what only the robot can tell; a robot that does not answer leaves them null, and says why
+            time_s, joints, moving = s.backend.clock.now(), s.joint_positions(), s.backend.arm.is_moving()
+        except RobotError as exc:
+            time_s, joints, moving = None, None, None
+            if self.robot_error is None:
+                self.robot_failed(exc)
         return {
             "backend": s.backend.name,
             "scene": self.settings.scene,
@@ -252,11 +258,11 @@ class ConsoleService:
             "base_calibration": self.base_calibration(),
             "base_calibration_note": self.base_calibration_note,
             "calibration": None if self.calibration_run is None else dict(self.calibration_run),
-            "time_s": s.backend.clock.now(),
+            "time_s": time_s,
             "state": self.pipeline.state.value,
             "busy": self.busy,
-            "joints_rad": s.joint_positions(),
-            "arm_moving": s.backend.arm.is_moving(),
+            "joints_rad": joints,
+            "arm_moving": moving,
             "current_plan": None if plan is None else plan.as_dict(),
             "selected_berry": None if plan is None else plan.berry_id,
             "trial_id": self._trial_id,

@@ -445,10 +445,13 @@ def test_a_trial_left_in_place_takes_the_next_request_once_its_record_is_finishe
 
 
 @pytest.mark.slow
-def test_a_stopped_scan_and_a_refused_click_say_so(tmp_path: Path) -> None:
+def test_the_page_hears_of_a_stopped_scan_a_refused_click_and_a_robot_that_does_not_answer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """STOP during the sweep ends it before the next view. The answer says how far it got, instead of reading
     like a finished scan, and the berries of the views it saw can be chosen. A click in the 3D view that is
-    refused tells the page why."""
+    refused tells the page why. A robot whose joints cannot be read leaves the state's readings null, with the
+    reason, instead of failing the page's every poll."""
     from server.app import Console
 
     console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
@@ -478,6 +481,16 @@ def test_a_stopped_scan_and_a_refused_click_say_so(tmp_path: Path) -> None:
         service.add_listener(lambda m: notices.append(m["data"]["text"]) if m["kind"] == "notice" else None)
         console._clicked("b999")
         assert notices and notices[-1].startswith("berry b999: no berry 'b999'; known berries: b1")
+        from robot.errors import HardwareUnavailable
+
+        def unplugged() -> None:
+            raise HardwareUnavailable("the controller at 192.168.1.185 does not answer")
+
+        monkeypatch.setattr(service.session.backend.arm, "joint_state", unplugged)
+        state = service.state()
+        assert state["joints_rad"] is None and state["time_s"] is None and state["arm_moving"] is None
+        assert state["robot_error"] == "the robot failed: the controller at 192.168.1.185 does not answer"
+        assert notices[-1] == state["robot_error"]
     finally:
         console.close()
 
