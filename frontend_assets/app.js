@@ -30,7 +30,8 @@ function renderBerries(berries) {
     tr.dataset.berry = b.id;
     tr.className = [b.state === "selected" ? "selected" : "", b.ripe ? "" : "unripe"].join(" ").trim();
     tr.innerHTML = `<td>${b.id}</td><td>${fmt(b.confidence)}</td><td>${b.n_views ?? "–"}</td><td>${b.ripe ? "yes" : "no"}</td>` +
-      `<td class="s-${b.state}">${b.state}</td><td><button class="small" data-focus="${b.id}" title="Point the 3D view at it">view</button></td>`;
+      `<td class="s-${b.state}"${b.passed_over ? ` title="Next berry passes it over until the next scan: its plan was unreachable or rejected"` : ""}>${b.passed_over && b.state === "candidate" ? "passed over" : b.state}</td>` +
+      `<td><button class="small" data-focus="${b.id}" title="Point the 3D view at it">view</button></td>`;
     tr.addEventListener("click", (e) => {
       if (e.target.dataset.focus) { api("POST", "/api/view/focus", { berry_id: b.id }); return; }
       api("POST", "/api/targets", { berry_id: b.id }).then(renderPlan);

@@ -300,6 +300,7 @@ class ConsoleService:
                     "state": self.berry_states.get(b.id, "candidate"),
                     "n_views": d["n_views"],
                     "sigma_m": d["sigma_m"],
+                    "passed_over": b.id in self._passed_over,  # Next berry skips it until the next scan
                 }
             )
         return out

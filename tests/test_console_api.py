@@ -513,6 +513,8 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
         plan = first["plan"]
         assert plan["status"] == "proposed" and service.state()["current_plan"]["id"] == plan["id"]
         passed = [p["berry_id"] for p in first["passed_over"]]
+        marked = {b["id"] for b in service.berries() if b["passed_over"]}
+        assert marked == set(passed)  # the list says which, for the page
         assert all(p["why"].startswith("unreachable: ") for p in first["passed_over"])
         assert all(reach[b] <= reach[plan["berry_id"]] for b in passed)  # the nearer ones had no plan
         offered = [*passed, plan["berry_id"]]
@@ -537,6 +539,7 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
             assert step["plan"]["berry_id"] not in seen
             seen |= {step["plan"]["berry_id"], *(p["berry_id"] for p in step["passed_over"])}
         assert seen == set(ripe)
+        assert {b["id"] for b in service.berries() if b["passed_over"]} == seen - {tried}  # marked in the list
         again = passed[0] if passed else sorted(set(ripe) - {tried})[0]
         assert service.select_target(again)["berry_id"] == again  # a click still plans a berry passed over
         service.scan()  # a new scan offers every berry passed over again, and still not the one tried
