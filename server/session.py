@@ -85,9 +85,9 @@ class RobotSession:
     _thread: threading.Thread | None = field(default=None, init=False)
     last_scan: RGBDFrame | None = field(default=None, init=False)
     on_idle_tip_frame: Callable[[TipFrame], None] | None = field(default=None, init=False)
+    """Called with each new tip frame while no trial runs and someone watches (see ``watchers``)."""
     on_robot_error: Callable[[RobotError], object] | None = field(default=None, init=False)
     """Told when the idle clock finds the robot failing (once, until it answers again)."""
-    """Called with each new tip frame while no trial runs and someone watches (see ``watchers``)."""
     watchers: int = field(default=0, init=False)
 
     @classmethod
