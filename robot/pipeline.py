@@ -187,7 +187,8 @@ class Pipeline:
         refuses every later action; the caller re-raises."""
         with contextlib.suppress(Exception):
             self.backend.arm.stop()
-        self._enter(State.FAILED, f"{step} ended by an error: {exc}")
+        if self._state not in (State.DONE, State.FAILED):  # the edges there do not lead to FAILED
+            self._enter(State.FAILED, f"{step} ended by an error: {exc}")
 
     def _tick(self, duration_s: float) -> None:
         self.backend.clock.sleep(duration_s)
