@@ -132,6 +132,9 @@ class ConsoleService:
         self.pipeline = Pipeline(
             session.backend, detector, planner, PipelineConfig(mode="supervised"), tip_detector=tip_detector
         )
+        orphans = store.end_unfinished_trials("the console stopped during the trial (killed, or the power gone)")
+        if orphans:
+            log.warning("trials %s were still running when the last console stopped: ended as aborted", orphans)
         self.run_id = store.new_run(settings.backend, settings.scene, settings.seed)
         self.berry_states: dict[str, str] = {}
         self.scan_frames: list[RGBDFrame] = []

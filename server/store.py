@@ -173,6 +173,16 @@ class Store:
                     (trial_id, auto_cause, detail, now_iso()),
                 )
 
+    def end_unfinished_trials(self, detail: str) -> list[int]:
+        """End as aborted, with ``detail``, every trial still marked running: at a console's start those are the
+        trials of one that stopped without finishing them (killed, or the power gone), which could otherwise be
+        neither tagged nor counted. Returns their ids."""
+        with self._connect() as db:
+            ids = [r["id"] for r in db.execute("SELECT id FROM trials WHERE status='running' ORDER BY id")]
+        for trial_id in ids:
+            self.finish_trial(trial_id, "aborted", None, None, detail, "aborted")
+        return ids
+
     def tag_failure(self, trial_id: int, cause: str | None, note: str, author: str = "operator") -> dict[str, Any]:
         """Record an operator's verdict: ``cause`` the failure they saw, or None for "it did not fail"."""
         with self._connect() as db:

@@ -451,12 +451,18 @@ def test_the_page_hears_of_a_stopped_scan_a_refused_click_and_a_robot_that_does_
     """STOP during the sweep ends it before the next view. The answer says how far it got, instead of reading
     like a finished scan, and the berries of the views it saw can be chosen. A click in the 3D view that is
     refused tells the page why. A robot whose joints cannot be read leaves the state's readings null, with the
-    reason, instead of failing the page's every poll."""
+    reason, instead of failing the page's every poll. A trial left running by a console that was killed is ended
+    as aborted when the next one starts."""
     from server.app import Console
+    from server.store import Store
 
+    earlier = Store(tmp_path)  # a console killed mid-trial left this one running
+    left = earlier.start_trial(earlier.new_run("sim", "base", 1), "b7", "p3", "base")
     console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
     try:
         service = console.service
+        ended = service.trial(left)  # this console ended it, so it can be tagged and counted
+        assert ended["status"] == "aborted" and ended["detail"].startswith("the console stopped during the trial")
         stop_at = [1]
 
         def operator(message: dict) -> None:  # listeners hear each view as it is taken: STOP after the second

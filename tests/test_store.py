@@ -71,3 +71,23 @@ def test_the_operators_verdict_decides_the_outcome_and_the_summary_both_ways(tmp
     assert Store(tmp_path).summary()["rows"][0]["succeeded"] == 3
     aborted = store.tag_failure(timed, "aborted", "I stopped it, it only looked done")
     assert aborted["outcome"] == "aborted"
+
+
+def test_trials_left_running_by_a_console_that_stopped_are_ended_as_aborted_at_the_next_start(tmp_path: Path) -> None:
+    """A console killed mid-trial (or the power gone) leaves its trial running in the store, where it could be
+    neither tagged nor counted; the next console ends it as aborted, with the reason, and keeps the others."""
+    store = Store(tmp_path)
+    run = store.new_run("sim", "base", 1)
+    done = store.start_trial(run, "b1", "p1", "base")
+    store.finish_trial(done, "succeeded", 3.0, 0.004, "selected berry between the fingers", None)
+    orphan = store.start_trial(run, "b2", "p2", "base")
+    assert store.end_unfinished_trials("the console stopped") == [orphan]
+    ended = store.trial(orphan)
+    assert (ended["status"], ended["outcome"], ended["auto_cause"], ended["detail"]) == (
+        "aborted", "aborted", "aborted", "the console stopped",
+    )  # fmt: skip
+    assert ended["finished_at"] is not None and store.trial(done)["status"] == "succeeded"
+    assert store.summary()["rows"][0]["trials"] == 2
+    assert store.end_unfinished_trials("again") == []
+    another = store.start_trial(run, "b3", "p3", "base")
+    assert Store(tmp_path).trial(another)["status"] == "running"  # opening the store alone changes nothing
