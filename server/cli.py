@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import socket
 import sys
 import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import IO, Annotated
 
 import typer
 
@@ -173,6 +174,9 @@ def serve(
             f"cannot listen on {host}:{port}: {taken} (another console running?); stop it or pick another --port",
             param_hint="--port",
         )
+    holder = hold_data_dir(data_dir)  # kept for the process's life: one console per data directory
+    if isinstance(holder, str):
+        raise typer.BadParameter(holder, param_hint="--data-dir")
     token = load_or_create_token(data_dir, token)
     settings = replace(settings, token=token)
     if calibration_note is not None:
@@ -194,6 +198,29 @@ def serve(
 
 
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+LOCK_FILE = "console.lock"
+
+
+def hold_data_dir(data_dir: Path) -> IO[str] | str:
+    """Lock ``data_dir`` for this console (``DATA_DIR/console.lock``, holding its pid) and return the open file,
+    which keeps the lock until the process ends; or why not. Two consoles on one directory would share its token
+    and calibration files, and each would end the other's running trial as left over from a stopped console."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    f = (data_dir / LOCK_FILE).open("a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        pid = f.read().strip() or "unknown"
+        f.close()
+        return f"{data_dir} is in use by another console (pid {pid}); stop it or pick another --data-dir"
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
 
 
 def port_in_use(host: str, port: int) -> str | None:

@@ -56,7 +56,8 @@ def test_serve_refuses_a_port_in_use_before_starting_the_robot_or_printing_a_url
         port = other.getsockname()[1]
         result = runner.invoke(app, ["serve", "--port", str(port), "--data-dir", str(tmp_path / "d")])
     assert result.exit_code == 2, result.output
-    assert f"cannot listen on 127.0.0.1:{port}" in " ".join(result.output.split()) and "--port" in result.output
+    said = re.sub(r"[\s│╭╮╰╯─]+", " ", result.output)  # the message as one line, out of typer's box
+    assert f"cannot listen on 127.0.0.1:{port}" in said and "--port" in said
     assert "token=" not in result.output and not (tmp_path / "d").exists()  # no URL to the other server, no files
 
 
@@ -93,3 +94,23 @@ def test_the_console_prints_urls_a_browser_can_open() -> None:
         address = url.removeprefix("http://").split(":")[0]
         assert not ipaddress.ip_address(address).is_loopback and not ipaddress.ip_address(address).is_unspecified
         assert url.endswith(":8000/?token=tok")
+
+
+def test_serve_refuses_a_data_directory_another_console_holds(tmp_path: Path) -> None:
+    """Two consoles on one data directory would share its token and calibration files, and each would end the
+    other's running trial as left over: the second is refused before its robot starts, naming the first's pid."""
+    from server.cli import LOCK_FILE, hold_data_dir
+
+    first = hold_data_dir(tmp_path / "d")
+    assert not isinstance(first, str)
+    try:
+        result = runner.invoke(app, ["serve", "--port", "0", "--data-dir", str(tmp_path / "d")])
+        assert result.exit_code == 2, result.output
+        said = re.sub(r"[\s│╭╮╰╯─]+", " ", result.output)  # the message as one line, out of typer's box
+        assert "is in use by another console (pid" in said and "--data-dir" in said and "token=" not in said
+    finally:
+        first.close()
+    assert (tmp_path / "d" / LOCK_FILE).read_text().strip().isdigit()  # the holder wrote its pid
+    again = hold_data_dir(tmp_path / "d")  # free once the first console is gone
+    assert not isinstance(again, str)
+    again.close()
