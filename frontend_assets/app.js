@@ -97,9 +97,10 @@ function openTag(id) {
   const t = current.trials.find((x) => x.id === id);
   current.tagging = id;
   $("tag-trial").textContent = `#${id}`;
-  $("tag-cause").value = t.outcome_source === "operator" ? ((t.failure && t.failure.cause) || "") : (t.auto_cause || "");
+  // The operator's own verdict where there is one (its cause, or none: it did not fail), else the robot's cause.
   const verdict = t.outcome_source === "operator" ? t.failure_history[t.failure_history.length - 1] : null;
-  $("tag-note").value = (verdict && verdict.note) || "";  // the operator's own note, "it did not fail" ones too
+  $("tag-cause").value = verdict ? (verdict.cause || "") : (t.auto_cause || "");
+  $("tag-note").value = (verdict && verdict.note) || "";
   $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}` + (t.detail ? ` – ${t.detail}` : "");
   $("tag").hidden = false;
   showKeyframes(id);
@@ -362,7 +363,7 @@ function showConnection() {
   $("offline").hidden = !stale && !current.robotError;  // the server not answering, or the robot behind it failed
   document.body.classList.toggle("stale", stale);
   if (stale) $("offline").textContent = `No answer from the robot for ${age.toFixed(0)} s: this page may be out of date and STOP may not reach it. Retrying…`;
-  else if (current.robotError) $("offline").textContent = `${current.robotError[0].toUpperCase()}${current.robotError.slice(1)}.`;
+  else if (current.robotError) $("offline").textContent = `${sentence(current.robotError)}.`;
 }
 
 (async () => {

@@ -314,6 +314,11 @@ class PoseReport:
         return "unreachable" if self.skipped in (NO_SOLUTION, INTO_ROBOT, HIDES_BALL) else "not seen"
 
 
+def _xyz(p: FloatArray) -> tuple[float, float, float]:
+    """A point as ``PoseReport.target_m`` keeps it."""
+    return float(p[0]), float(p[1]), float(p[2])
+
+
 def ball_orientations(ray: FloatArray, n: int) -> list[FloatArray]:
     """Rotations of ``grasp_center`` with the fingers' closing axis (x) and the approach (z) across the camera's
     line of sight, the palm's normal (y) along it or against it: the ball shows between the fingers."""
@@ -584,8 +589,7 @@ def collect_observations(
                 why = state.get("plants") or state.get("blocked") or NO_SOLUTION
                 if chosen is None:
                     target = plan.target_at(here)
-                    where = None if target is None else (float(target[0]), float(target[1]), float(target[2]))
-                    report = PoseReport(v, i, None, why, where)
+                    report = PoseReport(v, i, None, why, None if target is None else _xyz(target))
                 else:
                     move_arm(chosen)
                     q_now = arm.joint_state().positions_rad.copy()
@@ -594,7 +598,7 @@ def collect_observations(
                     T_grasp = kinematics.fk(q_now)
                     report = replace(
                         _observe(camera.capture(), detector, T_grasp, config, v, i),
-                        target_m=(float(T_grasp[0, 3]), float(T_grasp[1, 3]), float(T_grasp[2, 3])),
+                        target_m=_xyz(T_grasp[:3, 3]),
                         moved=at != here,
                     )
                 reports.append(report)

@@ -472,7 +472,7 @@ class ConsoleService:
                     return {"plan": plan, "passed_over": passed}
                 self.berry_states[b["id"]] = "candidate"
                 passed.append({"berry_id": b["id"], "plan_id": plan["id"], "why": f"unreachable: {plan['reason']}"})
-            states = [self.berry_states.get(b.id, "candidate") for b in self.pipeline.berries.all()]
+            states = [b["state"] for b in self.berries()]
             left = f"{states.count('reached')} reached, {states.count('failed')} failed"
             now = f"; this time {', '.join(p['berry_id'] + ' ' + p['why'] for p in passed)}" if passed else ""
             raise NotFoundError(
