@@ -111,7 +111,9 @@ class Console:
         service.viewer_count = lambda: len(server.get_clients())
         service.add_listener(console._on_event)
         session.on_idle_tip_frame = console._idle_tip_frame
-        session.on_robot_error = service.robot_failed  # between actions too, the page hears of a robot gone
+        # Between actions too, the page hears of a robot gone, and of it back.
+        session.on_robot_error = lambda exc: service.robot_unreadable(exc, "idle")
+        session.on_robot_answers = lambda: service.robot_readable("idle")
         service.publisher.on_image = console._update_frustum
         scene.update_joints(session.joint_positions())
         scene.show_point_cloud(session.scan())

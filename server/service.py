@@ -147,7 +147,13 @@ class ConsoleService:
         """How the latest scan went: views looked at, of how many, and whether a stop cut it short."""
         self.robot_error: str | None = None
         """What the robot (the simulator's process, a device) last failed with, until a scan or a trial goes through
-        again; the page shows it in a red bar. The API answers such a failure with 503 and the same words."""
+        again, or, for a failure found by only reading it, until the same reads go through again (``robot_error_from``);
+        the page shows it in a red bar. The API answers such a failure with 503 and the same words."""
+        self.robot_error_from: str | None = None
+        """What found ``robot_error``: "action" (a scan, a trial, a calibration, a retreat), "reads" (the state's
+        readings) or "idle" (the idle clock). A failure found by reads or by the idle clock clears itself when they go
+        through again, as a camera's cable reseated or a controller back on its network does; one an action found
+        waits for the next scan or trial, since reads that work say nothing of the arm's motion."""
         self._passed_over: set[str] = set()
         """Berries ``select_next`` has passed over since the last scan (unreachable, or rejected)."""
         self.tip = TipStream()
@@ -252,8 +258,9 @@ class ConsoleService:
             time_s, joints, moving = s.backend.clock.now(), s.joint_positions(), s.backend.arm.is_moving()
         except RobotError as exc:
             time_s, joints, moving = None, None, None
-            if self.robot_error is None:
-                self.robot_failed(exc)
+            self.robot_unreadable(exc, "reads")
+        else:
+            self.robot_readable("reads")
         return {
             "backend": s.backend.name,
             "scene": self.settings.scene,
@@ -391,12 +398,25 @@ class ConsoleService:
         self._worker = threading.Thread(target=target, args=args, name=name, daemon=True)
         self._worker.start()
 
-    def robot_failed(self, exc: RobotError) -> str:
-        """Keep and announce what the robot failed with; returns the words for the operator."""
-        self.robot_error = f"the robot failed: {exc}"
+    def robot_failed(self, exc: RobotError, found_by: str = "action") -> str:
+        """Keep and announce what the robot failed with; returns the words for the operator. ``found_by``: see
+        ``robot_error_from``."""
+        self.robot_error, self.robot_error_from = f"the robot failed: {exc}", found_by
         log.error("%s", self.robot_error)
         self.notify(self.robot_error)
         return self.robot_error
+
+    def robot_unreadable(self, exc: RobotError, found_by: str) -> None:
+        """A read of the robot failed (``found_by`` "reads" or "idle"); kept unless a failure is already kept."""
+        if self.robot_error is None:
+            self.robot_failed(exc, found_by)
+
+    def robot_readable(self, found_by: str) -> None:
+        """The reads that found the kept failure went through again: it is over."""
+        if self.robot_error is not None and self.robot_error_from == found_by:
+            self.robot_error = self.robot_error_from = None
+            log.info("the robot answers again (%s)", found_by)
+            self.notify("the robot answers again")
 
     def _require_idle(self, action: str) -> None:
         worker = self._worker
@@ -422,7 +442,7 @@ class ConsoleService:
             self._passed_over.clear()  # the plants may have moved: every berry is worth a plan again
             with self.session.driving():
                 self.pipeline.scan()
-            self.robot_error = None  # it answered a whole scan
+            self.robot_error = self.robot_error_from = None  # it answered a whole scan
             self.last_scan["stopped"] = self.pipeline.state == State.FAILED  # where a stopped scan ends
             berries = self.berries()
             self.store.put_berries(self.run_id, berries)
@@ -517,7 +537,7 @@ class ConsoleService:
         with self.session.driving():
             try:
                 outcome = self.pipeline.approve(plan_id)
-                self.robot_error = None  # it answered a whole trial
+                self.robot_error = self.robot_error_from = None  # it answered a whole trial
                 cause, detail = outcome.cause, outcome.detail
                 if self.judge is not None and cause != FailureCause.ABORTED.value:
                     cause, final_error, detail = self.judge(berry_id, p_base, t_selected, cause)

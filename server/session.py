@@ -88,6 +88,8 @@ class RobotSession:
     """Called with each new tip frame while no trial runs and someone watches (see ``watchers``)."""
     on_robot_error: Callable[[RobotError], object] | None = field(default=None, init=False)
     """Told when the idle clock finds the robot failing (once, until it answers again)."""
+    on_robot_answers: Callable[[], object] | None = field(default=None, init=False)
+    """Told when the idle clock finds the robot answering again after it failed."""
     watchers: int = field(default=0, init=False)
 
     @classmethod
@@ -131,6 +133,10 @@ class RobotSession:
             try:
                 self.backend.clock.sleep(self.tick_s)
                 frame = self.backend.tip_camera.latest() if self.watchers > 0 else None
+                if failing:
+                    log.info("the idle clock: the robot answers again")
+                    if self.on_robot_answers is not None:
+                        self.on_robot_answers()
                 failing = False
             except RobotError as exc:  # the simulator's process gone, a camera unplugged: the next action says so
                 if not failing:

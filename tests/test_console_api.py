@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -38,6 +39,15 @@ def wait_not_busy(c: httpx.Client, timeout_s: float = 30.0) -> dict:
     while (state := c.get("/api/state").json())["busy"] and time.monotonic() - t0 < timeout_s:
         time.sleep(0.2)
     return state
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def arm_joints(state: dict) -> np.ndarray:
@@ -497,6 +507,18 @@ def test_the_page_hears_of_a_stopped_scan_a_refused_click_and_a_robot_that_does_
         assert state["joints_rad"] is None and state["time_s"] is None and state["arm_moving"] is None
         assert state["robot_error"] == "the robot failed: the controller at 192.168.1.185 does not answer"
         assert notices[-1] == state["robot_error"]
+        monkeypatch.undo()  # the cable reseated: the reads that failed go through, and the red bar goes
+        state = service.state()
+        assert state["robot_error"] is None and state["joints_rad"] is not None
+        assert notices[-1] == "the robot answers again"
+        # Between actions the idle clock finds it, and finds it back (it tries again each second).
+        monkeypatch.setattr(service.session.backend.clock, "sleep", lambda duration_s: unplugged())
+        assert wait_for(lambda: service.robot_error is not None, timeout_s=10)
+        assert service.robot_error_from == "idle" and notices[-1] == service.robot_error
+        assert service.state()["robot_error"] == service.robot_error  # reads that work do not clear what they
+        monkeypatch.undo()  # did not find
+        assert wait_for(lambda: service.robot_error is None, timeout_s=10)
+        assert notices[-1] == "the robot answers again"
     finally:
         console.close()
 
