@@ -418,6 +418,12 @@ class ConsoleService:
             log.info("the robot answers again (%s)", found_by)
             self.notify("the robot answers again")
 
+    def _back_out_first(self) -> str:
+        """What to do before an action that starts from the scanning pose, the arm being elsewhere."""
+        if self.robot_error is not None:  # Back out would meet the same failure
+            return f"{self.robot_error}; once it answers again, back the arm out first"
+        return "back the arm out first"
+
     def _require_idle(self, action: str) -> None:
         worker = self._worker
         if worker is not None and self._finishing.is_set():
@@ -696,7 +702,7 @@ class ConsoleService:
             elif state not in (State.IDLE, State.SELECT):
                 raise ConflictError(
                     f"the calibration starts from the pose the arm scans from; the pipeline is {state.value}: "
-                    "back the arm out first"
+                    f"{self._back_out_first()}"
                 )
             config = self.calibration_config
             self._calibration_stop.clear()
@@ -819,7 +825,7 @@ class ConsoleService:
             if state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
                 self.reject(self.pipeline.current_plan.id)
             elif state not in (State.IDLE, State.SELECT):
-                raise ConflictError(f"the pipeline is {state.value}: back the arm out first")
+                raise ConflictError(f"the pipeline is {state.value}: {self._back_out_first()}")
             camera, file, note, replaced = undo
             undone = None
             if replaced is not None:  # the run's file was written: the folder goes back too

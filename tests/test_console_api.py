@@ -609,6 +609,9 @@ def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> 
         assert state["robot_error"] == trial["detail"] and state["state"] == "failed"  # not stuck mid-trial
         scan = c.post("/api/scan")
         assert scan.status_code == 503 and "restart the console" in scan.json()["detail"]
+        # A calibration would have to back the arm out first, which meets the same failure: the refusal says so.
+        calibrate = c.post("/api/calibration/base-camera")
+        assert calibrate.status_code == 409 and "the simulator process exited" in calibrate.json()["detail"]
         assert c.get("/api/state").json()["robot_error"].startswith("the robot failed: the simulator process exited")
 
     # The same in the middle of the base camera's calibration: its run ends failed, with the reason.
