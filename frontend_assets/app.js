@@ -296,10 +296,11 @@ $("replan").addEventListener("click", async () => renderPlan(await api("POST", `
 $("next-berry").addEventListener("click", async () => {
   $("next-berry").disabled = true;
   try {
-    const r = await api("POST", "/api/targets/next"); renderPlan(r.plan);
+    const seen = current.plan && current.plan.status === "proposed" ? current.plan.id : null;  // what it passes over
+    const r = await api("POST", "/api/targets/next", { passing_over: seen }); renderPlan(r.plan);
     const passed = r.passed_over.map((p) => `${p.berry_id} (${p.why})`).join(", ");
     flash(`berry ${r.plan.berry_id}: plan ${r.plan.id}` + (passed ? `; passed over ${passed}` : ""));
-  } catch { /* api() has shown why: no ripe berry left, or the arm is busy */ } finally { refresh().catch(() => {}); }
+  } catch { /* api() has shown why: no ripe berry left, the arm busy, or another's plan waiting */ } finally { refresh().catch(() => {}); }
 });
 $("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
 $("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {

@@ -46,6 +46,15 @@ class CalibrationIn(BaseModel):
     )
 
 
+class NextIn(BaseModel):
+    passing_over: str | None = Field(
+        description="The plan the caller sees awaiting approval, which Next passes over; null when it sees none. "
+        "Given, Next answers 409 instead when another plan waits (someone else planned it meanwhile), so that two "
+        "operators pressing Next at once do not pass over a plan one of them has not seen. Without a body, Next "
+        "passes over whatever plan waits."
+    )
+
+
 class FocusIn(BaseModel):
     berry_id: str
 
@@ -94,10 +103,12 @@ def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
     description="Skips berries tried already (reached or failed) and those passed over since the last scan (their "
     "plan unreachable, or rejected); a plan awaiting approval is rejected and passed over. Answers `plan` (as "
     "`POST /api/targets` does) and `passed_over` (`berry_id`, `plan_id`, `why`); 404 with the counts when no ripe "
-    "berry is left to plan.",
+    "berry is left to plan. With `passing_over`, 409 when a plan other than that one waits.",
 )
-def post_next_target(request: Request) -> dict[str, Any]:
-    return service(request).select_next()
+def post_next_target(request: Request, body: NextIn | None = None) -> dict[str, Any]:
+    if body is None:
+        return service(request).select_next()
+    return service(request).select_next(passing_over=body.passing_over)
 
 
 @router.get("/plans/{plan_id}", summary="One plan: plane polygon, approach line, tip pose, joints")

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from types import EllipsisType
 from typing import Any
 
 import cv2
@@ -473,17 +474,27 @@ class ConsoleService:
             self._emit("berries", {"berries": self.berries()})
             return plan
 
-    def select_next(self) -> dict[str, Any]:
+    def select_next(self, passing_over: str | EllipsisType | None = ...) -> dict[str, Any]:
         """Plan the next ripe berry, nearest to the robot first, so an operator can work down a row with Next and
         Approve. Skipped: berries already tried (reached or failed) and those passed over since the last scan
         (their plan unreachable or rejected, whether Next or the operator's click planned it). A plan awaiting
-        approval is rejected and passed over: Next is also "not this one". Returns ``{"plan": ..., "passed_over":
-        [...]}``; NotFoundError when no berry is left."""
+        approval is rejected and passed over: Next is also "not this one". ``passing_over``, when given: the plan
+        the caller saw waiting (None: none); ConflictError if another waits, which someone else planned meanwhile
+        and the caller has not seen. Returns ``{"plan": ..., "passed_over": [...]}``; NotFoundError when no berry
+        is left."""
         with self._lock:
             self._require_idle("plan the next berry")
             passed: list[dict[str, Any]] = []
             current = self.pipeline.current_plan
-            if self.pipeline.state == State.AWAIT_APPROVAL and current is not None:
+            if self.pipeline.state != State.AWAIT_APPROVAL:
+                current = None
+            if passing_over is not ... and current is not None and current.id != passing_over:
+                seen = "none" if passing_over is None else f"plan {passing_over}"
+                raise ConflictError(
+                    f"plan {current.id} for berry {current.berry_id} is waiting, planned since you saw {seen}; approve"
+                    " or reject it, or press Next again to pass it over"
+                )
+            if current is not None:
                 self.reject(current.id)
                 passed.append({"berry_id": current.berry_id, "plan_id": current.id, "why": "rejected"})
             queue = sorted(

@@ -210,6 +210,14 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             until(
                 lambda: f"for berry {nxt['berry_id']}" in page.get_by_test_id("plan").inner_text(), 10, "the plan shown"
             )
+            # Next again passes over the plan the page shows (it names that plan, so another operator's would not be)
+            page.get_by_test_id("next-berry").click()
+            until(
+                lambda: f"passed over {nxt['berry_id']} (rejected)" in page.locator("#status").inner_text(),
+                60,
+                "the plan passed over",
+            )
+            assert api.get("/api/state").json()["current_plan"]["berry_id"] != nxt["berry_id"]
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
             box = canvas.bounding_box()

@@ -99,6 +99,10 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
             assert plan["status"] == "unreachable" and plan["reason"]
         assert plan is not None and plan["status"] == "proposed"
         assert c.get(f"/api/plans/{plan['id']}").json()["plane_polygon_m"] is not None
+        stale = c.post("/api/targets/next", json={"passing_over": None})  # a client that has not seen this plan
+        assert stale.status_code == 409 and f"plan {plan['id']} for berry {plan['berry_id']}" in stale.json()["detail"]
+        assert c.post("/api/targets/next", json={"passing_over": 3}).status_code == 422  # a plan id is a string
+        assert c.get("/api/state").json()["current_plan"]["id"] == plan["id"]  # neither touched it
         r = c.post(f"/api/plans/{plan['id']}/approve")
         assert r.status_code == 202
         trial_id = r.json()["trial_id"]
@@ -528,7 +532,7 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
     """Next plans the nearest ripe berry not tried yet; with a plan waiting it passes that one over; a berry tried
     in a trial is not offered again; at the end it says what became of them."""
     from server.app import Console
-    from server.service import NotFoundError
+    from server.service import ConflictError, NotFoundError
 
     console = Console.start(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
     try:
@@ -573,8 +577,19 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
         service.scan()  # a new scan offers every berry passed over again, and still not the one tried
         after = service.select_next()["plan"]
         assert after["berry_id"] in ripe and after["berry_id"] != tried
-        service.reject(after["id"])  # the operator's Reject passes it over as well
-        assert service.select_next()["plan"]["berry_id"] not in (after["berry_id"], tried)
+        # Two operators press Next at once: each names the plan it saw waiting, so that neither passes over one it
+        # has not seen.
+        with pytest.raises(ConflictError, match=rf"plan {after['id']} for berry \w+ is waiting, .* since you saw none"):
+            service.select_next(passing_over=None)
+        with pytest.raises(ConflictError, match="since you saw plan p999"):
+            service.select_next(passing_over="p999")
+        assert service.state()["current_plan"]["id"] == after["id"]  # still waiting
+        step = service.select_next(passing_over=after["id"])
+        assert step["passed_over"][0] == {"berry_id": after["berry_id"], "plan_id": after["id"], "why": "rejected"}
+        assert step["plan"]["berry_id"] not in (after["berry_id"], tried)
+        service.reject(step["plan"]["id"])  # the operator's Reject passes it over as well
+        third = service.select_next(passing_over=step["plan"]["id"])["plan"]  # none waits now: no conflict
+        assert third["berry_id"] not in (after["berry_id"], step["plan"]["berry_id"], tried)
     finally:
         console.close()
 
