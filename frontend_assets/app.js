@@ -212,7 +212,9 @@ function showState(s) {
   $("calibrate").disabled = s.busy;
   $("undo-calibration").disabled = s.busy;
   current.busy = s.busy; updateNext();
-  if (current.robotError !== s.robot_error) { current.robotError = s.robot_error; showConnection(); }
+  if (current.robotError !== s.robot_error || current.storeError !== s.store_error) {
+    current.robotError = s.robot_error; current.storeError = s.store_error; showConnection();
+  }
   const bc = s.base_calibration;
   const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
   if (Date.now() < flashUntil) return;
@@ -361,10 +363,14 @@ const STALE_S = 3;
 let lastAnswer = Date.now();
 function showConnection() {
   const age = (Date.now() - lastAnswer) / 1000, stale = age > STALE_S;
-  $("offline").hidden = !stale && !current.robotError;  // the server not answering, or the robot behind it failed
+  // The server not answering, the robot behind it failed, or the data directory taking no writes (the disk full).
+  $("offline").hidden = !stale && !current.robotError && !current.storeError;
   document.body.classList.toggle("stale", stale);
   if (stale) $("offline").textContent = `No answer from the robot for ${age.toFixed(0)} s: this page may be out of date and STOP may not reach it. Retrying…`;
-  else if (current.robotError) $("offline").textContent = `${sentence(current.robotError)}.`;
+  else {
+    const store = current.storeError ? `Trials are not being recorded: ${current.storeError}. Free space on its disk.` : "";
+    $("offline").textContent = [current.robotError ? `${sentence(current.robotError)}.` : "", store].filter(Boolean).join(" ");
+  }
 }
 
 (async () => {

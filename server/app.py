@@ -37,7 +37,7 @@ from server.scene import ConsoleScene
 from server.service import ConflictError, ConsoleService, InvalidInput, NotFoundError
 from server.session import RobotSession
 from server.settings import Settings
-from server.store import Store
+from server.store import StorageError, Store
 
 log = logging.getLogger(__name__)
 VISER_CLIENT = Path(viser.__file__).parent / "client" / "build" / "index.html"
@@ -320,6 +320,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def robot_failed(request: Request, exc: RobotError) -> JSONResponse:
         # The simulator's process exited, a device stopped answering: the operator needs the words, not a 500.
         return JSONResponse({"detail": request.app.state.console.service.robot_failed(exc)}, status_code=503)
+
+    @app.exception_handler(StorageError)
+    async def store_failed(_: Request, exc: StorageError) -> JSONResponse:
+        # The data directory's disk full (or read-only): what was asked is not kept, and nothing before it is lost.
+        return JSONResponse({"detail": f"{exc}; free space on its disk (or make it writable)"}, status_code=507)
 
     @app.exception_handler(InvalidInput)
     async def invalid(_: Request, exc: InvalidInput) -> JSONResponse:

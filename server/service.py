@@ -56,7 +56,7 @@ from server.calibrate_base import (
 )
 from server.session import RobotSession
 from server.settings import Settings
-from server.store import FINISHED, Store
+from server.store import FINISHED, StorageError, Store
 from server.tip import KEYFRAME_EVERY, Keyframe, TipPublisher, TipStream, encode_tip_jpeg
 from sim.calibration import facing_open_space, pose_error
 
@@ -156,6 +156,9 @@ class ConsoleService:
         through again, as a camera's cable reseated or a controller back on its network does; one an action found
         waits for the next scan or trial, since reads that work say nothing of the arm's motion."""
         self._passed_over: set[str] = set()
+        self._unwritten: dict[int, tuple[Any, ...]] = {}
+        """Trials whose outcome the disk refused (full), by id, with ``finish_trial``'s arguments: written by the
+        next action that writes (``_write_unwritten``), once there is room."""
         """Berries ``select_next`` has passed over since the last scan (unreachable, or rejected)."""
         self.tip = TipStream()
         self.publisher = TipPublisher(
@@ -280,6 +283,7 @@ class ConsoleService:
             "run_id": self.run_id,
             "viewers": self.viewer_count(),
             "robot_error": self.robot_error,
+            "store_error": self.store.write_error,
         }
 
     def base_calibration(self) -> dict[str, Any] | None:
@@ -419,6 +423,25 @@ class ConsoleService:
             log.info("the robot answers again (%s)", found_by)
             self.notify("the robot answers again")
 
+    def _write_unwritten(self) -> None:
+        """Write the outcomes of trials the disk refused, while it takes them."""
+        for trial_id, args in list(self._unwritten.items()):
+            try:
+                self.store.finish_trial(trial_id, *args)
+            except StorageError:
+                return
+            del self._unwritten[trial_id]
+            log.info("trial %d's outcome is written now", trial_id)
+            self._emit("trial", self.store.trial(trial_id))
+
+    def _keep(self, write: Callable[..., object], *args: Any) -> None:
+        """Write a record the operator's action does not wait on (berries, plans): with the disk full the action
+        still goes through, and the page shows the store's error (``store_error`` in the state)."""
+        try:
+            write(*args)
+        except StorageError as exc:
+            log.error("%s", exc)
+
     def _back_out_first(self) -> str:
         """What to do before an action that starts from the scanning pose, the arm being elsewhere."""
         if self.robot_error is not None:  # Back out would meet the same failure
@@ -443,6 +466,7 @@ class ConsoleService:
         known."""
         with self._lock:
             self._require_idle("scan")
+            self._write_unwritten()
             if self.pipeline.state == State.AWAIT_APPROVAL and self.pipeline.current_plan is not None:
                 self.pipeline.reject(self.pipeline.current_plan.id)
             self.last_scan = {**self.last_scan, "views": 0, "stopped": False}
@@ -452,7 +476,7 @@ class ConsoleService:
             self.robot_error = self.robot_error_from = None  # it answered a whole scan
             self.last_scan["stopped"] = self.pipeline.state == State.FAILED  # where a stopped scan ends
             berries = self.berries()
-            self.store.put_berries(self.run_id, berries)
+            self._keep(self.store.put_berries, self.run_id, berries)
             self._emit("berries", {"berries": berries})
             return berries
 
@@ -460,6 +484,7 @@ class ConsoleService:
         """Make a berry the target and plan its approach: the plan is "proposed" or "unreachable"."""
         with self._lock:
             self._require_idle("select a target")
+            self._write_unwritten()
             if berry_id not in self.pipeline.berries:
                 known = ", ".join(b.id for b in self.pipeline.berries.all()) or "none (scan first)"
                 raise NotFoundError(f"no berry {berry_id!r}; known berries: {known}")
@@ -470,7 +495,7 @@ class ConsoleService:
             plan = self.pipeline.select(berry_id).as_dict()
             if plan["status"] != "proposed":
                 self._passed_over.add(berry_id)  # Next berry need not plan it again before the next scan
-            self.store.put_plan(self.run_id, plan)
+            self._keep(self.store.put_plan, self.run_id, plan)
             self._emit("berries", {"berries": self.berries()})
             return plan
 
@@ -526,16 +551,17 @@ class ConsoleService:
                 raise NotFoundError(f"no plan {plan_id!r}")
             if plan is not self.pipeline.current_plan or self.pipeline.state != State.AWAIT_APPROVAL:
                 raise ConflictError(f"plan {plan_id} is {plan.status}; only the current proposed plan can be approved")
+            self._write_unwritten()
+            calibration = self.base_calibration()
+            if calibration is not None:  # what a reviewer needs of it; the file holds the rest
+                calibration = {k: calibration[k] for k in ("file", "made_at", "rms_m", "n_used", "pan_offset_rad")}
+            trial_id = self.store.start_trial(  # first: a trial the disk cannot record does not start (507)
+                self.run_id, plan.berry_id, plan.id, self.settings.scene, base_calibration=calibration
+            )
             if self._calibration_start_q is not None:  # the trial's own path starts wherever the arm is
                 self._calibration_start_q = None
                 if self.calibration_run is not None:
                     self.calibration_run["arm_away"] = False
-            calibration = self.base_calibration()
-            if calibration is not None:  # what a reviewer needs of it; the file holds the rest
-                calibration = {k: calibration[k] for k in ("file", "made_at", "rms_m", "n_used", "pan_offset_rad")}
-            trial_id = self.store.start_trial(
-                self.run_id, plan.berry_id, plan.id, self.settings.scene, base_calibration=calibration
-            )
             self._trial_id = trial_id
             self._frame_count = 0
             self._last_trial_frame, self._last_trial_frame_kept = None, False
@@ -573,7 +599,12 @@ class ConsoleService:
                 self.session.backend.arm.open_gripper()  # let go of what a failed grasp closed on; a berry stays held
             except RobotError as exc:  # the trial is still written down
                 self.robot_failed(exc)
-        self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
+        try:
+            self.store.finish_trial(trial_id, status, ttr, final_error, detail, cause)
+        except StorageError as exc:  # the disk full: the arm is still brought back; the page shows store_error
+            self._unwritten[trial_id] = (status, ttr, final_error, detail, cause)
+            log.error("trial %d ended %s (%s) but %s", trial_id, status, detail, exc)
+            self.notify(f"trial {trial_id} ended {status}, but {exc}; it is written once the disk takes it")
         self.berry_states[berry_id] = "reached" if status == "succeeded" else "failed"
         with self._lock:
             self._trial_id = None
@@ -622,7 +653,7 @@ class ConsoleService:
             plan = self.pipeline.plans[plan_id]
             self.berry_states[plan.berry_id] = "candidate"
             self._passed_over.add(plan.berry_id)  # not offered by Next berry again before the next scan
-            self.store.put_plan(self.run_id, plan.as_dict())
+            self._keep(self.store.put_plan, self.run_id, plan.as_dict())
             return plan.as_dict()
 
     def replan(self, plan_id: str, offset_m: float | None = None) -> dict[str, Any]:
@@ -638,7 +669,7 @@ class ConsoleService:
                 plan = self.pipeline.replan(offset_m).as_dict()
             except RuntimeError as exc:
                 raise ConflictError(str(exc)) from None
-            self.store.put_plan(self.run_id, plan)
+            self._keep(self.store.put_plan, self.run_id, plan)
             return plan
 
     def stop(self) -> dict[str, Any]:
@@ -661,6 +692,9 @@ class ConsoleService:
         berry's state (its colour in the 3D view); the robot's own ``status`` and cause are kept."""
         if cause is not None and cause not in CAUSES:
             raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}")
+        self._write_unwritten()
+        if trial_id in self._unwritten:  # it reads as running until its outcome is written
+            raise StorageError(f"trial {trial_id}'s outcome is not written yet: {self.store.write_error}")
         trial = self.trial(trial_id)
         if trial["status"] not in FINISHED:
             raise ConflictError(f"trial {trial_id} is still {trial['status']}; tag it once it has finished")

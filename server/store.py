@@ -12,6 +12,7 @@ threads; WAL lets readers run while a trial writes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import statistics
@@ -19,7 +20,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -78,13 +79,20 @@ class TrialNotFound(KeyError):
     pass
 
 
+class StorageError(RuntimeError):
+    """The data directory took no write: its disk full, its file system read-only or gone. Nothing else written
+    before it is lost; the console says so (HTTP 507) and goes on."""
+
+
 class Store:
     def __init__(self, data_dir: Path) -> None:
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.data_dir / "detect2grasp.sqlite"
         self.keyframe_dir = self.data_dir / "keyframes"
-        with self._connect() as db:
+        self.write_error: str | None = None
+        """What the latest write the data directory refused failed with; None once one goes through again."""
+        with self._write() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(SCHEMA)
             for table, columns in ADDED_COLUMNS.items():
@@ -103,9 +111,24 @@ class Store:
         finally:
             db.close()
 
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """A connection for one write (a transaction): a write the disk refuses raises StorageError and is kept in
+        ``write_error`` until a write goes through again."""
+        try:
+            with self._connect() as db:
+                yield db
+        except sqlite3.OperationalError as exc:  # "database or disk is full", "disk I/O error", "readonly database"
+            self._write_failed(f"the trial store {self.path} took no write: {exc}", exc)
+        self.write_error = None
+
+    def _write_failed(self, message: str, exc: Exception) -> NoReturn:
+        self.write_error = message
+        raise StorageError(message) from exc
+
     # ------------------------------------------------------------------ writes
     def new_run(self, backend: str, scene: str, seed: int) -> int:
-        with self._connect() as db:
+        with self._write() as db:
             cur = db.execute(
                 "INSERT INTO runs (started_at, backend, scene, seed) VALUES (?, ?, ?, ?)",
                 (now_iso(), backend, scene, seed),
@@ -113,7 +136,7 @@ class Store:
             return int(cur.lastrowid or 0)
 
     def put_berries(self, run_id: int, berries: list[dict[str, Any]]) -> None:
-        with self._connect() as db:
+        with self._write() as db:
             db.executemany(
                 "INSERT INTO berries (run_id, id, x, y, z, confidence, ripe, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?) "
                 "ON CONFLICT (run_id, id) DO UPDATE SET x=excluded.x, y=excluded.y, z=excluded.z, "
@@ -122,7 +145,7 @@ class Store:
             )
 
     def put_plan(self, run_id: int, plan: dict[str, Any]) -> None:
-        with self._connect() as db:
+        with self._write() as db:
             db.execute(
                 "INSERT INTO plans (run_id, id, berry_id, status, reason, body, created_at) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?) "
@@ -135,7 +158,7 @@ class Store:
     ) -> int:
         """``base_calibration``: the base camera's calibration the trial's scan and plan used, as
         ``ConsoleService.base_calibration`` gives it (None: the pose the backend computes)."""
-        with self._connect() as db:
+        with self._write() as db:
             cur = db.execute(
                 "INSERT INTO trials (run_id, berry_id, plan_id, scene, status, started_at, base_calibration) "
                 "VALUES (?, ?, ?, ?, 'running', ?, ?)",
@@ -161,7 +184,7 @@ class Store:
     ) -> None:
         if status not in FINISHED:
             raise ValueError(f"a finished trial is one of {FINISHED}, not {status!r}")
-        with self._connect() as db:
+        with self._write() as db:
             db.execute(
                 "UPDATE trials SET status=?, finished_at=?, time_to_reach_s=?, final_error_m=?, detail=? WHERE id=?",
                 (status, now_iso(), time_to_reach_s, final_error_m, detail, trial_id),
@@ -185,7 +208,7 @@ class Store:
 
     def tag_failure(self, trial_id: int, cause: str | None, note: str, author: str = "operator") -> dict[str, Any]:
         """Record an operator's verdict: ``cause`` the failure they saw, or None for "it did not fail"."""
-        with self._connect() as db:
+        with self._write() as db:
             db.execute(
                 "INSERT INTO failure_tags (trial_id, cause, note, source, author, created_at) "
                 "VALUES (?, ?, ?, 'operator', ?, ?)",
@@ -195,10 +218,15 @@ class Store:
 
     def add_keyframe(self, trial_id: int, idx: int, jpeg: bytes, time_s: float, boxes: list) -> Path:
         folder = self.keyframe_dir / str(trial_id)
-        folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"{idx:05d}.jpg"
-        path.write_bytes(jpeg)
-        with self._connect() as db:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(jpeg)
+        except OSError as exc:  # ENOSPC, EROFS, EIO: no half-written picture is left behind
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
+            self._write_failed(f"trial {trial_id}'s keyframes are not written to {folder}: {exc.strerror or exc}", exc)
+        with self._write() as db:
             db.execute(
                 "INSERT OR REPLACE INTO keyframes (trial_id, idx, path, time_s, boxes) VALUES (?, ?, ?, ?, ?)",
                 (trial_id, idx, str(path.relative_to(self.data_dir)), time_s, json.dumps(boxes)),

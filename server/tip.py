@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from perception.overlay import draw_detections
-from server.store import Store
+from server.store import StorageError, Store
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,7 @@ class TipPublisher:
         self._idle_boxes: list[list[Any]] = []
         self._busy = False
         self._closed = False
+        self._storage_error: str | None = None
         self._thread = threading.Thread(target=self._run, name="tip-publisher", daemon=True)
         self._thread.start()
 
@@ -146,6 +147,10 @@ class TipPublisher:
                 for k in keyframes:  # training data: the plain image, no boxes drawn
                     jpeg = encode_tip_jpeg(k.image, [], quality=90)
                     self.store.add_keyframe(k.trial_id, k.index, jpeg, k.time_s, k.detections)
+            except StorageError as exc:  # the disk full: said once (the page shows it), not at every keyframe
+                if str(exc) != self._storage_error:
+                    log.error("%s", exc)
+                self._storage_error = str(exc)
             except Exception:  # a viewer-side failure must never stop the stream for good
                 log.exception("publishing a tip frame failed")
             finally:

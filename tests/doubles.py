@@ -2,13 +2,19 @@
 
 One berry (a sphere) in an empty world. The arm integrates joint motions and tip twists in the fake
 clock's time; the cameras and detectors project the sphere exactly. Fast and deterministic, so the
-pipeline's state machine can be tested without pybullet. Never used by the package itself.
+pipeline's state machine can be tested without pybullet. Also a full disk, for the trial store. Never used by the
+package itself.
 """
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import sqlite3
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -347,3 +353,41 @@ class FakeXArmAPI:
             else:
                 self.reported_moving = False
             self.clock.t += h
+
+
+class _FullDatabase(sqlite3.Connection):
+    """A connection to a database on a full disk: writes fail as SQLite fails them there (SQLITE_FULL)."""
+
+    def execute(self, sql: str, *args: Any) -> sqlite3.Cursor:  # type: ignore[override]
+        if sql.lstrip().split(None, 1)[0].upper() in ("INSERT", "UPDATE", "DELETE"):
+            raise sqlite3.OperationalError("database or disk is full")
+        return super().execute(sql, *args)
+
+
+@dataclass
+class FullDisk:
+    """The disk under ``folder`` full while ``full``: SQLite's writes there fail with SQLITE_FULL and writing a file
+    there fails with ENOSPC, as on a real full disk; reads go on. Set ``full`` False to free space."""
+
+    monkeypatch: Any
+    folder: Path
+    full: bool = True
+
+    def __post_init__(self) -> None:
+        connect, write_bytes = sqlite3.connect, Path.write_bytes
+
+        def full_connect(database: Any, *args: Any, **kwargs: Any) -> sqlite3.Connection:
+            if self.full and self._under(Path(database)):
+                kwargs["factory"] = _FullDatabase
+            return connect(database, *args, **kwargs)
+
+        def full_write_bytes(path: Path, data: Any) -> int:
+            if self.full and self._under(path):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+            return write_bytes(path, data)
+
+        self.monkeypatch.setattr(sqlite3, "connect", full_connect)
+        self.monkeypatch.setattr(Path, "write_bytes", full_write_bytes)
+
+    def _under(self, path: Path) -> bool:
+        return path.resolve().is_relative_to(self.folder.resolve())

@@ -641,3 +641,35 @@ def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> 
         run = wait_calibration_progress(c, poses=31, timeout_s=60)
         assert run["status"] == "failed" and run["detail"].startswith("the robot failed: the simulator process")
         assert wait_not_busy(c)["robot_error"] == run["detail"]
+
+
+@pytest.mark.slow
+def test_a_full_disk_is_said_and_the_robot_goes_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The data directory's disk full in the middle of a trial: the trial still ends and the arm comes back, the
+    page's red bar says why nothing is recorded, an action that must be recorded (a new trial, a tag) answers 507
+    with the reason, and once there is room the trial's outcome is written and the bar goes."""
+    from tests.doubles import FullDisk
+
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        c.post("/api/scan").raise_for_status()
+        plan = c.post("/api/targets/next").json()["plan"]
+        trial_id = c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"]
+        disk = FullDisk(monkeypatch, tmp_path)  # while it runs
+        state = wait_not_busy(c, timeout_s=120)
+        assert state["trial_id"] is None and state["state"] == "select"  # ended, and the arm backed out
+        assert "database or disk is full" in state["store_error"]
+        assert c.get(f"/api/trials/{trial_id}").json()["status"] == "running"  # not written yet
+        tag = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion"})
+        assert tag.status_code == 507 and "not written yet" in tag.json()["detail"]
+        nxt = c.post("/api/targets/next")  # planning goes on: its record is not what it waits on
+        assert nxt.status_code == 201
+        refused = c.post(f"/api/plans/{nxt.json()['plan']['id']}/approve")  # a trial nobody could review later
+        assert refused.status_code == 507 and "free space on its disk" in refused.json()["detail"]
+        assert c.get("/api/state").json()["state"] == "await_approval"  # the plan still waits
+        disk.full = False
+        assert c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion"}).status_code == 200
+        written = c.get(f"/api/trials/{trial_id}").json()
+        assert written["status"] != "running" and written["outcome"] == "failed"
+        assert c.get("/api/state").json()["store_error"] is None
+        assert c.post(f"/api/plans/{nxt.json()['plan']['id']}/approve").status_code == 202

@@ -1,11 +1,15 @@
-"""The trial store on its own: a store made by an older schema opens and gains the newer columns, nothing lost."""
+"""The trial store on its own: a store made by an older schema opens and gains the newer columns, nothing lost; a
+full disk refuses writes with the reason, nothing lost either."""
 
 from __future__ import annotations
 
 import sqlite3
 from pathlib import Path
 
-from server.store import Store
+import pytest
+
+from server.store import StorageError, Store
+from tests.doubles import FullDisk
 
 
 def test_a_store_made_before_the_calibration_column_keeps_its_trials_and_gains_it(tmp_path: Path) -> None:
@@ -91,3 +95,26 @@ def test_trials_left_running_by_a_console_that_stopped_are_ended_as_aborted_at_t
     assert store.end_unfinished_trials("again") == []
     another = store.start_trial(run, "b3", "p3", "base")
     assert Store(tmp_path).trial(another)["status"] == "running"  # opening the store alone changes nothing
+
+
+def test_a_full_disk_refuses_each_write_with_the_reason_and_loses_nothing_written_before(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = Store(tmp_path)
+    run = store.new_run("sim", "base", 1)
+    trial = store.start_trial(run, "b1", "p1", "base")
+    store.add_keyframe(trial, 0, b"\xff\xd8 a picture", 0.5, [])
+    disk = FullDisk(monkeypatch, tmp_path)
+    with pytest.raises(StorageError, match="took no write: database or disk is full"):
+        store.finish_trial(trial, "succeeded", 3.0, 0.004, "grasped", None)
+    assert store.write_error is not None and "database or disk is full" in store.write_error
+    with pytest.raises(StorageError, match=f"trial {trial}'s keyframes are not written .*: No space left on device"):
+        store.add_keyframe(trial, 1, b"\xff\xd8 another", 1.0, [])
+    assert not (tmp_path / "keyframes" / str(trial) / "00001.jpg").exists()  # no half-written picture
+    assert store.trial(trial)["status"] == "running"  # reads go on, and what was written is there
+    assert [k["idx"] for k in store.keyframes(trial)] == [0]
+    with pytest.raises(StorageError, match="database or disk is full"):
+        Store(tmp_path).new_run("sim", "base", 1)  # a console started on the full disk is told why
+    disk.full = False  # space freed: writes go through again, and the error is over
+    store.finish_trial(trial, "succeeded", 3.0, 0.004, "grasped", None)
+    assert store.write_error is None and store.trial(trial)["status"] == "succeeded"
