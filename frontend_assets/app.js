@@ -4,7 +4,7 @@ const wsScheme = location.protocol === "https:" ? "wss" : "ws";
 $("scene").src = `/viser/?websocket=${encodeURIComponent(`${wsScheme}://${location.host}/viser/ws`)}`;
 $("tip").src = "/api/tip.mjpg";
 let CAUSES = [];
-let current = { plan: null, berries: [], trials: [], tagging: null, keyframes: [] };
+let current = { plan: null, berries: [], trials: [], review: [], tagging: null, keyframes: [] };
 
 async function api(method, path, body) {
   const r = await fetch(path, {
@@ -68,16 +68,30 @@ function revealInPanel(el) {
   if (r.top < a.top || r.bottom > a.bottom) aside.scrollTop += r.top - a.top - 8;
 }
 
-// Failed (or stopped) trials whose cause only the robot has given: what someone labelling failures goes through.
-const toReview = (trials) => trials.filter((t) => ["failed", "aborted"].includes(t.status) && !(t.failure && t.failure.source === "operator"));
+// The table holds the newest trials only: a season's data directory holds thousands, and the page reads them after
+// every trial; the CSV has every one. The failures to review (failed or stopped trials no operator has given a
+// verdict on yet, what someone labelling failures goes through) come as the newest 100 of them, however old, with
+// their count; each saved tag reads them again.
+const TRIALS_SHOWN = 100;
+async function loadPage(query) {  // a page of trials, and how many match in all (X-Total-Count)
+  const r = await fetch(`/api/trials?limit=${TRIALS_SHOWN}${query}`);
+  if (!r.ok) throw new Error(`trials: ${r.status}`);
+  const trials = await r.json();
+  return [trials, Number(r.headers.get("X-Total-Count") || trials.length)];
+}
+async function loadTrials() {
+  const [[latest, total], [review, toReview]] = await Promise.all([loadPage(""), loadPage("&review=true")]);
+  return { latest, total, review, toReview };
+}
 
-function renderTrials(trials) {
-  current.trials = trials;
-  const n = toReview(trials).length;
+function renderTrials({ latest, total, review, toReview }) {
+  current.trials = latest; current.review = review;
+  const n = toReview;
   $("to-review").textContent = n ? `${n} failure${n === 1 ? "" : "s"} to review` : "";
+  $("trials-older").textContent = total > latest.length ? `The newest ${latest.length} of ${total} trials; the CSV has every one.` : "";
   const tb = $("trials").querySelector("tbody");
   tb.innerHTML = "";
-  for (const t of trials.slice().reverse()) {
+  for (const t of latest.slice().reverse()) {
     const tr = document.createElement("tr");
     tr.dataset.trial = t.id;
     // The operator's verdict decides the outcome; where it overrules the robot's judgement, the cell says so.
@@ -94,7 +108,7 @@ function renderTrials(trials) {
 }
 
 function openTag(id) {
-  const t = current.trials.find((x) => x.id === id);
+  const t = current.trials.find((x) => x.id === id) || current.review.find((x) => x.id === id);
   current.tagging = id;
   $("tag-trial").textContent = `#${id}`;
   // The operator's own verdict where there is one (its cause, or none: it did not fail), else the robot's cause.
@@ -147,7 +161,7 @@ function renderSummary(s) {
 
 async function refresh() {
   const [state, berries, trials, summary] = await Promise.all([
-    api("GET", "/api/state"), api("GET", "/api/berries"), api("GET", "/api/trials"), api("GET", "/api/summary"),
+    api("GET", "/api/state"), api("GET", "/api/berries"), loadTrials(), api("GET", "/api/summary"),
   ]);
   showState(state); renderBerries(berries); renderTrials(trials); renderSummary(summary);
   renderPlan(state.current_plan);
@@ -330,10 +344,10 @@ async function saveTag(next) {
   const id = current.tagging;
   await api("PUT", `/api/trials/${id}/failure`, { cause: $("tag-cause").value || null, note: $("tag-note").value });
   flash(`trial ${id} tagged`);
-  const trials = await api("GET", "/api/trials");
+  const trials = await loadTrials();
   renderTrials(trials);
   if (next) {
-    const queue = toReview(trials).filter((t) => t.id !== id).sort((a, b) => b.id - a.id);
+    const queue = trials.review.filter((t) => t.id !== id).sort((a, b) => b.id - a.id);
     const following = queue.find((t) => t.id < id) || queue[0];
     if (following) { openTag(following.id); return; }
     flash(`trial ${id} tagged; no other failure to review`);

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Iterator
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 
@@ -186,9 +186,24 @@ def undo_calibration(request: Request) -> dict[str, Any]:
     return service(request).undo_calibration()
 
 
-@router.get("/trials", summary="Every trial, newest last")
-def get_trials(request: Request) -> list[dict[str, Any]]:
-    return service(request).trials()
+@router.get(
+    "/trials",
+    summary="Trials, newest last: every one, or a page of them",
+    description="Without parameters every trial. `limit`: only the newest N (of those under `before`, a trial id, "
+    "to page back through older ones). `review=true`: only the failures to review (failed or aborted by the robot's "
+    "judgement, with no operator's verdict yet). The header `X-Total-Count` gives how many there are in all (every "
+    "trial, or every failure to review), however many `limit` and `before` leave.",
+)
+def get_trials(
+    request: Request,
+    response: Response,
+    limit: Annotated[int | None, Query(ge=1, le=100_000)] = None,
+    before: Annotated[int | None, Query(ge=1)] = None,
+    review: bool = False,
+) -> list[dict[str, Any]]:
+    svc = service(request)
+    response.headers["X-Total-Count"] = str(svc.store.count_trials(to_review=review))
+    return svc.trials(limit=limit, before=before, to_review=review)
 
 
 @router.get("/trials.csv", summary="Every trial as CSV", response_class=PlainTextResponse)

@@ -326,8 +326,11 @@ class ConsoleService:
             raise NotFoundError(f"no plan {plan_id!r}")
         return plan.as_dict()
 
-    def trials(self) -> list[dict[str, Any]]:
-        return self.store.trials()
+    def trials(
+        self, limit: int | None = None, before: int | None = None, to_review: bool = False
+    ) -> list[dict[str, Any]]:
+        """Trials, oldest first (``Store.trials``: all, the newest ``limit`` under ``before``, or those to review)."""
+        return self.store.trials(limit=limit, before=before, to_review=to_review)
 
     def trial(self, trial_id: int) -> dict[str, Any]:
         try:
@@ -701,10 +704,7 @@ class ConsoleService:
         updated = self.store.tag_failure(trial_id, cause, note)
         self._emit("trial", updated)
         berry = updated["berry_id"]
-        latest = max(
-            (t["id"] for t in self.store.trials() if t["run_id"] == self.run_id and t["berry_id"] == berry),
-            default=None,
-        )
+        latest = self.store.latest_trial(self.run_id, berry)
         if latest == trial_id and self.berry_states.get(berry) in ("reached", "failed"):  # the sphere follows it
             self.berry_states[berry] = "reached" if updated["outcome"] == "succeeded" else "failed"
             self._emit("berries", {"berries": self.berries()})

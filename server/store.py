@@ -52,9 +52,16 @@ CREATE TABLE IF NOT EXISTS keyframes (
     trial_id INTEGER NOT NULL REFERENCES trials(id), idx INTEGER NOT NULL, path TEXT NOT NULL,
     time_s REAL NOT NULL, boxes TEXT NOT NULL, PRIMARY KEY (trial_id, idx)
 );
+CREATE INDEX IF NOT EXISTS failure_tags_by_trial ON failure_tags (trial_id);
+CREATE INDEX IF NOT EXISTS trials_by_berry ON trials (run_id, berry_id);
 """
 
 FINISHED = ("succeeded", "failed", "aborted")
+TO_REVIEW = (
+    "status IN ('failed', 'aborted') AND NOT EXISTS "
+    "(SELECT 1 FROM failure_tags f WHERE f.trial_id = trials.id AND f.source = 'operator')"
+)
+"""The trials an operator has yet to look at: failed or aborted by the robot's judgement, with no verdict of theirs."""
 NO_FAILURE = ""
 """The cause stored for an operator's "it did not fail"; it reads back as None."""
 ADDED_COLUMNS = {"trials": {"base_calibration": "TEXT"}}
@@ -273,9 +280,39 @@ class Store:
                 raise TrialNotFound(f"no trial {trial_id}")
             return self._trial_row(db, row)
 
-    def trials(self) -> list[dict[str, Any]]:
+    def trials(
+        self, limit: int | None = None, before: int | None = None, to_review: bool = False
+    ) -> list[dict[str, Any]]:
+        """Trials, oldest first: every one, or the newest ``limit`` of those with an id under ``before``.
+        ``to_review``: only the trials that ended failed or aborted by the robot's judgement and that no operator
+        has given a verdict on yet (the page's "failures to review")."""
+        where, args = [], []
+        if before is not None:
+            where.append("id < ?")
+            args.append(before)
+        if to_review:
+            where.append(TO_REVIEW)
+        sql = "SELECT * FROM trials" + (f" WHERE {' AND '.join(where)}" if where else "")
+        if limit is not None:  # the newest of them, given back oldest first as without a limit
+            sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT ?) ORDER BY id"
+            args.append(limit)
+        else:
+            sql += " ORDER BY id"
         with self._connect() as db:
-            return [self._trial_row(db, r) for r in db.execute("SELECT * FROM trials ORDER BY id").fetchall()]
+            return [self._trial_row(db, r) for r in db.execute(sql, args).fetchall()]
+
+    def count_trials(self, to_review: bool = False) -> int:
+        """How many trials the store holds (``to_review``: how many of them are failures to review)."""
+        with self._connect() as db:
+            return int(
+                db.execute(f"SELECT COUNT(*) FROM trials{' WHERE ' + TO_REVIEW if to_review else ''}").fetchone()[0]
+            )
+
+    def latest_trial(self, run_id: int, berry_id: str) -> int | None:
+        """The id of the newest trial on this berry in this run, or None."""
+        with self._connect() as db:
+            row = db.execute("SELECT MAX(id) FROM trials WHERE run_id=? AND berry_id=?", (run_id, berry_id)).fetchone()
+        return None if row[0] is None else int(row[0])
 
     def berries(self, run_id: int) -> list[dict[str, Any]]:
         with self._connect() as db:
@@ -321,19 +358,24 @@ class Store:
         failure causes, by each trial's ``outcome`` (the operator's verdict where there is one) and current tag.
         A trial the operator counts a success although the robot did not reach the berry adds no time."""
         rows: dict[str, dict[str, Any]] = {}
-        for t in self.trials():
-            if t["status"] == "running":
-                continue
+        with self._connect() as db:  # each finished trial with its current (newest) tag, in one query
+            finished = db.execute(
+                "SELECT t.scene, t.status, t.time_to_reach_s, f.cause, f.source FROM trials t LEFT JOIN failure_tags f "
+                "ON f.id = (SELECT MAX(id) FROM failure_tags WHERE trial_id = t.id) WHERE t.status != 'running' "
+                "ORDER BY t.id"
+            ).fetchall()
+        for t in finished:
+            current = None if t["source"] is None else {"cause": t["cause"] or None, "source": t["source"]}
             r = rows.setdefault(
                 t["scene"], {"scenario": t["scene"], "trials": 0, "succeeded": 0, "times": [], "failures": {}}
             )
             r["trials"] += 1
-            if t["outcome"] == "succeeded":  # the operator's verdict where there is one
+            if outcome(t["status"], current) == "succeeded":  # the operator's verdict where there is one
                 r["succeeded"] += 1
                 if t["time_to_reach_s"] is not None:
                     r["times"].append(t["time_to_reach_s"])
-            elif t["failure"] is not None:
-                c = t["failure"]["cause"]
+            elif current is not None and current["cause"] is not None:
+                c = current["cause"]
                 r["failures"][c] = r["failures"].get(c, 0) + 1
         out = []
         for r in rows.values():

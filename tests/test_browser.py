@@ -80,14 +80,17 @@ def open_page(browser: Any, errors: list[str]) -> Any:
 @pytest.mark.slow
 def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
-    # Two failed trials of an earlier run in the store, for the review queue (trials 1 and 2; this run's is 3).
+    # An earlier run in the store: two failed trials for the review queue (trials 1 and 2), then 100 that succeeded,
+    # so that the two are older than the newest 100 the table shows (this run's trial is 103).
     from server.store import Store
 
     store = Store(tmp_path)
     run_id = store.new_run("sim", "base", 1)
     for berry, cause in (("b7", "occlusion"), ("b9", "collision")):
         store.finish_trial(store.start_trial(run_id, berry, "p1", "base"), "failed", None, None, "earlier", cause)
-    earlier = 2
+    for i in range(100):
+        store.finish_trial(store.start_trial(run_id, f"b{i}", "p1", "base"), "succeeded", 3.0, 0.004, "earlier", None)
+    earlier = 102
     with chromium() as (browser, errors):
         with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
             page = open_page(browser, errors)
@@ -143,6 +146,10 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 "the trial to finish",
             )  # fmt: skip
             page.wait_for_selector(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]', timeout=20_000)
+            rows = page.locator("#trials tbody tr")
+            assert rows.count() == 100 and rows.first.get_attribute("data-trial") == str(done["id"])  # newest first
+            older = page.get_by_test_id("trials-older").inner_text()
+            assert older == f"The newest 100 of {done['id']} trials; the CSV has every one."
             # Tag a failure from the page.
             page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
             none = page.get_by_test_id("tag-cause").locator("option").first  # the operator may say it did not fail
@@ -175,7 +182,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert none.get_attribute("value") == "" and none.inner_text() == "none: it did not fail"
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
-            # Save, next: the tag is stored and the next failure no one has reviewed opens, down the table.
+            # Save, next: the tag is stored and the next failure no one has reviewed opens, older first, though they
+            # are past the table's newest 100.
             title = page.locator("#tag-trial")
             for following in (2, 1):
                 page.get_by_test_id("tag-next").click()
@@ -191,7 +199,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.get_by_test_id("tag-form").wait_for(state="hidden", timeout=10_000)  # saved and closed
             assert "no other failure to review" in page.locator("#status").inner_text()
             assert page.get_by_test_id("to-review").inner_text() == ""
-            tags = [(t["id"], t["failure"]["cause"], t["failure"]["source"]) for t in api.get("/api/trials").json()]
+            trials = api.get("/api/trials").json()
+            tags = [(t["id"], t["failure"]["cause"], t["failure"]["source"]) for t in trials if t["failure"]]
             assert tags[:2] == [(1, "occlusion", "operator"), (2, "collision", "operator")]  # confirmed as given
             verdict = page.locator(f'#trials tr[data-trial="{done["id"]}"] td').nth(2)
             if done["status"] == "succeeded":  # the operator's tag overrules the robot's success, and the row says so

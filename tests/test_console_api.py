@@ -87,6 +87,10 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert unknown.status_code == 404 and "known berries" in unknown.json()["detail"]
         assert c.get("/api/plans/p999").status_code == 404
         assert c.get("/api/trials/999").status_code == 404
+        assert c.get("/api/trials", params={"limit": 0}).status_code == 422
+        assert c.get("/api/trials", params={"limit": "many"}).status_code == 422
+        none = c.get("/api/trials", params={"limit": 5, "review": True})
+        assert none.json() == [] and none.headers["X-Total-Count"] == "0"
         # Plan until one is reachable, approve it, watch it finish.
         plan = None
         for b in sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"]):
@@ -160,6 +164,8 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert t["failure"]["cause"] == "obstruction_in_gripper"
         assert [h["source"] for h in t["failure_history"]][-1] == "operator"
         assert c.get("/api/trials").json()[0]["id"] == trial_id
+        page = c.get("/api/trials", params={"limit": 1})  # the newest, and how many the store holds
+        assert [t["id"] for t in page.json()] == [trial_id] and page.headers["X-Total-Count"] == "1"
 
 
 @pytest.mark.slow

@@ -118,3 +118,35 @@ def test_a_full_disk_refuses_each_write_with_the_reason_and_loses_nothing_writte
     disk.full = False  # space freed: writes go through again, and the error is over
     store.finish_trial(trial, "succeeded", 3.0, 0.004, "grasped", None)
     assert store.write_error is None and store.trial(trial)["status"] == "succeeded"
+
+
+def test_trials_come_whole_by_pages_or_the_failures_to_review(tmp_path: Path) -> None:
+    store = Store(tmp_path)
+    run = store.new_run("sim", "base", 1)
+    ids = []
+    for i in range(1203):  # more than one chunk of SQLite parameters
+        t = store.start_trial(run, f"b{i % 7}", f"p{i}", "base")
+        if i < 1200:
+            store.finish_trial(
+                t, "failed" if i % 3 == 0 else "succeeded", 2.0, 0.004, "d", "occlusion" if i % 3 == 0 else None
+            )
+        ids.append(t)
+    store.add_keyframe(ids[5], 0, b"\xff\xd8", 0.0, [])
+    store.add_keyframe(ids[5], 1, b"\xff\xd8", 0.2, [])
+    every = store.trials()
+    assert [t["id"] for t in every] == ids and store.count_trials() == 1203
+    assert every[5]["keyframes"] == 2 and every[6]["keyframes"] == 0
+    assert every[0]["failure"] == {"cause": "occlusion", "note": "d", "source": "auto"} and every[1]["failure"] is None
+    assert every[5] == store.trial(ids[5])  # one at a time reads the same
+    assert [t["id"] for t in store.trials(limit=10)] == ids[-10:]  # the newest, oldest first
+    assert [t["id"] for t in store.trials(limit=10, before=ids[-10])] == ids[-20:-10]  # the page before
+    review = store.trials(to_review=True)
+    assert [t["id"] for t in review] == [ids[i] for i in range(0, 1200, 3)]  # the running ones are not
+    store.tag_failure(ids[0], "collision", "")  # a verdict either way takes a trial off the list
+    store.tag_failure(ids[3], None, "it held the berry")
+    store.tag_failure(ids[1], "occlusion", "")  # the robot's success the operator calls a failure: reviewed
+    left = [t["id"] for t in store.trials(to_review=True)]
+    assert left == [ids[i] for i in range(6, 1200, 3)]
+    assert [t["id"] for t in store.trials(to_review=True, limit=2)] == left[-2:]
+    assert store.latest_trial(run, "b0") == max(i for n, i in enumerate(ids) if n % 7 == 0)
+    assert store.latest_trial(run, "b99") is None
