@@ -226,8 +226,11 @@ function showState(s) {
   $("calibrate").disabled = s.busy;
   $("undo-calibration").disabled = s.busy;
   current.busy = s.busy; updateNext();
-  if (current.robotError !== s.robot_error || current.storeError !== s.store_error) {
-    current.robotError = s.robot_error; current.storeError = s.store_error; showConnection();
+  // Space for the trial records running out is said before it runs out: trials cannot start once it has.
+  const low = s.disk_free_mb != null && s.disk_free_mb < s.disk_low_mb && !s.store_error
+    ? `Only ${Math.round(s.disk_free_mb)} MB free for the trial records: free space on the data directory's disk soon.` : null;
+  if (current.robotError !== s.robot_error || current.storeError !== s.store_error || current.diskLow !== low) {
+    current.robotError = s.robot_error; current.storeError = s.store_error; current.diskLow = low; showConnection();
   }
   const bc = s.base_calibration;
   const cal = !bc ? "" : ` · base camera calibrated` + (bc.rms_m == null ? "" : ` (residual ${(bc.rms_m * 1000).toFixed(1)} mm)`);
@@ -377,13 +380,14 @@ const STALE_S = 3;
 let lastAnswer = Date.now();
 function showConnection() {
   const age = (Date.now() - lastAnswer) / 1000, stale = age > STALE_S;
-  // The server not answering, the robot behind it failed, or the data directory taking no writes (the disk full).
-  $("offline").hidden = !stale && !current.robotError && !current.storeError;
+  // The server not answering, the robot behind it failed, or the data directory taking no writes (the disk full) or
+  // nearly full.
+  $("offline").hidden = !stale && !current.robotError && !current.storeError && !current.diskLow;
   document.body.classList.toggle("stale", stale);
   if (stale) $("offline").textContent = `No answer from the robot for ${age.toFixed(0)} s: this page may be out of date and STOP may not reach it. Retrying…`;
   else {
     const store = current.storeError ? `Trials are not being recorded: ${current.storeError}. Free space on its disk.` : "";
-    $("offline").textContent = [current.robotError ? `${sentence(current.robotError)}.` : "", store].filter(Boolean).join(" ");
+    $("offline").textContent = [current.robotError ? `${sentence(current.robotError)}.` : "", store, current.diskLow].filter(Boolean).join(" ");
   }
 }
 

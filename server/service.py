@@ -69,6 +69,11 @@ FINISHING_S = 2.0
 """How long a request waits for a worker (a trial the console leaves in place, a calibration) whose outcome is already
 out to finish telling its listeners (the 3D view), rather than answer 409 to a client that saw the outcome and went
 on at once."""
+DISK_LOW_MB = 500.0
+"""Below this much free space for the data directory the page warns (``disk_free_mb`` in the state): a trial keeps
+about 0.5 MB of tip keyframes (15 JPEGs in the simulator, 2026-12-24), so this is room for about a thousand more."""
+DISK_CHECK_S = 5.0
+"""How often the state reads the free space again."""
 
 
 class ConflictError(RuntimeError):
@@ -156,6 +161,8 @@ class ConsoleService:
         through again, as a camera's cable reseated or a controller back on its network does; one an action found
         waits for the next scan or trial, since reads that work say nothing of the arm's motion."""
         self._passed_over: set[str] = set()
+        self._disk_checked = -math.inf
+        self._disk_free: float | None = None
         self._unwritten: dict[int, tuple[Any, ...]] = {}
         """Trials whose outcome the disk refused (full), by id, with ``finish_trial``'s arguments: written by the
         next action that writes (``_write_unwritten``), once there is room."""
@@ -284,7 +291,21 @@ class ConsoleService:
             "viewers": self.viewer_count(),
             "robot_error": self.robot_error,
             "store_error": self.store.write_error,
+            "disk_free_mb": self._disk_free_mb(),
+            "disk_low_mb": DISK_LOW_MB,
         }
+
+    def _disk_free_mb(self) -> float | None:
+        """Free space for the trial records (``Store.free_bytes``), read at most every few seconds; None if it cannot
+        be read."""
+        now = time.monotonic()
+        if now - self._disk_checked >= DISK_CHECK_S:
+            self._disk_checked = now
+            try:
+                self._disk_free = self.store.free_bytes() / 1e6
+            except OSError:  # the directory gone, a network share away: the writes will say so
+                self._disk_free = None
+        return self._disk_free
 
     def base_calibration(self) -> dict[str, Any] | None:
         """The base camera's calibration the frames carry (``serve --base-calibration``, the saved one the console

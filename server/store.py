@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import sqlite3
 import statistics
 from collections.abc import Iterator
@@ -300,6 +301,10 @@ class Store:
             sql += " ORDER BY id"
         with self._connect() as db:
             return [self._trial_row(db, r) for r in db.execute(sql, args).fetchall()]
+
+    def free_bytes(self) -> int:
+        """Free space on the data directory's disk, as this process may use it."""
+        return shutil.disk_usage(self.data_dir).free
 
     def count_trials(self, to_review: bool = False) -> int:
         """How many trials the store holds (``to_review``: how many of them are failures to review)."""

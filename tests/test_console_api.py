@@ -656,8 +656,17 @@ def test_a_full_disk_is_said_and_the_robot_goes_on(tmp_path: Path, monkeypatch: 
     with the reason, and once there is room the trial's outcome is written and the bar goes."""
     from tests.doubles import FullDisk
 
+    from server.store import Store
+
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    monkeypatch.setattr("server.service.DISK_CHECK_S", 0.0)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        state = c.get("/api/state").json()  # the free space is told before it runs out
+        assert state["disk_free_mb"] > 0 and state["disk_low_mb"] == 500
+        monkeypatch.setattr(Store, "free_bytes", lambda self: 300_000_000)
+        assert c.get("/api/state").json()["disk_free_mb"] == 300
+        monkeypatch.setattr(Store, "free_bytes", lambda self: Path("/nonexistent").stat())
+        assert c.get("/api/state").json()["disk_free_mb"] is None  # unreadable: the writes will say
         c.post("/api/scan").raise_for_status()
         plan = c.post("/api/targets/next").json()["plan"]
         trial_id = c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"]
