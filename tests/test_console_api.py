@@ -654,9 +654,8 @@ def test_a_full_disk_is_said_and_the_robot_goes_on(tmp_path: Path, monkeypatch: 
     """The data directory's disk full in the middle of a trial: the trial still ends and the arm comes back, the
     page's red bar says why nothing is recorded, an action that must be recorded (a new trial, a tag) answers 507
     with the reason, and once there is room the trial's outcome is written and the bar goes."""
-    from tests.doubles import FullDisk
-
     from server.store import Store
+    from tests.doubles import FullDisk
 
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
     monkeypatch.setattr("server.service.DISK_CHECK_S", 0.0)
