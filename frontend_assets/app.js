@@ -117,6 +117,7 @@ function openTag(id) {
   $("tag-note").value = (verdict && verdict.note) || "";
   $("tag-auto").textContent = `automatic cause: ${t.auto_cause || "none (succeeded)"}` + (t.detail ? ` – ${t.detail}` : "");
   $("tag").hidden = false;
+  $("tag-cause").focus({ preventScroll: false });  // the form's keys work at once
   showKeyframes(id);
 }
 
@@ -343,7 +344,13 @@ $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag-scrub").addEventListener("input", () => showKeyframe(Number($("tag-scrub").value)));
 // Save the tag; with "next", open the next failure to review, going down the table (older trials), then from the top.
+let saving = false;  // a key held down, or pressed twice, saves once
 async function saveTag(next) {
+  if (saving) return;
+  saving = true;
+  try { await saveAndOpen(next); } finally { saving = false; }
+}
+async function saveAndOpen(next) {
   const id = current.tagging;
   await api("PUT", `/api/trials/${id}/failure`, { cause: $("tag-cause").value || null, note: $("tag-note").value });
   flash(`trial ${id} tagged`);
@@ -359,6 +366,23 @@ async function saveTag(next) {
 }
 $("tag").addEventListener("submit", (e) => { e.preventDefault(); saveTag(false); });
 $("tag-next").addEventListener("click", () => saveTag(true));
+// Keys in the tag form, for whoever goes through many failures: 0 "none: it did not fail" and 1-9 the causes in the
+// list's order, the arrow keys left and right step through the kept frames (not while typing the note), Enter is
+// "Save, next" and Shift+Enter "Save tag". Esc cancels (escapeStops).
+$("tag").addEventListener("keydown", (e) => {
+  if (e.key === "Enter" && !e.isComposing && !(e.target instanceof HTMLButtonElement)) {
+    e.preventDefault(); saveTag(!e.shiftKey); return;
+  }
+  if (e.target === $("tag-note") || e.ctrlKey || e.metaKey || e.altKey) return;
+  const options = $("tag-cause").options, k = Number(e.key);
+  if (/^[0-9]$/.test(e.key) && k < options.length) { e.preventDefault(); $("tag-cause").selectedIndex = k; return; }
+  const step = { ArrowLeft: -1, ArrowRight: 1 }[e.key], scrub = $("tag-scrub");
+  if (step && current.keyframes.length > 1 && e.target !== scrub) {  // the slider steps by itself
+    e.preventDefault();
+    scrub.value = String(Math.min(Math.max(Number(scrub.value) + step, 0), current.keyframes.length - 1));
+    showKeyframe(Number(scrub.value));
+  }
+});
 
 function connectEvents() {
   const ws = new WebSocket(`${wsScheme}://${location.host}/api/events`);
@@ -393,7 +417,8 @@ function showConnection() {
 
 (async () => {
   CAUSES = await api("GET", "/api/causes");
-  $("tag-cause").innerHTML = `<option value="">none: it did not fail</option>` + CAUSES.map((c) => `<option value="${c}">${c}</option>`).join("");
+  // Each option shows its key (the tag form's keys: 0 for none, then 1-9).
+  $("tag-cause").innerHTML = `<option value="">0 · none: it did not fail</option>` + CAUSES.map((c, i) => `<option value="${c}">${i < 9 ? `${i + 1} · ` : ""}${c}</option>`).join("");
   await refresh();
   connectEvents();
   setInterval(() => api("GET", "/api/state").then((st) => { lastAnswer = Date.now(); showState(st); }).catch(() => {}), 1000);

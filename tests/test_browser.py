@@ -153,7 +153,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             # Tag a failure from the page.
             page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
             none = page.get_by_test_id("tag-cause").locator("option").first  # the operator may say it did not fail
-            assert none.get_attribute("value") == "" and none.inner_text() == "none: it did not fail"
+            assert none.get_attribute("value") == "" and none.inner_text() == "0 · none: it did not fail"
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
             page.get_by_test_id("tag-note").press("Escape")  # in the form Esc cancels, and stops nothing
@@ -178,15 +178,28 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert info.inner_text().startswith(f"frame 1 of {len(kept)}")
             review = [t for t in api.get("/api/trials").json() if t["status"] in ("failed", "aborted")]
             assert page.get_by_test_id("to-review").inner_text() == f"{len(review)} failures to review"
-            none = page.get_by_test_id("tag-cause").locator("option").first  # the operator may say it did not fail
-            assert none.get_attribute("value") == "" and none.inner_text() == "none: it did not fail"
-            page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
+            # The form's keys, for whoever goes through many failures: the arrows step through the frames (and leave
+            # the cause alone), a digit picks the cause by its place in the list.
+            cause = page.get_by_test_id("tag-cause")
+            cause.focus()
+            before = cause.input_value()
+            page.keyboard.press("ArrowRight")
+            until(lambda: info.inner_text().startswith(f"frame 2 of {len(kept)}"), 10, "the next frame")
+            assert frame.get_attribute("src") == kept[1]["url"] and cause.input_value() == before
+            page.keyboard.press("6")
+            assert cause.input_value() == "obstruction_in_gripper"
+            page.keyboard.press("0")
+            assert cause.input_value() == ""  # none: it did not fail
+            page.keyboard.press("6")
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
             # Save, next: the tag is stored and the next failure no one has reviewed opens, older first, though they
             # are past the table's newest 100.
             title = page.locator("#tag-trial")
             for following in (2, 1):
-                page.get_by_test_id("tag-next").click()
+                if following == 2:  # Enter, even in the note, is "Save, next"
+                    page.get_by_test_id("tag-note").press("Enter")
+                else:
+                    page.get_by_test_id("tag-next").click()
                 until(lambda f=following: title.inner_text() == f"#{f}", 10, f"trial {following} in the tag form")
                 until(lambda: "No tip frames were kept" in info.inner_text(), 10, "the note that it kept no frames")
                 assert page.get_by_test_id("tag-cause").input_value() == ("collision", "occlusion")[2 - following]
