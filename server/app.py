@@ -90,18 +90,22 @@ class Console:
         token = auth.load_or_create_token(settings.data_dir, settings.token)
         calibration, calibration_note = choose_base_calibration(settings, settings.saved_base_calibration)
         settings = replace(settings, base_calibration=calibration)
-        session = RobotSession.create(settings)
         store = Store(settings.data_dir)
+        session = RobotSession.create(settings)
         weights = settings.weights or DEFAULT_WEIGHTS
-        service = ConsoleService(
-            settings,
-            session,
-            store,
-            LearnedDetector(weights),
-            LearnedDetector.for_tip_camera(weights),
-            judge=sim_judge(session),
-            calibration_note=calibration_note,
-        )
+        try:
+            service = ConsoleService(
+                settings,
+                session,
+                store,
+                LearnedDetector(weights),
+                LearnedDetector.for_tip_camera(weights),
+                judge=sim_judge(session),
+                calibration_note=calibration_note,
+            )
+        except BaseException:  # the store full, the weights unreadable: the robot (the simulator's process) is let go
+            session.close()
+            raise
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):
             server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
@@ -275,7 +279,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
             console = await asyncio.to_thread(Console.start, settings)
-        except RobotError as exc:  # a device that does not open: `serve` ends with its message (startup_error)
+        except (RobotError, StorageError) as exc:  # a device that does not open, a full disk: `serve` ends with
+            # its message (startup_error)
             app.state.startup_error = exc
             raise
         app.state.console = console

@@ -687,3 +687,26 @@ def test_a_full_disk_is_said_and_the_robot_goes_on(tmp_path: Path, monkeypatch: 
         assert written["status"] != "running" and written["outcome"] == "failed"
         assert c.get("/api/state").json()["store_error"] is None
         assert c.post(f"/api/plans/{nxt.json()['plan']['id']}/approve").status_code == 202
+
+
+def test_a_console_started_on_a_full_disk_says_why_and_lets_the_robot_go(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import asyncio
+
+    from server.app import create_app
+    from server.store import StorageError
+    from tests.doubles import FullDisk
+
+    (tmp_path / "token").write_text(TOKEN)
+    FullDisk(monkeypatch, tmp_path)
+    app = create_app(Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN))
+
+    async def start() -> None:
+        async with app.router.lifespan_context(app):
+            pass
+
+    with pytest.raises(StorageError, match="database or disk is full"):
+        asyncio.run(start())
+    assert isinstance(app.state.startup_error, StorageError)  # `serve` ends with its words
+    assert wait_for(lambda: not sim_children(), timeout_s=10)  # the simulator's process did not outlive it
