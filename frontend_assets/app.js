@@ -2,7 +2,12 @@
 const $ = (id) => document.getElementById(id);
 const wsScheme = location.protocol === "https:" ? "wss" : "ws";
 $("scene").src = `/viser/?websocket=${encodeURIComponent(`${wsScheme}://${location.host}/viser/ws`)}`;
-$("tip").src = "/api/tip.mjpg";
+// The live tip view is one long MJPEG response: when the connection breaks (the tunnel's wifi, a server restart) the
+// <img> keeps its last frame for ever and looks live. It starts again on an error and whenever the page's event
+// stream reconnects (reconnectViews), which is how the page learns that the connection broke.
+const startTipStream = () => { $("tip").src = `/api/tip.mjpg?since=${Date.now()}`; };
+$("tip").addEventListener("error", () => setTimeout(startTipStream, 1000));
+startTipStream();
 let CAUSES = [];
 let current = { plan: null, berries: [], trials: [], review: [], tagging: null, keyframes: [] };
 
@@ -384,8 +389,17 @@ $("tag").addEventListener("keydown", (e) => {
   }
 });
 
+// After a break in the connection the two live views need a new start: the tip view's MJPEG response is gone, and
+// the 3D view's client (viser's) only retries while its own frame has the keyboard's focus, which on this page it
+// seldom has, so it would stay "Inactive"; the 3D view opens again on the overview.
+function reconnectViews() {
+  startTipStream();
+  try { $("scene").contentWindow.location.reload(); } catch { $("scene").src = $("scene").src; }
+}
+let eventsOpened = false;
 function connectEvents() {
   const ws = new WebSocket(`${wsScheme}://${location.host}/api/events`);
+  ws.onopen = () => { if (eventsOpened) reconnectViews(); eventsOpened = true; };  // back after a break
   ws.onmessage = (m) => {
     const ev = JSON.parse(m.data);
     if (ev.kind === "state") { $("state").textContent = ev.data.state; if (!AFTER_TRIAL.includes(ev.data.state)) $("retreat").disabled = true; }

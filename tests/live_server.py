@@ -13,9 +13,9 @@ from server.settings import Settings
 
 
 @contextmanager
-def live_server(settings: Settings, timeout_s: float = 60.0) -> Iterator[str]:
-    """Serve the console on a free port; yields its base URL, shuts it down afterwards."""
-    server = serve(replace(settings, host="127.0.0.1", port=0), ws="websockets-sansio")
+def live_server(settings: Settings, timeout_s: float = 60.0, port: int = 0) -> Iterator[str]:
+    """Serve the console on ``port`` (0: a free one); yields its base URL, shuts it down afterwards."""
+    server = serve(replace(settings, host="127.0.0.1", port=port), ws="websockets-sansio")
     thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
     thread.start()
     t0 = time.monotonic()

@@ -1,6 +1,6 @@
 """The operator flow in headless Chromium: load the page, wait for the 3D scene, click a berry sphere in the
 canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag, and see the
-page at a phone's width.
+page at a phone's width. Also: the live views come back after the connection breaks.
 
 Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane),
 console-tag.png (the tag form with the trial's tip frames) and console-phone.png.
@@ -415,3 +415,48 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         assert again.status_code == 409 and "the last run is undone" in again.json()["detail"]
         assert native == [], native
         page.close()
+
+
+TIP_SIGNATURE = """() => { const i = document.getElementById("tip"); if (!i.naturalWidth) return null;
+  const c = document.createElement("canvas"); c.width = 32; c.height = 24; const g = c.getContext("2d");
+  g.drawImage(i, 0, 0, 32, 24); const d = g.getImageData(0, 0, 32, 24).data; let h = 0;
+  for (let k = 0; k < d.length; k += 3) h = (h * 31 + d[k]) >>> 0; return h; }"""
+"""A hash of the tip view's picture as the page shows it now (the camera's noise changes it from frame to frame)."""
+
+
+def tip_view_moves(page: Any) -> bool:
+    seen = set()
+    for _ in range(6):
+        seen.add(page.evaluate(TIP_SIGNATURE))
+        time.sleep(0.3)
+    return len(seen - {None}) > 1
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) -> None:
+    """A server restart, or the tunnel's wifi dropping the connection, ended the tip view's MJPEG response, and the
+    <img> kept its last frame as if it were live; viser's 3D client retries only while its frame has the keyboard's
+    focus, so it stayed "Inactive". Both come back once the page's event stream connects again."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    settings = Settings(seed=1, realtime=True, data_dir=tmp_path, token=TOKEN)
+
+    def viewers(url: str) -> int:
+        return int(httpx.get(f"{url}/api/state", headers=AUTH, timeout=10).json()["viewers"])
+
+    with chromium() as (browser, errors):
+        page = open_page(browser, errors)
+        with live_server(settings, port=port) as url:
+            page.goto(f"{url}/?token={TOKEN}")
+            until(lambda: viewers(url) >= 1, 60, "the 3D client to connect")
+            until(lambda: tip_view_moves(page), 30, "the live tip view")
+        time.sleep(2.0)  # the server is gone: the page says so
+        until(lambda: page.get_by_test_id("offline").is_visible(), 10, "the page to say it has no answer")
+        with live_server(settings, port=port) as url:
+            until(lambda: viewers(url) >= 1, 60, "the 3D client to connect again")
+            until(lambda: tip_view_moves(page), 30, "the tip view to move again")
+            until(lambda: page.get_by_test_id("offline").is_hidden(), 10, "the red bar to go")
