@@ -165,11 +165,23 @@ function renderSummary(s) {
   svg.setAttribute("height", String(Math.max(30, entries.length * 16 + 10)));
 }
 
+// The summary counts every run's trials, or one console run's (each start of the console is a run: its scene, seed
+// and detector), as chosen above it.
+const loadSummary = () => api("GET", `/api/summary${$("summary-run").value ? `?run=${$("summary-run").value}` : ""}`);
+function renderRuns(runs, thisRun) {
+  const select = $("summary-run"), chosen = select.value;
+  select.innerHTML = `<option value="">every run</option>` + runs.slice().reverse().map((r) =>
+    `<option value="${r.id}">run ${r.id}${r.id === thisRun ? " (this one)" : ""}: ${r.started_at.slice(0, 16).replace("T", " ")}, ` +
+    `${r.scene} seed ${r.seed}${r.detector ? `, ${r.detector}` : ""}, ${r.trials} trial${r.trials === 1 ? "" : "s"}</option>`).join("");
+  select.value = runs.some((r) => String(r.id) === chosen) ? chosen : "";
+}
+$("summary-run").addEventListener("change", () => loadSummary().then(renderSummary).catch(() => {}));
+
 async function refresh() {
-  const [state, berries, trials, summary] = await Promise.all([
-    api("GET", "/api/state"), api("GET", "/api/berries"), loadTrials(), api("GET", "/api/summary"),
+  const [state, berries, trials, summary, runs] = await Promise.all([
+    api("GET", "/api/state"), api("GET", "/api/berries"), loadTrials(), loadSummary(), api("GET", "/api/runs"),
   ]);
-  showState(state); renderBerries(berries); renderTrials(trials); renderSummary(summary);
+  showState(state); renderBerries(berries); renderTrials(trials); renderSummary(summary); renderRuns(runs, state.run_id);
   renderPlan(state.current_plan);
 }
 const AFTER_TRIAL = ["done", "failed"];

@@ -245,9 +245,22 @@ def get_causes() -> list[str]:
     return list(CAUSES)
 
 
-@router.get("/summary", summary="Table I of the paper for the trials in the store, with failure causes")
-def get_summary(request: Request) -> dict[str, Any]:
-    return service(request).summary()
+@router.get(
+    "/summary",
+    summary="Table I of the paper for the trials in the store, with failure causes",
+    description="`run`: of one console run's trials only (`GET /api/runs`; 404 for a run the store does not hold).",
+)
+def get_summary(request: Request, run: Annotated[int | None, Query(ge=1)] = None) -> dict[str, Any]:
+    return service(request).summary(run)
+
+
+@router.get(
+    "/runs",
+    summary="Every console start, oldest first: id, start time, backend, scene, seed, the detector's weights file, "
+    "trials; the last is this console's (`run_id` in GET /api/state)",
+)
+def get_runs(request: Request) -> list[dict[str, Any]]:
+    return service(request).runs()
 
 
 @router.post("/view/focus", summary="Point the 3D view at a berry")

@@ -141,7 +141,7 @@ class ConsoleService:
         orphans = store.end_unfinished_trials("the console stopped during the trial (killed, or the power gone)")
         if orphans:
             log.warning("trials %s were still running when the last console stopped: ended as aborted", orphans)
-        self.run_id = store.new_run(settings.backend, settings.scene, settings.seed)
+        self.run_id = store.new_run(settings.backend, settings.scene, settings.seed, detector.name)
         self.berry_states: dict[str, str] = {}
         self.scan_frames: list[RGBDFrame] = []
         """The latest scan's views (the 3D scene draws their merged point cloud)."""
@@ -395,8 +395,15 @@ class ConsoleService:
             raise NotFoundError(f"keyframe {idx} of trial {trial_id}: {frame['path']} is not a readable JPEG")
         return encode_tip_jpeg(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), frame["boxes"], quality=90)
 
-    def summary(self) -> dict[str, Any]:
-        return self.store.summary()
+    def summary(self, run_id: int | None = None) -> dict[str, Any]:
+        """Table I, of every trial or of one run's (NotFoundError for a run the store does not hold)."""
+        if run_id is not None and run_id not in {r["id"] for r in self.store.runs()}:
+            raise NotFoundError(f"no run {run_id}; GET /api/runs lists them")
+        return self.store.summary(run_id)
+
+    def runs(self) -> list[dict[str, Any]]:
+        """Every console start, this one last (``run_id``)."""
+        return self.store.runs()
 
     def trials_csv(self) -> str:
         buf = io.StringIO()

@@ -65,7 +65,7 @@ TO_REVIEW = (
 """The trials an operator has yet to look at: failed or aborted by the robot's judgement, with no verdict of theirs."""
 NO_FAILURE = ""
 """The cause stored for an operator's "it did not fail"; it reads back as None."""
-ADDED_COLUMNS = {"trials": {"base_calibration": "TEXT"}}
+ADDED_COLUMNS = {"trials": {"base_calibration": "TEXT"}, "runs": {"detector": "TEXT"}}
 """Columns added since the first schema: a store made before gains them when opened (older rows hold NULL)."""
 
 
@@ -135,11 +135,12 @@ class Store:
         raise StorageError(message) from exc
 
     # ------------------------------------------------------------------ writes
-    def new_run(self, backend: str, scene: str, seed: int) -> int:
+    def new_run(self, backend: str, scene: str, seed: int, detector: str | None = None) -> int:
+        """A console's start: its backend, scene, seed and the detector's weights file, for telling runs apart."""
         with self._write() as db:
             cur = db.execute(
-                "INSERT INTO runs (started_at, backend, scene, seed) VALUES (?, ?, ?, ?)",
-                (now_iso(), backend, scene, seed),
+                "INSERT INTO runs (started_at, backend, scene, seed, detector) VALUES (?, ?, ?, ?, ?)",
+                (now_iso(), backend, scene, seed, detector),
             )
             return int(cur.lastrowid or 0)
 
@@ -358,16 +359,28 @@ class Store:
             "boxes": json.loads(r["boxes"]),
         }
 
-    def summary(self) -> dict[str, Any]:
-        """Table I of the paper for the trials in this store: per scene, success rate, time to reach and the
-        failure causes, by each trial's ``outcome`` (the operator's verdict where there is one) and current tag.
-        A trial the operator counts a success although the robot did not reach the berry adds no time."""
+    def runs(self) -> list[dict[str, Any]]:
+        """Every console start, oldest first, with how many trials it ran (a run made before the detector was
+        recorded has it None)."""
+        with self._connect() as db:
+            rows = db.execute(
+                "SELECT r.*, (SELECT COUNT(*) FROM trials t WHERE t.run_id = r.id) AS trials FROM runs r ORDER BY r.id"
+            ).fetchall()
+        return [{k: r[k] for k in ("id", "started_at", "backend", "scene", "seed", "detector", "trials")} for r in rows]
+
+    def summary(self, run_id: int | None = None) -> dict[str, Any]:
+        """Table I of the paper for the trials in this store (``run_id``: of one console run): per scene, success
+        rate, time to reach and the failure causes, by each trial's ``outcome`` (the operator's verdict where there
+        is one) and current tag. A trial the operator counts a success although the robot did not reach the berry
+        adds no time."""
         rows: dict[str, dict[str, Any]] = {}
         with self._connect() as db:  # each finished trial with its current (newest) tag, in one query
             finished = db.execute(
                 "SELECT t.scene, t.status, t.time_to_reach_s, f.cause, f.source FROM trials t LEFT JOIN failure_tags f "
                 "ON f.id = (SELECT MAX(id) FROM failure_tags WHERE trial_id = t.id) WHERE t.status != 'running' "
-                "ORDER BY t.id"
+                + ("AND t.run_id = ? " if run_id is not None else "")
+                + "ORDER BY t.id",
+                () if run_id is None else (run_id,),
             ).fetchall()
         for t in finished:
             current = None if t["source"] is None else {"cause": t["cause"] or None, "source": t["source"]}

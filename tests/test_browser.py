@@ -212,6 +212,16 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.get_by_test_id("tag-form").wait_for(state="hidden", timeout=10_000)  # saved and closed
             assert "no other failure to review" in page.locator("#status").inner_text()
             assert page.get_by_test_id("to-review").inner_text() == ""
+            # The summary counts every run's trials, or one console run's alone (the earlier run's 102 and this one's).
+            runs = api.get("/api/runs").json()
+            assert [r["trials"] for r in runs] == [earlier, 1]
+            n = page.get_by_test_id("summary").locator("tbody td").nth(3)
+            assert n.inner_text() == str(earlier + 1)
+            page.get_by_test_id("summary-run").select_option(str(runs[-1]["id"]))
+            until(lambda: n.inner_text() == "1", 10, "this run's summary")
+            assert "(this one)" in page.get_by_test_id("summary-run").locator("option:checked").inner_text()
+            page.get_by_test_id("summary-run").select_option("")
+            until(lambda: n.inner_text() == str(earlier + 1), 10, "every run's summary again")
             trials = api.get("/api/trials").json()
             tags = [(t["id"], t["failure"]["cause"], t["failure"]["source"]) for t in trials if t["failure"]]
             assert tags[:2] == [(1, "occlusion", "operator"), (2, "collision", "operator")]  # confirmed as given

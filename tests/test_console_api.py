@@ -166,6 +166,13 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert c.get("/api/trials").json()[0]["id"] == trial_id
         page = c.get("/api/trials", params={"limit": 1})  # the newest, and how many the store holds
         assert [t["id"] for t in page.json()] == [trial_id] and page.headers["X-Total-Count"] == "1"
+        runs = c.get("/api/runs").json()  # each console start is a run: this one is the second
+        assert [r["id"] for r in runs] == [1, 2] and runs[-1]["id"] == c.get("/api/state").json()["run_id"]
+        assert runs[0]["trials"] == 1 and runs[1]["trials"] == 0 and runs[0]["detector"] == "berrynet.pt"
+        assert c.get("/api/summary", params={"run": 1}).json() == c.get("/api/summary").json()
+        assert c.get("/api/summary", params={"run": 2}).json() == {"rows": [], "failures": {}}
+        assert c.get("/api/summary", params={"run": 9}).status_code == 404
+        assert c.get("/api/summary", params={"run": 0}).status_code == 422
 
 
 @pytest.mark.slow

@@ -150,3 +150,23 @@ def test_trials_come_whole_by_pages_or_the_failures_to_review(tmp_path: Path) ->
     assert [t["id"] for t in store.trials(to_review=True, limit=2)] == left[-2:]
     assert store.latest_trial(run, "b0") == max(i for n, i in enumerate(ids) if n % 7 == 0)
     assert store.latest_trial(run, "b99") is None
+
+
+def test_each_console_run_is_listed_and_has_a_summary_of_its_own(tmp_path: Path) -> None:
+    store = Store(tmp_path)
+    first = store.new_run("sim", "base", 1, "berrynet.pt")
+    second = store.new_run("sim", "light_20x", 2, "berrynet_exposed.pt")
+    store.finish_trial(store.start_trial(first, "b1", "p1", "base"), "succeeded", 3.0, 0.004, "grasped", None)
+    for berry in ("b1", "b2"):
+        store.finish_trial(store.start_trial(second, berry, "p1", "light_20x"), "failed", None, None, "lost", "timeout")
+    runs = store.runs()
+    assert [(r["id"], r["scene"], r["detector"], r["trials"]) for r in runs] == [
+        (first, "base", "berrynet.pt", 1),
+        (second, "light_20x", "berrynet_exposed.pt", 2),
+    ]
+    every = store.summary()
+    assert [(r["scenario"], r["trials"]) for r in every["rows"]] == [("base", 1), ("light_20x", 2)]
+    one = store.summary(second)
+    assert [(r["scenario"], r["trials"], r["success_rate"]) for r in one["rows"]] == [("light_20x", 2, 0.0)]
+    assert one["failures"] == {"timeout": 2}
+    assert store.summary(second + 1) == {"rows": [], "failures": {}}
