@@ -36,6 +36,7 @@ def test_a_store_made_before_the_calibration_column_keeps_its_trials_and_gains_i
     new = store.start_trial(1, "b4", "p2", "base", base_calibration=calibration)
     assert store.trial(new)["base_calibration"] == calibration
     assert Store(tmp_path).trial(new)["base_calibration"] == calibration  # opening it again changes nothing
+    assert store.runs()[0]["detector"] is None  # the runs gained their detector's column too, empty for old ones
 
 
 def test_the_operators_verdict_decides_the_outcome_and_the_summary_both_ways(tmp_path: Path) -> None:
