@@ -161,12 +161,12 @@ class ConsoleService:
         through again, as a camera's cable reseated or a controller back on its network does; one an action found
         waits for the next scan or trial, since reads that work say nothing of the arm's motion."""
         self._passed_over: set[str] = set()
-        self._disk_checked = -math.inf
-        self._disk_free: float | None = None
+        """Berries ``select_next`` has passed over since the last scan (unreachable, or rejected)."""
         self._unwritten: dict[int, tuple[Any, ...]] = {}
         """Trials whose outcome the disk refused (full), by id, with ``finish_trial``'s arguments: written by the
         next action that writes (``_write_unwritten``), once there is room."""
-        """Berries ``select_next`` has passed over since the last scan (unreachable, or rejected)."""
+        self._disk_checked = -math.inf
+        self._disk_free: float | None = None
         self.tip = TipStream()
         self.publisher = TipPublisher(
             self.tip, store, lambda image: [d.as_list() for d in self.pipeline.tip_detector.detect(image)]
