@@ -361,7 +361,7 @@ $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });
 $("tag-scrub").addEventListener("input", () => showKeyframe(Number($("tag-scrub").value)));
 // Save the tag; with "next", open the next failure to review, going down the table (older trials), then from the top.
-let saving = false;  // a key held down, or pressed twice, saves once
+let saving = false;  // pressed twice before the first save is back, it saves once
 async function saveTag(next) {
   if (saving) return;
   saving = true;
@@ -388,7 +388,9 @@ $("tag-next").addEventListener("click", () => saveTag(true));
 // "Save, next" and Shift+Enter "Save tag". Esc cancels (escapeStops).
 $("tag").addEventListener("keydown", (e) => {
   if (e.key === "Enter" && !e.isComposing && !(e.target instanceof HTMLButtonElement)) {
-    e.preventDefault(); saveTag(!e.shiftKey); return;
+    e.preventDefault();
+    if (!e.repeat) saveTag(!e.shiftKey);  // Enter held down does not go on saving down the queue
+    return;
   }
   if (e.target === $("tag-note") || e.ctrlKey || e.metaKey || e.altKey) return;
   const options = $("tag-cause").options, k = Number(e.key);
