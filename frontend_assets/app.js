@@ -104,7 +104,7 @@ function renderTrials({ latest, total, review, toReview }) {
     const cause = t.failure ? `${t.failure.cause}${byOperator ? " ✎" : ""}` : (byOperator ? "none ✎" : "");
     const overruled = byOperator && t.outcome !== t.status;
     tr.innerHTML = `<td>${t.id}</td><td>${t.berry_id}</td>` +
-      `<td class="s-${t.outcome}"${overruled ? ` title="the robot judged it ${t.status}"` : ""}>${t.outcome}${overruled ? " ✎" : ""}</td>` +
+      `<td class="s-${t.outcome}"${overruled ? ` title="the robot judged it ${t.status}"` : ""}>${t.outcome}${overruled ? " ✎" : ""}${t.recorded === false ? " (not recorded yet: the disk is full)" : ""}</td>` +
       `<td>${fmt(t.time_to_reach_s, 1)}</td><td>${cause}</td>` +
       `<td>${t.status === "running" ? "" : `<button class="small" data-tag="${t.id}">tag</button>`}</td>`;
     tb.appendChild(tr);

@@ -351,13 +351,31 @@ class ConsoleService:
         self, limit: int | None = None, before: int | None = None, to_review: bool = False
     ) -> list[dict[str, Any]]:
         """Trials, oldest first (``Store.trials``: all, the newest ``limit`` under ``before``, or those to review)."""
-        return self.store.trials(limit=limit, before=before, to_review=to_review)
+        return [self._as_ended(t) for t in self.store.trials(limit=limit, before=before, to_review=to_review)]
 
     def trial(self, trial_id: int) -> dict[str, Any]:
         try:
-            return self.store.trial(trial_id)
+            return self._as_ended(self.store.trial(trial_id))
         except KeyError:
             raise NotFoundError(f"no trial {trial_id}") from None
+
+    def _as_ended(self, trial: dict[str, Any]) -> dict[str, Any]:
+        """A trial as it ended, though the disk has not taken its outcome yet (``recorded`` false until it does):
+        the store still reads it as running."""
+        unwritten = self._unwritten.get(trial["id"])
+        if unwritten is None:
+            return {**trial, "recorded": True}
+        status, ttr, final_error, detail, cause = unwritten
+        return {
+            **trial,
+            "status": status,
+            "outcome": status,
+            "time_to_reach_s": ttr,
+            "final_error_m": final_error,
+            "detail": detail,
+            "auto_cause": cause,
+            "recorded": False,
+        }
 
     def keyframes(self, trial_id: int) -> list[dict[str, Any]]:
         """A trial's kept tip frames, oldest first: frame index, time (and seconds since the first kept frame),
@@ -463,7 +481,7 @@ class ConsoleService:
                 return
             del self._unwritten[trial_id]
             log.info("trial %d's outcome is written now", trial_id)
-            self._emit("trial", self.store.trial(trial_id))
+            self._emit("trial", self.trial(trial_id))
 
     def _keep(self, write: Callable[..., object], *args: Any) -> None:
         """Write a record the operator's action does not wait on (berries, plans): with the disk full the action
@@ -646,7 +664,7 @@ class ConsoleService:
         )
         if not retreat:
             self._finishing.set()
-        self._emit("trial", self.store.trial(trial_id))
+        self._emit("trial", self.trial(trial_id))
         self._emit("berries", {"berries": self.berries()})
         if retreat:
             with self.session.driving():
@@ -729,7 +747,7 @@ class ConsoleService:
         trial = self.trial(trial_id)
         if trial["status"] not in FINISHED:
             raise ConflictError(f"trial {trial_id} is still {trial['status']}; tag it once it has finished")
-        updated = self.store.tag_failure(trial_id, cause, note)
+        updated = self._as_ended(self.store.tag_failure(trial_id, cause, note))
         self._emit("trial", updated)
         berry = updated["berry_id"]
         latest = self.store.latest_trial(self.run_id, berry)

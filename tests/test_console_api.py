@@ -680,7 +680,9 @@ def test_a_full_disk_is_said_and_the_robot_goes_on(tmp_path: Path, monkeypatch: 
         state = wait_not_busy(c, timeout_s=120)
         assert state["trial_id"] is None and state["state"] == "select"  # ended, and the arm backed out
         assert "database or disk is full" in state["store_error"]
-        assert c.get(f"/api/trials/{trial_id}").json()["status"] == "running"  # not written yet
+        ended = c.get(f"/api/trials/{trial_id}").json()  # as it ended, though not written yet
+        assert ended["status"] in ("succeeded", "failed", "aborted") and ended["recorded"] is False
+        assert [t["recorded"] for t in c.get("/api/trials").json()] == [False]
         tag = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion"})
         assert tag.status_code == 507 and "not written yet" in tag.json()["detail"]
         nxt = c.post("/api/targets/next")  # planning goes on: its record is not what it waits on
@@ -691,7 +693,7 @@ def test_a_full_disk_is_said_and_the_robot_goes_on(tmp_path: Path, monkeypatch: 
         disk.full = False
         assert c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion"}).status_code == 200
         written = c.get(f"/api/trials/{trial_id}").json()
-        assert written["status"] != "running" and written["outcome"] == "failed"
+        assert written["status"] == ended["status"] and written["outcome"] == "failed" and written["recorded"]
         assert c.get("/api/state").json()["store_error"] is None
         assert c.post(f"/api/plans/{nxt.json()['plan']['id']}/approve").status_code == 202
 
