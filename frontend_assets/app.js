@@ -174,8 +174,14 @@ function renderRuns(runs, thisRun) {
     `<option value="${r.id}">run ${r.id}${r.id === thisRun ? " (this one)" : ""}: ${r.started_at.slice(0, 16).replace("T", " ")}, ` +
     `${r.scene} seed ${r.seed}${r.detector ? `, ${r.detector}` : ""}, ${r.trials} trial${r.trials === 1 ? "" : "s"}</option>`).join("");
   select.value = runs.some((r) => String(r.id) === chosen) ? chosen : "";
+  showRunCsv();
 }
-$("summary-run").addEventListener("change", () => loadSummary().then(renderSummary).catch(() => {}));
+function showRunCsv() {  // the chosen run's trials as CSV (the Trials header's link has every trial)
+  const run = $("summary-run").value, link = $("summary-csv");
+  link.hidden = !run;
+  if (run) { link.href = `/api/trials.csv?run=${run}`; link.download = `trials-run-${run}.csv`; }
+}
+$("summary-run").addEventListener("change", () => { showRunCsv(); loadSummary().then(renderSummary).catch(() => {}); });
 
 async function refresh() {
   const [state, berries, trials, summary, runs] = await Promise.all([

@@ -191,8 +191,9 @@ def undo_calibration(request: Request) -> dict[str, Any]:
     summary="Trials, newest last: every one, or a page of them",
     description="Without parameters every trial. `limit`: only the newest N (of those under `before`, a trial id, "
     "to page back through older ones). `review=true`: only the failures to review (failed or aborted by the robot's "
-    "judgement, with no operator's verdict yet). The header `X-Total-Count` gives how many there are in all (every "
-    "trial, or every failure to review), however many `limit` and `before` leave.",
+    "judgement, with no operator's verdict yet). `run`: one console run's only (`GET /api/runs`). The header "
+    "`X-Total-Count` gives how many there are in all (of every trial, or of those `review` and `run` pick), however "
+    "many `limit` and `before` leave.",
 )
 def get_trials(
     request: Request,
@@ -200,15 +201,22 @@ def get_trials(
     limit: Annotated[int | None, Query(ge=1, le=100_000)] = None,
     before: Annotated[int | None, Query(ge=1)] = None,
     review: bool = False,
+    run: Annotated[int | None, Query(ge=1)] = None,
 ) -> list[dict[str, Any]]:
     svc = service(request)
-    response.headers["X-Total-Count"] = str(svc.store.count_trials(to_review=review))
-    return svc.trials(limit=limit, before=before, to_review=review)
+    found = svc.trials(limit=limit, before=before, to_review=review, run_id=run)
+    response.headers["X-Total-Count"] = str(svc.store.count_trials(to_review=review, run_id=run))
+    return found
 
 
-@router.get("/trials.csv", summary="Every trial as CSV", response_class=PlainTextResponse)
-def get_trials_csv(request: Request) -> Response:
-    return Response(service(request).trials_csv(), media_type="text/csv")
+@router.get(
+    "/trials.csv",
+    summary="Every trial as CSV",
+    description="`run`: one console run's trials only (`GET /api/runs`).",
+    response_class=PlainTextResponse,
+)
+def get_trials_csv(request: Request, run: Annotated[int | None, Query(ge=1)] = None) -> Response:
+    return Response(service(request).trials_csv(run), media_type="text/csv")
 
 
 @router.get("/trials/{trial_id}", summary="One trial with its failure tag and tag history")

@@ -348,10 +348,21 @@ class ConsoleService:
         return plan.as_dict()
 
     def trials(
-        self, limit: int | None = None, before: int | None = None, to_review: bool = False
+        self,
+        limit: int | None = None,
+        before: int | None = None,
+        to_review: bool = False,
+        run_id: int | None = None,
     ) -> list[dict[str, Any]]:
-        """Trials, oldest first (``Store.trials``: all, the newest ``limit`` under ``before``, or those to review)."""
-        return [self._as_ended(t) for t in self.store.trials(limit=limit, before=before, to_review=to_review)]
+        """Trials, oldest first (``Store.trials``: all, the newest ``limit`` under ``before``, those to review, one
+        run's)."""
+        self._require_run(run_id)
+        found = self.store.trials(limit=limit, before=before, to_review=to_review, run_id=run_id)
+        return [self._as_ended(t) for t in found]
+
+    def _require_run(self, run_id: int | None) -> None:
+        if run_id is not None and run_id not in {r["id"] for r in self.store.runs()}:
+            raise NotFoundError(f"no run {run_id}; GET /api/runs lists them")
 
     def trial(self, trial_id: int) -> dict[str, Any]:
         try:
@@ -415,22 +426,22 @@ class ConsoleService:
 
     def summary(self, run_id: int | None = None) -> dict[str, Any]:
         """Table I, of every trial or of one run's (NotFoundError for a run the store does not hold)."""
-        if run_id is not None and run_id not in {r["id"] for r in self.store.runs()}:
-            raise NotFoundError(f"no run {run_id}; GET /api/runs lists them")
+        self._require_run(run_id)
         return self.store.summary(run_id)
 
     def runs(self) -> list[dict[str, Any]]:
         """Every console start, this one last (``run_id``)."""
         return self.store.runs()
 
-    def trials_csv(self) -> str:
+    def trials_csv(self, run_id: int | None = None) -> str:
+        """Every trial, or one run's, as CSV."""
         buf = io.StringIO()
         cols = ["id", "run_id", "scene", "berry_id", "plan_id", "status", "time_to_reach_s", "final_error_m"]
         w = csv.writer(buf)
         w.writerow(
             [*cols, "failure_cause", "failure_source", "auto_cause", "failure_note", "outcome", "outcome_source"]
         )
-        for t in self.store.trials():
+        for t in self.trials(run_id=run_id):
             f = t["failure"] or {}
             w.writerow(
                 [

@@ -283,17 +283,19 @@ class Store:
             return self._trial_row(db, row)
 
     def trials(
-        self, limit: int | None = None, before: int | None = None, to_review: bool = False
+        self,
+        limit: int | None = None,
+        before: int | None = None,
+        to_review: bool = False,
+        run_id: int | None = None,
     ) -> list[dict[str, Any]]:
         """Trials, oldest first: every one, or the newest ``limit`` of those with an id under ``before``.
         ``to_review``: only the trials that ended failed or aborted by the robot's judgement and that no operator
-        has given a verdict on yet (the page's "failures to review")."""
-        where, args = [], []
+        has given a verdict on yet (the page's "failures to review"). ``run_id``: one console run's only."""
+        where, args = self._filters(to_review, run_id)
         if before is not None:
             where.append("id < ?")
             args.append(before)
-        if to_review:
-            where.append(TO_REVIEW)
         sql = "SELECT * FROM trials" + (f" WHERE {' AND '.join(where)}" if where else "")
         if limit is not None:  # the newest of them, given back oldest first as without a limit
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT ?) ORDER BY id"
@@ -307,12 +309,21 @@ class Store:
         """Free space on the data directory's disk, as this process may use it."""
         return shutil.disk_usage(self.data_dir).free
 
-    def count_trials(self, to_review: bool = False) -> int:
-        """How many trials the store holds (``to_review``: how many of them are failures to review)."""
+    def count_trials(self, to_review: bool = False, run_id: int | None = None) -> int:
+        """How many trials the store holds (``to_review``, ``run_id``: of those ``trials`` would give)."""
+        where, args = self._filters(to_review, run_id)
         with self._connect() as db:
-            return int(
-                db.execute(f"SELECT COUNT(*) FROM trials{' WHERE ' + TO_REVIEW if to_review else ''}").fetchone()[0]
-            )
+            sql = "SELECT COUNT(*) FROM trials" + (f" WHERE {' AND '.join(where)}" if where else "")
+            return int(db.execute(sql, args).fetchone()[0])
+
+    @staticmethod
+    def _filters(to_review: bool, run_id: int | None) -> tuple[list[str], list[Any]]:
+        where: list[str] = [TO_REVIEW] if to_review else []
+        args: list[Any] = []
+        if run_id is not None:
+            where.append("run_id = ?")
+            args.append(run_id)
+        return where, args
 
     def latest_trial(self, run_id: int, berry_id: str) -> int | None:
         """The id of the newest trial on this berry in this run, or None."""

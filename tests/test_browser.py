@@ -220,8 +220,15 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.get_by_test_id("summary-run").select_option(str(runs[-1]["id"]))
             until(lambda: n.inner_text() == "1", 10, "this run's summary")
             assert "(this one)" in page.get_by_test_id("summary-run").locator("option:checked").inner_text()
+            csv = page.get_by_test_id("summary-csv")  # that run's trials as CSV
+            assert csv.get_attribute("href") == f"/api/trials.csv?run={runs[-1]['id']}"
+            with page.expect_download() as download:
+                csv.click()
+            rows = Path(download.value.path()).read_text().splitlines()
+            assert len(rows) == 2 and rows[1].startswith(f"{done['id']},{runs[-1]['id']},")
             page.get_by_test_id("summary-run").select_option("")
             until(lambda: n.inner_text() == str(earlier + 1), 10, "every run's summary again")
+            assert csv.is_hidden()
             trials = api.get("/api/trials").json()
             tags = [(t["id"], t["failure"]["cause"], t["failure"]["source"]) for t in trials if t["failure"]]
             assert tags[:2] == [(1, "occlusion", "operator"), (2, "collision", "operator")]  # confirmed as given

@@ -173,6 +173,14 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert c.get("/api/summary", params={"run": 2}).json() == {"rows": [], "failures": {}}
         assert c.get("/api/summary", params={"run": 9}).status_code == 404
         assert c.get("/api/summary", params={"run": 0}).status_code == 422
+        one = c.get("/api/trials", params={"run": 1})
+        assert [t["id"] for t in one.json()] == [trial_id] and one.headers["X-Total-Count"] == "1"
+        assert (
+            c.get("/api/trials", params={"run": 2}).json() == []
+            and c.get("/api/trials", params={"run": 9}).status_code == 404
+        )
+        assert c.get("/api/trials.csv", params={"run": 2}).text.count("\n") == 1  # the header alone
+        assert c.get("/api/trials.csv", params={"run": 1}).text.count("\n") == 2
 
 
 @pytest.mark.slow

@@ -171,3 +171,6 @@ def test_each_console_run_is_listed_and_has_a_summary_of_its_own(tmp_path: Path)
     assert [(r["scenario"], r["trials"], r["success_rate"]) for r in one["rows"]] == [("light_20x", 2, 0.0)]
     assert one["failures"] == {"timeout": 2}
     assert store.summary(second + 1) == {"rows": [], "failures": {}}
+    assert [t["berry_id"] for t in store.trials(run_id=second)] == ["b1", "b2"]
+    assert store.count_trials(run_id=second) == 2 and store.count_trials(to_review=True, run_id=first) == 0
+    assert [t["berry_id"] for t in store.trials(run_id=second, to_review=True, limit=1)] == ["b2"]
