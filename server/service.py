@@ -714,6 +714,7 @@ class ConsoleService:
             self.berry_states[plan.berry_id] = "candidate"
             self._passed_over.add(plan.berry_id)  # not offered by Next berry again before the next scan
             self._keep(self.store.put_plan, self.run_id, plan.as_dict())
+            self._emit("berries", {"berries": self.berries()})  # its sphere and row are no longer "selected"
             return plan.as_dict()
 
     def replan(self, plan_id: str, offset_m: float | None = None) -> dict[str, Any]:

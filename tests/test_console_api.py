@@ -608,7 +608,11 @@ def test_next_berry_works_down_the_row_nearest_first_and_says_when_none_is_left(
         step = service.select_next(passing_over=after["id"])
         assert step["passed_over"][0] == {"berry_id": after["berry_id"], "plan_id": after["id"], "why": "rejected"}
         assert step["plan"]["berry_id"] not in (after["berry_id"], tried)
-        service.reject(step["plan"]["id"])  # the operator's Reject passes it over as well
+        heard: list[list[dict]] = []
+        service.add_listener(lambda m: heard.append(m["data"]["berries"]) if m["kind"] == "berries" else None)
+        service.reject(step["plan"]["id"])  # the operator's Reject passes it over as well, and the page hears it
+        rejected = {b["id"]: b for b in heard[-1]}[step["plan"]["berry_id"]]
+        assert rejected["state"] == "candidate" and rejected["passed_over"]
         third = service.select_next(passing_over=step["plan"]["id"])["plan"]  # none waits now: no conflict
         assert third["berry_id"] not in (after["berry_id"], step["plan"]["berry_id"], tried)
     finally:
