@@ -25,6 +25,23 @@ STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "reached": (40, 200, 80),
     "failed": (200, 40, 40),
 }
+UNRIPE_COLOR = (130, 136, 142)
+"""An unripe candidate's sphere: grey, as the berry list greys its row (it is not one to pick); selected, it is blue."""
+PASSED_OVER_COLOR = (150, 90, 40)
+"""A candidate Next berry passed over since the last scan (unreachable, or rejected): a dark orange."""
+
+
+def berry_color(berry: dict[str, Any]) -> tuple[int, int, int]:
+    """The sphere's colour for a berry of ``ConsoleService.berries``: by its state; a candidate grey when unripe,
+    dark orange when passed over."""
+    state = berry["state"]
+    if state == "candidate" and not berry.get("ripe", True):
+        return UNRIPE_COLOR
+    if state == "candidate" and berry.get("passed_over"):
+        return PASSED_OVER_COLOR
+    return STATE_COLORS.get(state, STATE_COLORS["candidate"])
+
+
 BALL_COLORS: dict[str, tuple[int, int, int]] = {
     "seen": (85, 210, 122),  # green, as the side panel's calibrated bars
     "not seen": (255, 200, 60),
@@ -119,11 +136,11 @@ class ConsoleScene:
 
     # ----------------------------------------------------------------- berries and plans
     def show_berries(self, berries: list[dict[str, Any]]) -> None:
-        """One clickable sphere per berry, coloured by its state, labelled with its id."""
+        """One clickable sphere per berry, coloured by its state (``berry_color``), labelled with its id."""
         seen = set()
         for b in berries:
             seen.add(b["id"])
-            color = STATE_COLORS.get(b["state"], STATE_COLORS["candidate"])
+            color = berry_color(b)
             handle = self._berry_handles.get(b["id"])
             if handle is None:
                 handle = self.server.scene.add_icosphere(

@@ -90,3 +90,29 @@ def test_the_calibrations_ball_positions_are_drawn_by_outcome_until_cleared() ->
         assert "/calibration/balls" not in server.scene._handle_from_node_name
     finally:
         server.stop()
+
+
+def test_berry_spheres_say_unripe_and_passed_over_apart_from_candidates() -> None:
+    from server.scene import PASSED_OVER_COLOR, STATE_COLORS, UNRIPE_COLOR, berry_color
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scene = ConsoleScene(server)
+        berry = {"p_base_m": [0.3, 0.1, 0.5], "ripe": True, "passed_over": False}
+        berries = [
+            {**berry, "id": "b1", "state": "candidate"},
+            {**berry, "id": "b2", "state": "candidate", "ripe": False},
+            {**berry, "id": "b3", "state": "candidate", "passed_over": True},
+            {**berry, "id": "b4", "state": "selected", "ripe": False},  # the operator's pick shows as picked
+            {**berry, "id": "b5", "state": "reached", "passed_over": True},
+        ]
+        scene.show_berries(berries)
+        colors = [tuple(scene._berry_handles[b["id"]].color) for b in berries]
+        candidate, selected, reached = (STATE_COLORS[k] for k in ("candidate", "selected", "reached"))
+        assert colors == [candidate, UNRIPE_COLOR, PASSED_OVER_COLOR, selected, reached]
+        assert len(set(colors)) == 5 and berry_color({"state": "failed"}) == STATE_COLORS["failed"]
+        scene.show_berries([{**berries[2], "passed_over": False}])  # a new scan offers it again; the rest are gone
+        assert tuple(scene._berry_handles["b3"].color) == STATE_COLORS["candidate"] and len(scene._berry_handles) == 1
+    finally:
+        server.stop()
