@@ -347,18 +347,11 @@ class ConsoleService:
             raise NotFoundError(f"no plan {plan_id!r}")
         return plan.as_dict()
 
-    def trials(
-        self,
-        limit: int | None = None,
-        before: int | None = None,
-        to_review: bool = False,
-        run_id: int | None = None,
-    ) -> list[dict[str, Any]]:
-        """Trials, oldest first (``Store.trials``: all, the newest ``limit`` under ``before``, those to review, one
-        run's)."""
+    def trials(self, run_id: int | None = None, **page: Any) -> list[dict[str, Any]]:
+        """Trials, oldest first: ``Store.trials`` (``page``: its ``limit``, ``before`` and ``to_review``), of one run
+        (NotFoundError for a run the store does not hold) or of all."""
         self._require_run(run_id)
-        found = self.store.trials(limit=limit, before=before, to_review=to_review, run_id=run_id)
-        return [self._as_ended(t) for t in found]
+        return [self._as_ended(t) for t in self.store.trials(run_id=run_id, **page)]
 
     def _require_run(self, run_id: int | None) -> None:
         if run_id is not None and run_id not in {r["id"] for r in self.store.runs()}:
