@@ -540,8 +540,9 @@ def test_the_page_hears_of_a_stopped_scan_a_refused_click_and_a_robot_that_does_
         monkeypatch.setattr(service.session.backend.clock, "sleep", lambda duration_s: unplugged())
         assert wait_for(lambda: service.robot_error is not None, timeout_s=10)
         assert service.robot_error_from == "idle" and notices[-1] == service.robot_error
-        assert service.state()["robot_error"] == service.robot_error  # reads that work do not clear what they
-        monkeypatch.undo()  # did not find
+        # The state's reads work meanwhile, and do not clear what they did not find.
+        assert service.state()["robot_error"] == service.robot_error
+        monkeypatch.undo()
         assert wait_for(lambda: service.robot_error is None, timeout_s=10)
         assert notices[-1] == "the robot answers again"
     finally:
