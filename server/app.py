@@ -279,8 +279,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
             console = await asyncio.to_thread(Console.start, settings)
-        except (RobotError, StorageError) as exc:  # a device that does not open, a full disk: `serve` ends with
-            # its message (startup_error)
+        except (RobotError, StorageError) as exc:
+            # A device that does not open, a full disk: `serve` ends with its message (startup_error).
             app.state.startup_error = exc
             raise
         app.state.console = console

@@ -354,7 +354,7 @@ class ConsoleService:
         return [self._as_ended(t) for t in self.store.trials(run_id=run_id, **page)]
 
     def _require_run(self, run_id: int | None) -> None:
-        if run_id is not None and run_id not in {r["id"] for r in self.store.runs()}:
+        if run_id is not None and not self.store.has_run(run_id):
             raise NotFoundError(f"no run {run_id}; GET /api/runs lists them")
 
     def trial(self, trial_id: int) -> dict[str, Any]:
@@ -747,7 +747,7 @@ class ConsoleService:
         if cause is not None and cause not in CAUSES:
             raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}")
         self._write_unwritten()
-        if trial_id in self._unwritten:  # it reads as running until its outcome is written
+        if trial_id in self._unwritten:  # the store holds it as running: a tag waits for its outcome to be written
             raise StorageError(f"trial {trial_id}'s outcome is not written yet: {self.store.write_error}")
         trial = self.trial(trial_id)
         if trial["status"] not in FINISHED:

@@ -292,11 +292,8 @@ class Store:
         """Trials, oldest first: every one, or the newest ``limit`` of those with an id under ``before``.
         ``to_review``: only the trials that ended failed or aborted by the robot's judgement and that no operator
         has given a verdict on yet (the page's "failures to review"). ``run_id``: one console run's only."""
-        where, args = self._filters(to_review, run_id)
-        if before is not None:
-            where.append("id < ?")
-            args.append(before)
-        sql = "SELECT * FROM trials" + (f" WHERE {' AND '.join(where)}" if where else "")
+        where, args = self._where(to_review, run_id, before)
+        sql = "SELECT * FROM trials" + where
         if limit is not None:  # the newest of them, given back oldest first as without a limit
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT ?) ORDER BY id"
             args.append(limit)
@@ -311,19 +308,24 @@ class Store:
 
     def count_trials(self, to_review: bool = False, run_id: int | None = None) -> int:
         """How many trials the store holds (``to_review``, ``run_id``: of those ``trials`` would give)."""
-        where, args = self._filters(to_review, run_id)
+        where, args = self._where(to_review, run_id)
         with self._connect() as db:
-            sql = "SELECT COUNT(*) FROM trials" + (f" WHERE {' AND '.join(where)}" if where else "")
-            return int(db.execute(sql, args).fetchone()[0])
+            return int(db.execute("SELECT COUNT(*) FROM trials" + where, args).fetchone()[0])
 
     @staticmethod
-    def _filters(to_review: bool, run_id: int | None) -> tuple[list[str], list[Any]]:
-        where: list[str] = [TO_REVIEW] if to_review else []
+    def _where(to_review: bool, run_id: int | None, before: int | None = None) -> tuple[str, list[Any]]:
+        """The WHERE clause (empty for none) and its arguments that pick trials for ``trials`` and ``count_trials``."""
+        terms = [TO_REVIEW] if to_review else []
         args: list[Any] = []
-        if run_id is not None:
-            where.append("run_id = ?")
-            args.append(run_id)
-        return where, args
+        for term, value in (("run_id = ?", run_id), ("id < ?", before)):
+            if value is not None:
+                terms.append(term)
+                args.append(value)
+        return (" WHERE " + " AND ".join(terms) if terms else ""), args
+
+    def has_run(self, run_id: int) -> bool:
+        with self._connect() as db:
+            return db.execute("SELECT 1 FROM runs WHERE id=?", (run_id,)).fetchone() is not None
 
     def latest_trial(self, run_id: int, berry_id: str) -> int | None:
         """The id of the newest trial on this berry in this run, or None."""
