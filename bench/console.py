@@ -1,8 +1,11 @@
 """Benchmark the console on the simulated robot (real uvicorn server, real HTTP and websocket clients).
 
 Measures, each as the median over ``--repeats`` runs:
-- tip frames per second reaching MJPEG clients (what the page's <img> reads), with one client and five at once
-  while the arm is still, and with one client while trials run (the view an operator watches the servo in);
+- tip frames per second reaching clients that pull them one at a time as the page does (GET /api/tip.jpg?after=N),
+  with one client and five at once while the arm is still, and with one client while trials run (the view an
+  operator watches the servo in); and the same for MJPEG clients (GET /api/tip.mjpg), one and five;
+- how far behind the camera the tip view falls over a slow link (a client reading 150 kB/s, a weak wifi), pulled
+  and as MJPEG: the age of the frames it receives, against when each frame was first served;
 - joint updates per second reaching a 3D client through the viser relay while the arm moves (decoded from
   viser's own wire format; the console sends them at 25 Hz);
 - API latency (median, 99th percentile) of GET /api/state at 50 requests per second while a trial runs.
@@ -115,8 +118,102 @@ async def mjpeg_fps(url: str, clients: int, seconds: float) -> list[float]:
         return list(await asyncio.gather(*(one(client) for _ in range(clients))))
 
 
-async def mjpeg_fps_during_trials(url: str, seconds: float) -> float:
-    """Frames per second one MJPEG client receives while trials run one after another (the arm servoing)."""
+async def pull_fps(url: str, clients: int, seconds: float) -> list[float]:
+    """Frames per second each client pulling frames one at a time, as the page does, received."""
+
+    async def one(client: httpx.AsyncClient) -> float:
+        n, after = -1, -1  # count from the first frame: the live view starts when someone watches
+        t0 = time.monotonic()
+        while True:
+            r = await client.get(url + "/api/tip.jpg", params={"after": after}, headers=AUTH)
+            if r.status_code == 200:
+                after = int(r.headers["X-Frame-Index"])
+                n += 1
+                if n == 0:
+                    t0 = time.monotonic()
+            if time.monotonic() - t0 > seconds:
+                return n / (time.monotonic() - t0)
+
+    async with httpx.AsyncClient(timeout=30) as client:
+        return list(await asyncio.gather(*(one(client) for _ in range(clients))))
+
+
+SLOW_LINK_BPS = 150_000
+"""A weak wifi link, in bytes per second: a tip frame is about 20 kB, so about 7 frames a second get through."""
+
+
+def slow_link_lag(url: str, how: str, seconds: float, rate: float = SLOW_LINK_BPS) -> list[float]:
+    """The ages in seconds of the tip frames a client reading ``rate`` bytes/s receives (``how``: "pull", one frame
+    at a time as the page does, or "mjpeg"), each against when a fast client first saw that frame."""
+    import hashlib
+    import threading
+
+    first_seen: dict[bytes, float] = {}
+    done = threading.Event()
+
+    def watch_fast() -> None:  # when each frame first came out, to a client with no bandwidth limit
+        with httpx.Client(base_url=url, headers=AUTH, timeout=30) as c:
+            while not done.is_set():
+                first_seen.setdefault(hashlib.md5(c.get("/api/tip.jpg").content).digest(), time.monotonic())
+                time.sleep(0.005)
+
+    watcher = threading.Thread(target=watch_fast, daemon=True)
+    watcher.start()
+    host, port = url.removeprefix("http://").split(":")
+    sock = socket.create_connection((host, int(port)))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32768)
+    buf, got, t0 = b"", 0, time.monotonic()
+
+    def read_more() -> None:  # at ``rate``: what a slow link lets through
+        nonlocal buf, got
+        chunk = sock.recv(max(int(rate * 0.02), 1))
+        if not chunk:
+            raise RuntimeError("the console closed the connection")
+        buf, got = buf + chunk, got + len(chunk)
+        time.sleep(max(0.0, got / rate - (time.monotonic() - t0)))
+
+    def read_part() -> tuple[dict[str, str], bytes]:  # headers up to a blank line, then Content-Length bytes
+        nonlocal buf
+        while b"\r\n\r\n" not in buf:
+            read_more()
+        head, buf = buf.split(b"\r\n\r\n", 1)
+        fields = dict(
+            (k.strip().lower(), v.strip())
+            for k, v in (ln.split(":", 1) for ln in head.decode().split("\r\n") if ":" in ln)
+        )
+        n = int(fields.get("content-length", 0))
+        while len(buf) < n:
+            read_more()
+        body, buf = buf[:n], buf[n:]
+        return fields, body
+
+    ages: list[float] = []
+    request = "GET {} HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {}\r\n\r\n"
+    try:
+        if how == "mjpeg":
+            sock.sendall(request.format("/api/tip.mjpg", host, TOKEN).encode())
+            while b"\r\n\r\n" not in buf:  # the response's own head, then one part per frame
+                read_more()
+            buf = buf.split(b"\r\n\r\n", 1)[1]
+        after = -1
+        while time.monotonic() - t0 < seconds:
+            if how == "pull":
+                sock.sendall(request.format(f"/api/tip.jpg?after={after}", host, TOKEN).encode())
+            fields, jpeg = read_part()
+            after = int(fields.get("x-frame-index", after))
+            seen = first_seen.get(hashlib.md5(jpeg).digest())
+            if jpeg and seen is not None:
+                ages.append(time.monotonic() - seen)
+    finally:
+        done.set()
+        sock.close()
+        watcher.join(timeout=5)
+    return ages
+
+
+async def pull_fps_during_trials(url: str, seconds: float) -> float:
+    """Frames per second one client pulling frames as the page does receives while trials run one after another
+    (the arm servoing)."""
     async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=30) as c:
         await start_trial(c)
         done = asyncio.Event()
@@ -129,7 +226,7 @@ async def mjpeg_fps_during_trials(url: str, seconds: float) -> float:
 
         busy = asyncio.create_task(keep_busy())
         try:
-            fps = (await mjpeg_fps(url, 1, seconds))[0]
+            fps = (await pull_fps(url, 1, seconds))[0]
         finally:
             done.set()
             await busy
@@ -229,9 +326,13 @@ def measure(backend: str, seconds: float) -> dict[str, float | list[float]]:
         proc, url = start_server(Path(tmp), backend)
         try:
             return {
-                "one": statistics.median(asyncio.run(mjpeg_fps(url, 1, seconds))),
-                "five": min(asyncio.run(mjpeg_fps(url, 5, seconds))),
-                "servoing": asyncio.run(mjpeg_fps_during_trials(url, seconds)),
+                "one": statistics.median(asyncio.run(pull_fps(url, 1, seconds))),
+                "five": min(asyncio.run(pull_fps(url, 5, seconds))),
+                "servoing": asyncio.run(pull_fps_during_trials(url, seconds)),
+                "mjpeg_one": statistics.median(asyncio.run(mjpeg_fps(url, 1, seconds))),
+                "mjpeg_five": min(asyncio.run(mjpeg_fps(url, 5, seconds))),
+                "slow_pull": slow_link_lag(url, "pull", seconds),
+                "slow_mjpeg": slow_link_lag(url, "mjpeg", seconds),
                 "joints": asyncio.run(joint_updates_per_s(url, seconds)),
                 "latency": asyncio.run(api_latency_during_trial(url, seconds)),
             }
@@ -258,8 +359,9 @@ def main() -> None:
         for b in backends:
             runs[b].append(m := measure(b, args.seconds))
             print(
-                f"round {r + 1} {b}: one {m['one']:.1f}, five {m['five']:.1f}, during trials {m['servoing']:.1f} fps, "
-                f"joints {m['joints']:.1f} Hz", file=sys.stderr, flush=True,
+                f"round {r + 1} {b}: one {m['one']:.1f}, five {m['five']:.1f}, during trials {m['servoing']:.1f} fps "
+                f"(MJPEG {m['mjpeg_one']:.1f}, {m['mjpeg_five']:.1f}), joints {m['joints']:.1f} Hz",
+                file=sys.stderr, flush=True,
             )  # fmt: skip
     for b in backends:
         rs = runs[b]
@@ -271,9 +373,19 @@ def main() -> None:
         p50 = statistics.median(statistics.median(x) for x in lat)
         p99 = statistics.median(statistics.quantiles(x, n=100)[98] for x in lat)
         print(f"backend {b}")
-        print(f"  tip frames/s, one MJPEG client:            {med('one'):.1f}   (target >= 25)")
-        print(f"  tip frames/s, slowest of five clients:     {med('five'):.1f}   (target >= 15)")
-        print(f"  tip frames/s, one client during trials:    {med('servoing'):.1f}   (target >= 25)")
+        print(f"  tip frames/s, one client pulling (page):   {med('one'):.1f}   (target >= 25)")
+        print(f"  tip frames/s, slowest of five pulling:     {med('five'):.1f}   (target >= 15)")
+        print(f"  tip frames/s, one pulling during trials:   {med('servoing'):.1f}   (target >= 25)")
+        print(f"  tip frames/s, one / slowest of five MJPEG: {med('mjpeg_one'):.1f} / {med('mjpeg_five'):.1f}")
+        for key, how in (("slow_pull", "pulled"), ("slow_mjpeg", "MJPEG")):
+            ages = [list(r[key]) for r in rs]  # type: ignore[call-overload]
+            typical = statistics.median(statistics.median(a) for a in ages)
+            last = statistics.median(a[-1] for a in ages)
+            fps = statistics.median(len(a) for a in ages) / args.seconds
+            print(
+                f"  tip frame age at {SLOW_LINK_BPS // 1000} kB/s, {how + ':':7} median {typical:.2f} s, "
+                f"at the end {last:.2f} s, {fps:.1f} frames/s"
+            )
         print(f"  joint updates/s in the 3D scene (moving):  {med('joints'):.1f}   (target >= 20)")
         print(f"  GET /api/state at 50/s during a trial:     median {p50:.1f} ms, p99 {p99:.1f} ms   (target < 50)")
         print(f"  ({len(rs)} rounds of {args.seconds:.0f} s; {sum(len(x) for x in lat)} API requests)")

@@ -2,12 +2,32 @@
 const $ = (id) => document.getElementById(id);
 const wsScheme = location.protocol === "https:" ? "wss" : "ws";
 $("scene").src = `/viser/?websocket=${encodeURIComponent(`${wsScheme}://${location.host}/viser/ws`)}`;
-// The live tip view is one long MJPEG response: when the connection breaks (the tunnel's wifi, a server restart) the
-// <img> keeps its last frame for ever and looks live. It starts again on an error and whenever the page's event
-// stream reconnects (reconnectViews), which is how the page learns that the connection broke.
-const startTipStream = () => { $("tip").src = `/api/tip.mjpg?since=${Date.now()}`; };
-$("tip").addEventListener("error", () => setTimeout(startTipStream, 1000));
-startTipStream();
+// The live tip view pulls frames one at a time in a worker (tip_worker.js), each request waiting for the next frame
+// after the one it has. With one frame in flight it shows the camera as it is now however slow the tunnel's wifi:
+// an MJPEG stream falls behind by all that the network buffers, tens of seconds on a slow link, and looks live. Off
+// the main thread, the pulls do not wait on the 3D view's drawing. When no new frame comes (the camera or the
+// connection gone) the caption under the picture says for how long.
+const TIP_STALE_S = 2;
+let tipShownAt = Date.now(), tipUrl = null, tipStatus = null;
+const tipWorker = new Worker("/assets/tip_worker.js");
+tipWorker.onmessage = (e) => {
+  tipStatus = e.data.status;
+  if (e.data.blob) {
+    const old = tipUrl;
+    tipUrl = URL.createObjectURL(e.data.blob);
+    $("tip").src = tipUrl;
+    $("tip").dataset.frame = e.data.index;  // the console's number of the frame shown (X-Frame-Index)
+    if (old) URL.revokeObjectURL(old);
+    tipShownAt = Date.now();
+  }
+  showTipAge();
+};
+function showTipAge() {  // at each answer, and twice a second (a request may hang while the wifi is down)
+  const age = (Date.now() - tipShownAt) / 1000;
+  $("tip-age").textContent = age < TIP_STALE_S ? "" : (tipStatus === 503 ? "No tip-camera frame yet." :
+    `No new tip-camera frame for ${age.toFixed(0)} s: the picture above is old.`);
+}
+const startTipStream = () => tipWorker.postMessage({ restart: true });
 let CAUSES = [];
 let current = { plan: null, berries: [], trials: [], review: [], tagging: null, keyframes: [] };
 
@@ -55,7 +75,11 @@ function renderPlan(plan) {
   if (!plan) { el.textContent = "No plan yet."; }
   else {
     const deg = (r) => (r * 180 / Math.PI).toFixed(0);
-    el.innerHTML = `<b>${plan.id}</b> for berry <b>${plan.berry_id}</b>: <span class="s-${plan.status === "proposed" ? "selected" : "failed"}">${plan.status}</span><br>` +
+    // Red only for a plan that will not run (unreachable, rejected); one that ran is plain, its outcome is the trial's.
+    const tone = { proposed: "selected", approved: "running", executed: "done" }[plan.status] || "failed";
+    const berry = current.berries.find((b) => b.id === plan.berry_id);
+    el.innerHTML = `<b>${plan.id}</b> for berry <b>${plan.berry_id}</b>: <span class="s-${tone}">${plan.status}</span><br>` +
+      (berry && !berry.ripe && plan.status === "proposed" ? `<span class="s-aborted">The detector called this berry unripe.</span><br>` : "") +
       (plan.reason ? `reason: ${plan.reason} – ${plan.detail}<br>` : `${plan.detail}<br>`) +
       `approach angle ${deg(plan.angle_rad)}°, offset ${fmt(plan.offset_m * 100, 0)} cm` +
       (plan.min_clearance_m !== null ? `, clearance ${fmt(plan.min_clearance_m * 100, 1)} cm` : "");
@@ -409,8 +433,8 @@ $("tag").addEventListener("keydown", (e) => {
   }
 });
 
-// After a break in the connection the two live views need a new start: the tip view's MJPEG response is gone, and
-// the 3D view's client (viser's) only retries while its own frame has the keyboard's focus, which on this page it
+// After a break in the connection the two live views need a new start: the tip view asks again from the new
+// server's first frame (its numbers start again after a restart), and the 3D view's client (viser's) only retries while its own frame has the keyboard's focus, which on this page it
 // seldom has, so it would stay "Inactive"; the 3D view opens again on the overview.
 function reconnectViews() {
   startTipStream();
@@ -456,5 +480,5 @@ function showConnection() {
   await refresh();
   connectEvents();
   setInterval(() => api("GET", "/api/state").then((st) => { lastAnswer = Date.now(); showState(st); }).catch(() => {}), 1000);
-  setInterval(showConnection, 500);
+  setInterval(() => { showConnection(); showTipAge(); }, 500);
 })();

@@ -287,17 +287,49 @@ def overview(request: Request) -> dict[str, str]:
     return {"view": "overview"}
 
 
-@router.get("/tip.jpg", summary="The newest tip-camera frame with its detections")
-def tip_jpeg(request: Request) -> Response:
+TIP_WAIT_S = 2.0
+"""How long GET /api/tip.jpg?after=N waits for a frame newer than N before it answers 204."""
+
+
+@router.get(
+    "/tip.jpg",
+    summary="The newest tip-camera frame with its detections; with ?after=N, the next one after frame N",
+    responses={
+        200: {"content": {"image/jpeg": {}}, "description": "The frame; its number is in X-Frame-Index."},
+        204: {"description": f"No frame newer than N came within {TIP_WAIT_S:.0f} s (the camera sends nothing)."},
+        503: {"description": "No tip-camera frame yet."},
+    },
+)
+def tip_jpeg(
+    request: Request,
+    after: Annotated[
+        int | None,
+        Query(
+            ge=-1,
+            description="The number (X-Frame-Index) of the last frame the caller has: wait for a newer one. A page "
+            "that pulls frames this way, one at a time, sees the camera as it is now however slow its link, where "
+            "an MJPEG stream falls behind by what the network buffers (seconds on a slow wifi). A number from "
+            "before a restart of the console gives the newest frame.",
+        ),
+    ] = None,
+) -> Response:
     svc = service(request)
-    _, jpeg = svc.tip.wait_newer(-1, timeout_s=2.0)
+    request.app.state.console.session.pulled()  # the idle tip view renders while someone pulls it
+    since = -1 if after is None or after > svc.tip.index else after
+    index, jpeg = svc.tip.wait_newer(since, timeout_s=TIP_WAIT_S)
     if not jpeg:  # nothing from the tip camera yet: say so rather than answer an empty image
         return JSONResponse({"detail": "no tip-camera frame yet (it comes while a page watches, and in trials)"}, 503)
-    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+    headers = {"Cache-Control": "no-store", "X-Frame-Index": str(index)}
+    if index <= since:
+        return Response(status_code=204, headers=headers)
+    return Response(jpeg, media_type="image/jpeg", headers=headers)
 
 
-@router.get("/tip.mjpg", summary="The tip camera as a live MJPEG stream (for an <img>)")
+@router.get("/tip.mjpg", summary="The tip camera as a live MJPEG stream (for an <img>, or a video player)")
 def tip_stream(request: Request) -> StreamingResponse:
+    """Every new frame, pushed. Over a slow link it falls behind by what the network buffers between the console and
+    the viewer (at 150 kB/s, 6 s behind after 8 s in bench/console.py, 20 s after 30 s); the page pulls frames one
+    at a time from GET /api/tip.jpg?after=N instead."""
     svc = service(request)
     session = request.app.state.console.session
 

@@ -341,7 +341,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/assets/{name}", include_in_schema=False)
     def asset(name: str) -> FileResponse:
-        if name not in ("app.js", "style.css", "favicon.svg"):
+        if name not in ("app.js", "tip_worker.js", "style.css", "favicon.svg"):
             raise NotFoundError(f"no asset {name!r}")
         return FileResponse(frontend_file(name))
 

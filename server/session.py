@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,6 +23,9 @@ from sim.process import make_sim_process_backend
 from sim.scorer import Score
 
 log = logging.getLogger(__name__)
+
+PULL_HOLD_S = 2.0
+"""After a viewer pulls a tip frame, the idle tip view stays live this long for its next pull."""
 
 
 class Simulator(Protocol):
@@ -85,12 +89,23 @@ class RobotSession:
     _thread: threading.Thread | None = field(default=None, init=False)
     last_scan: RGBDFrame | None = field(default=None, init=False)
     on_idle_tip_frame: Callable[[TipFrame], None] | None = field(default=None, init=False)
-    """Called with each new tip frame while no trial runs and someone watches (see ``watchers``)."""
+    """Called with each new tip frame while no trial runs and someone watches (see ``watching``)."""
     on_robot_error: Callable[[RobotError], object] | None = field(default=None, init=False)
     """Told when the idle clock finds the robot failing (once, until it answers again)."""
     on_robot_answers: Callable[[], object] | None = field(default=None, init=False)
     """Told when the idle clock finds the robot answering again after it failed."""
     watchers: int = field(default=0, init=False)
+    """Open MJPEG streams of the live tip view."""
+    _pulled_at: float = field(default=-math.inf, init=False)
+
+    def pulled(self) -> None:
+        """A viewer took a single tip frame (the page pulls them one by one): keep the idle view live a while."""
+        self._pulled_at = time.monotonic()
+
+    @property
+    def watching(self) -> bool:
+        """Someone watches the live tip view: a stream is open, or a frame was pulled within ``PULL_HOLD_S``."""
+        return self.watchers > 0 or time.monotonic() - self._pulled_at < PULL_HOLD_S
 
     @classmethod
     def create(cls, settings: Settings) -> RobotSession:
@@ -132,7 +147,7 @@ class RobotSession:
                 continue
             try:
                 self.backend.clock.sleep(self.tick_s)
-                frame = self.backend.tip_camera.latest() if self.watchers > 0 else None
+                frame = self.backend.tip_camera.latest() if self.watching else None
                 if failing:
                     log.info("the idle clock: the robot answers again")
                     if self.on_robot_answers is not None:

@@ -212,7 +212,8 @@ def test_a_tip_camera_that_sends_nothing_shows_a_picture_that_says_so() -> None:
 
     tip = TipStream()
     app = FastAPI()
-    app.state.console = SimpleNamespace(service=SimpleNamespace(tip=tip), session=SimpleNamespace(watchers=0))
+    session = SimpleNamespace(watchers=0, pulled=lambda: None)
+    app.state.console = SimpleNamespace(service=SimpleNamespace(tip=tip), session=session)
     app.include_router(router)
     client = TestClient(app)
     single = client.get("/api/tip.jpg")
@@ -226,3 +227,58 @@ def test_a_tip_camera_that_sends_nothing_shows_a_picture_that_says_so() -> None:
     assert parts[0] == placeholder_jpeg() and parts[1:] == [frame]
     picture = cv2.imdecode(np.frombuffer(parts[0], np.uint8), cv2.IMREAD_COLOR)
     assert picture.shape == (240, 320, 3) and picture.max() > 150 and np.median(picture) < 40  # light words on dark
+
+
+def test_the_page_pulls_the_newest_tip_frame_one_at_a_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    """GET /api/tip.jpg?after=N waits for a frame newer than N and gives the newest, not the next in a queue: a
+    viewer on a slow link that takes frames this way sees the camera as it is now (an MJPEG stream fell 6 s behind
+    in 8 s at 150 kB/s, bench/console.py). No frame within the wait is a 204; a number from before a restart gives
+    the newest frame at once; each pull keeps the idle tip view live."""
+    import threading
+    from types import SimpleNamespace
+
+    from fastapi import FastAPI
+
+    import server.api
+    from server.api import router
+    from server.tip import TipStream
+
+    monkeypatch.setattr(server.api, "TIP_WAIT_S", 0.5)
+    tip, pulls = TipStream(), []
+    app = FastAPI()
+    session = SimpleNamespace(watchers=0, pulled=lambda: pulls.append(time.monotonic()))
+    app.state.console = SimpleNamespace(service=SimpleNamespace(tip=tip), session=session)
+    app.include_router(router)
+    client = TestClient(app)
+    for k in range(3):
+        tip.put(b"frame %d" % k)
+    first = client.get("/api/tip.jpg", params={"after": -1})
+    assert first.status_code == 200 and first.headers["X-Frame-Index"] == "2" and first.content == b"frame 2"
+    threading.Timer(0.2, lambda: [tip.put(b"frame %d" % k) for k in (3, 4)]).start()
+    t0 = time.monotonic()
+    later = client.get("/api/tip.jpg", params={"after": 2})  # waits for the camera, then takes the newest
+    assert time.monotonic() - t0 >= 0.15 and later.headers["X-Frame-Index"] in ("3", "4")
+    newest = client.get("/api/tip.jpg", params={"after": 3})
+    assert newest.headers["X-Frame-Index"] == "4" and newest.content == b"frame 4"
+    t0 = time.monotonic()
+    none = client.get("/api/tip.jpg", params={"after": 4})  # the camera sends nothing
+    assert none.status_code == 204 and none.headers["X-Frame-Index"] == "4" and time.monotonic() - t0 >= 0.45
+    restarted = client.get("/api/tip.jpg", params={"after": 5000})  # numbered by a console before a restart
+    assert restarted.status_code == 200 and restarted.content == b"frame 4"
+    assert client.get("/api/tip.jpg", params={"after": -2}).status_code == 422
+    assert len(pulls) == 5
+
+
+def test_a_pulled_tip_frame_keeps_the_idle_view_live_a_while(monkeypatch: pytest.MonkeyPatch) -> None:
+    import server.session
+    from server.session import RobotSession
+
+    monkeypatch.setattr(server.session, "PULL_HOLD_S", 0.3)
+    session = RobotSession(backend=None, simulator=None)  # type: ignore[arg-type]
+    assert not session.watching
+    session.pulled()
+    assert session.watching
+    time.sleep(0.4)
+    assert not session.watching
+    session.watchers += 1  # an MJPEG stream open
+    assert session.watching
