@@ -28,6 +28,11 @@ function showTipAge() {  // at each answer, and twice a second (a request may ha
     `No new tip-camera frame for ${age.toFixed(0)} s: the picture above is old.`);
 }
 const startTipStream = () => tipWorker.postMessage({ restart: true });
+// No frames for a page no one looks at (a phone in a pocket, another tab): they would only take the wifi's bandwidth.
+document.addEventListener("visibilitychange", () => {
+  tipWorker.postMessage({ paused: document.hidden });
+  tipShownAt = Date.now();  // back in view: the caption counts from now, not from when the page was hidden
+});
 let CAUSES = [];
 let current = { plan: null, berries: [], trials: [], review: [], tagging: null, keyframes: [] };
 

@@ -2,12 +2,18 @@
 // request waits for the frame after the last one this worker has (GET /api/tip.jpg?after=N), so one frame is in
 // flight however slow the link. The page is told of each frame (a JPEG blob and its number) and of each answer
 // without one. {restart: true} from the page starts again from the server's newest frame (after a reconnection: a
-// restarted console numbers its frames from 0 again).
-let after = -1;
-self.onmessage = (e) => { if (e.data && e.data.restart) after = -1; };
+// restarted console numbers its frames from 0 again). {paused: true} stops the pulls while the page is hidden (a
+// phone in a pocket, another tab), {paused: false} starts them again.
+let after = -1, paused = false, resume = null;
+self.onmessage = (e) => {
+  if (!e.data) return;
+  if (e.data.restart) after = -1;
+  if ("paused" in e.data) { paused = e.data.paused; if (!paused && resume) { resume(); resume = null; } }
+};
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 (async () => {
   for (;;) {
+    if (paused) await new Promise((resolve) => { resume = resolve; });
     let status = null;
     try {
       const r = await fetch(`/api/tip.jpg?after=${after}`, { cache: "no-store" });

@@ -1,6 +1,7 @@
 """The operator flow in headless Chromium: load the page, wait for the 3D scene, click a berry sphere in the
 canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag, and see the
-page at a phone's width. Also: the live views come back after the connection breaks.
+page at a phone's width. Also: the live views come back after the connection breaks, and a hidden page pulls no
+tip frames.
 
 Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane),
 console-tag.png (the tag form with the trial's tip frames) and console-phone.png.
@@ -471,6 +472,17 @@ def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) ->
             page.goto(f"{url}/?token={TOKEN}")
             until(lambda: viewers(url) >= 1, 60, "the 3D client to connect")
             until(lambda: tip_view_moves(page), 30, "the live tip view")
+            # A page no one looks at (a phone in a pocket, another tab) pulls no frames; back in view, it does again.
+            hide = """h => { Object.defineProperty(document, "hidden", {value: h, configurable: true});
+              document.dispatchEvent(new Event("visibilitychange")); }"""
+            frame = lambda: page.get_by_test_id("tip").get_attribute("data-frame")  # noqa: E731
+            page.evaluate(hide, True)
+            time.sleep(1.0)  # a pull under way ends
+            hidden_at = frame()
+            time.sleep(1.5)
+            assert frame() == hidden_at, "a hidden page went on pulling tip frames"
+            page.evaluate(hide, False)
+            until(lambda: frame() != hidden_at, 10, "the tip view to move once the page is seen again")
         time.sleep(2.0)  # the server is gone: the page says so
         until(lambda: page.get_by_test_id("offline").is_visible(), 10, "the page to say it has no answer")
         with live_server(settings, port=port) as url:
