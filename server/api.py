@@ -205,7 +205,7 @@ def get_trials(
 ) -> list[dict[str, Any]]:
     svc = service(request)
     found = svc.trials(limit=limit, before=before, to_review=review, run_id=run)
-    response.headers["X-Total-Count"] = str(svc.store.count_trials(to_review=review, run_id=run))
+    response.headers["X-Total-Count"] = str(svc.count_trials(run_id=run, to_review=review))
     return found
 
 

@@ -353,6 +353,11 @@ class ConsoleService:
         self._require_run(run_id)
         return [self._as_ended(t) for t in self.store.trials(run_id=run_id, **page)]
 
+    def count_trials(self, run_id: int | None = None, to_review: bool = False) -> int:
+        """How many trials there are, of one run or of all (``to_review``: only the failures to review)."""
+        self._require_run(run_id)
+        return self.store.count_trials(to_review=to_review, run_id=run_id)
+
     def _require_run(self, run_id: int | None) -> None:
         if run_id is not None and not self.store.has_run(run_id):
             raise NotFoundError(f"no run {run_id}; GET /api/runs lists them")
