@@ -453,9 +453,10 @@ def tip_view_moves(page: Any) -> bool:
 @pytest.mark.browser
 @pytest.mark.slow
 def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) -> None:
-    """A server restart, or the tunnel's wifi dropping the connection, ended the tip view's MJPEG response, and the
-    <img> kept its last frame as if it were live; viser's 3D client retries only while its frame has the keyboard's
-    focus, so it stayed "Inactive". Both come back once the page's event stream connects again."""
+    """A server restart, or the tunnel's wifi dropping the connection, ended the tip view's MJPEG response (the page
+    read one then), and the <img> kept its last frame as if it were live; viser's 3D client retries only while its
+    frame has the keyboard's focus, so it stayed "Inactive". Both come back once the page's event stream connects
+    again; the tip view's pulls start again from the new server's frames."""
     import socket
 
     with socket.socket() as s:
