@@ -24,7 +24,7 @@ tipWorker.onmessage = (e) => {
 };
 function showTipAge() {  // at each answer, and twice a second (a request may hang while the wifi is down)
   const age = (Date.now() - tipShownAt) / 1000;
-  $("tip-age").textContent = age < TIP_STALE_S ? "" : (tipStatus === 503 ? "No tip-camera frame yet." :
+  $("tip-age").textContent = age < TIP_STALE_S ? "" : (tipStatus === 503 || !tipUrl ? "No tip-camera frame yet." :
     `No new tip-camera frame for ${age.toFixed(0)} s: the picture above is old.`);
 }
 const startTipStream = () => tipWorker.postMessage({ restart: true });
