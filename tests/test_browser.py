@@ -478,7 +478,7 @@ def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) ->
               document.dispatchEvent(new Event("visibilitychange")); }"""
             frame = lambda: page.get_by_test_id("tip").get_attribute("data-frame")  # noqa: E731
             page.evaluate(hide, True)
-            time.sleep(1.0)  # a pull under way ends
+            time.sleep(2.0)  # a pull under way ends, and the page shows its frame
             hidden_at = frame()
             time.sleep(1.5)
             assert frame() == hidden_at, "a hidden page went on pulling tip frames"
