@@ -294,6 +294,7 @@ TIP_WAIT_S = 2.0
 @router.get(
     "/tip.jpg",
     summary="The newest tip-camera frame with its detections; with ?after=N, the next one after frame N",
+    response_class=Response,
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "The frame; its number is in X-Frame-Index."},
         204: {"description": f"No frame newer than N came within {TIP_WAIT_S:.0f} s (the camera sends nothing)."},
