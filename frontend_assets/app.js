@@ -197,12 +197,15 @@ function renderSummary(s) {
 // The summary counts every run's trials, or one console run's (each start of the console is a run: its scene, seed
 // and detector), as chosen above it.
 const loadSummary = () => api("GET", `/api/summary${$("summary-run").value ? `?run=${$("summary-run").value}` : ""}`);
+// Only the runs that have trials, and this one: each start of the console makes a run, and a season's restarts would
+// fill the list with empty ones (GET /api/runs has them all).
 function renderRuns(runs, thisRun) {
   const select = $("summary-run"), chosen = select.value;
-  select.innerHTML = `<option value="">every run</option>` + runs.slice().reverse().map((r) =>
+  const shown = runs.filter((r) => r.trials > 0 || r.id === thisRun);
+  select.innerHTML = `<option value="">every run</option>` + shown.slice().reverse().map((r) =>
     `<option value="${r.id}">run ${r.id}${r.id === thisRun ? " (this one)" : ""}: ${r.started_at.slice(0, 16).replace("T", " ")}, ` +
     `${r.scene} seed ${r.seed}${r.detector ? `, ${r.detector}` : ""}, ${r.trials} trial${r.trials === 1 ? "" : "s"}</option>`).join("");
-  select.value = runs.some((r) => String(r.id) === chosen) ? chosen : "";
+  select.value = shown.some((r) => String(r.id) === chosen) ? chosen : "";
   showRunCsv();
 }
 function showRunCsv() {  // the chosen run's trials as CSV (the Trials header's link has every trial)

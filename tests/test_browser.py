@@ -92,6 +92,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
     for i in range(100):
         store.finish_trial(store.start_trial(run_id, f"b{i}", "p1", "base"), "succeeded", 3.0, 0.004, "earlier", None)
     earlier = 102
+    empty_run = store.new_run("sim", "base", 2)  # a console started and closed with no trial
     with chromium() as (browser, errors):
         with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as api:
             page = open_page(browser, errors)
@@ -215,7 +216,14 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert page.get_by_test_id("to-review").inner_text() == ""
             # The summary counts every run's trials, or one console run's alone (the earlier run's 102 and this one's).
             runs = api.get("/api/runs").json()
-            assert [r["trials"] for r in runs] == [earlier, 1]
+            assert [r["trials"] for r in runs] == [earlier, 0, 1]
+            # The list leaves out runs without trials (but this one): a season's restarts would fill it.
+            listed = page.get_by_test_id("summary-run").locator("option")
+            assert [listed.nth(i).get_attribute("value") for i in range(listed.count())] == [
+                "",
+                str(runs[-1]["id"]),
+                str(run_id),
+            ] and empty_run == runs[1]["id"]
             n = page.get_by_test_id("summary").locator("tbody td").nth(3)
             assert n.inner_text() == str(earlier + 1)
             page.get_by_test_id("summary-run").select_option(str(runs[-1]["id"]))
