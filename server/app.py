@@ -199,10 +199,19 @@ class Console:
                 log.exception("updating the robot in the 3D scene failed")
 
     def close(self) -> None:
-        self.service.stop()
-        self.service.publisher.close()
-        self.session.close()
-        self.viser_server.stop()
+        """Halt the arm, then close the rest. A robot that no longer answers cannot be halted and is said so in one
+        line, and the rest closes all the same: a service manager (systemd, or ``timeout``) stops the console and
+        the simulator's process at once, so at shutdown the simulator may be gone already."""
+        try:
+            self.service.stop()
+        except RobotError as exc:
+            log.warning("shutting down, the robot could not be told to stop: %s", exc)
+        finally:
+            self.service.publisher.close()
+            try:
+                self.session.close()
+            finally:
+                self.viser_server.stop()
 
 
 class TokenGate:

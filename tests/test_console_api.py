@@ -632,12 +632,18 @@ def sim_children() -> list[int]:
 
 
 @pytest.mark.slow
-def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> None:
+def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """The simulator's process gone (or, on the robot, a device that stops answering): the API answers 503 with the
     reason instead of a bare 500, /api/state carries it for the page's red bar, and a trial it cut short ends as
-    aborted with the reason, not stuck as running; a calibration it cuts short ends failed with the reason."""
+    aborted with the reason, not stuck as running; a calibration it cuts short ends failed with the reason. The
+    console then shuts down cleanly, as when a service manager stops it and the simulator at once (its shutdown
+    failed before, on the stop it could not send, and left the 3D scene's server running)."""
+    import logging
+
     settings = Settings(seed=1, realtime=True, data_dir=tmp_path, token=TOKEN)
+    uvicorn_log = logging.getLogger("uvicorn.error")
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
+        uvicorn_log.addHandler(caplog.handler)  # after uvicorn's own logging set-up, which the server's start runs
         assert c.get("/api/state").json()["robot_error"] is None
         plan = first_proposed_plan(c, c.post("/api/scan").json()["berries"])
         trial_id = c.post(f"/api/plans/{plan['id']}/approve").json()["trial_id"]
@@ -654,6 +660,9 @@ def test_when_the_simulator_dies_the_page_and_the_api_say_so(tmp_path: Path) -> 
         calibrate = c.post("/api/calibration/base-camera")
         assert calibrate.status_code == 409 and "the simulator process exited" in calibrate.json()["detail"]
         assert c.get("/api/state").json()["robot_error"].startswith("the robot failed: the simulator process exited")
+    uvicorn_log.removeHandler(caplog.handler)
+    assert "shutting down, the robot could not be told to stop: the simulator process exited" in caplog.text
+    assert "Application shutdown failed" not in caplog.text and "Traceback" not in caplog.text
 
     # The same in the middle of the base camera's calibration: its run ends failed, with the reason.
     with (
