@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -37,6 +38,28 @@ def make_detector(name: str, weights: Path | None, max_side_px: int = 640, raw_s
     raise typer.BadParameter(
         f"unknown detector {name!r}; choose one of: {', '.join(DETECTORS)}", param_hint="--detector"
     )
+
+
+def output_folder(path: Path, option: str) -> Path:
+    """``path`` as a folder to write into, made now: a long run finds out at its start, not at its end, that what it
+    makes cannot be written (a path that is a file, a folder it may not write in)."""
+    if path.exists() and not path.is_dir():
+        raise typer.BadParameter(f"{path} is a file, not a folder", param_hint=option)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise typer.BadParameter(f"cannot make the folder {path}: {exc.strerror or exc}", param_hint=option) from None
+    if not os.access(path, os.W_OK):
+        raise typer.BadParameter(f"cannot write in {path}", param_hint=option)
+    return path
+
+
+def output_file(path: Path, option: str) -> Path:
+    """``path`` as a file that a long run writes at its end, checked now (and its folder made)."""
+    if path.is_dir():
+        raise typer.BadParameter(f"{path} is a folder; give the name of a file", param_hint=option)
+    output_folder(path.parent, option)
+    return path
 
 
 def _class_ids(text: str) -> set[int]:
@@ -108,6 +131,7 @@ def train(
     for d in data:
         if not (d / "images").is_dir():
             raise typer.BadParameter(f"{d} has no images/ folder", param_hint="--data")
+    output_file(out, "--out")  # its checkpoint is first written after an epoch, the weights at the end
     from perception.model import ARCHITECTURES
 
     if arch not in ARCHITECTURES:
@@ -179,9 +203,9 @@ def predict(
         raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {images}{hint}")
     if draw is not None and draw.resolve() == images.resolve():
         raise typer.BadParameter("the images' own folder: drawing would overwrite them", param_hint="--draw")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    output_file(out, "--out")
     if draw is not None:
-        draw.mkdir(parents=True, exist_ok=True)
+        output_folder(draw, "--draw")
     # Full-resolution colour (no 4:2:0 subsampling): a 1 px coloured outline stays its colour.
     jpeg = [cv2.IMWRITE_JPEG_QUALITY, 90]
     if hasattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR"):
@@ -284,6 +308,9 @@ def evaluate_cmd(
     size, on the first image of each; the headline figure is the largest size's)."""
     from perception.evaluate import evaluate
 
+    if json_out is not None:
+        output_file(json_out, "--json")
+
     det = make_detector(detector, weights, max_side, raw_scores)
     ripe = _class_ids(ripe_classes)
     threshold = getattr(det, "threshold", 0.0)
@@ -320,6 +347,9 @@ def compare(
     drawn with replacement), and each against the first on the same draws: which differences the images can tell
     apart from the luck of which images were taken."""
     from perception.evaluate import compare as compare_detectors
+
+    if json_out is not None:
+        output_file(json_out, "--json")
 
     entries = [(str(w), make_detector("berrynet", w, max_side, raw_scores)) for w in weights or []]
     if color:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import os
 import socket
@@ -13,6 +14,7 @@ from typing import IO, Annotated
 import typer
 
 from perception.cli import app as detector_app
+from perception.cli import output_folder
 from robot.cli import app as calibrate_app
 from robot.errors import CalibrationFailed, HardwareUnavailable
 from robot.hardware.cli import app as hardware_app
@@ -75,7 +77,12 @@ def serve(
             "a URL is printed for each of this machine's addresses)."
         ),
     ] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="The one port for the page, the API and the 3D scene.")] = 8000,
+    port: Annotated[
+        int,
+        typer.Option(
+            min=0, max=65535, help="The one port for the page, the API and the 3D scene (0: a free one, printed)."
+        ),
+    ] = 8000,
     data_dir: Annotated[
         Path, typer.Option(help="Where the console keeps its trial store, keyframes and token.")
     ] = Path("data"),
@@ -168,12 +175,19 @@ def serve(
         _, calibration_note = choose_base_calibration(settings, saved_calibration)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--base-calibration") from None
-    taken = port_in_use(host, port)  # before the robot starts (seconds) and before a URL to another server is printed
-    if taken is not None:
+    if port == 0:  # a free port of the system's choosing, so that the URL printed below is the real one
+        port = free_port(host)
+        settings = replace(settings, port=port)
+    # Before the robot starts (seconds) and before a URL to another server is printed:
+    refused = cannot_listen(host, port)
+    if refused is not None:
+        why, in_use = refused
         raise typer.BadParameter(
-            f"cannot listen on {host}:{port}: {taken} (another console running?); stop it or pick another --port",
-            param_hint="--port",
+            f"cannot listen on {host}:{port}: {why}"
+            + (" (another console running?); stop it or pick another --port" if in_use else "; check --host"),
+            param_hint="--port" if in_use else "--host",
         )
+    output_folder(data_dir, "--data-dir")
     holder = hold_data_dir(data_dir)  # kept for the process's life: one console per data directory
     if isinstance(holder, str):
         raise typer.BadParameter(holder, param_hint="--data-dir")
@@ -223,18 +237,28 @@ def hold_data_dir(data_dir: Path) -> IO[str] | str:
     return f
 
 
-def port_in_use(host: str, port: int) -> str | None:
-    """Why ``host``:``port`` cannot be listened on (the system's words), or None when it can. Bound the way uvicorn
-    binds (address reuse on), so a port left in TIME_WAIT by a console just stopped counts as free."""
-    if port == 0:
-        return None
+def free_port(host: str) -> int:
+    """A port nothing listens on at ``host`` now (0 where ``host`` cannot be bound: ``cannot_listen`` says why)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, 0))
+        except OSError:
+            return 0
+        return int(probe.getsockname()[1])
+
+
+def cannot_listen(host: str, port: int) -> tuple[str, bool] | None:
+    """Why ``host``:``port`` cannot be listened on (the system's words) and whether it is because the port is taken
+    (else the address: a name that does not resolve, an address of another machine), or None when it can. Bound the
+    way uvicorn binds (address reuse on), so a port left in TIME_WAIT by a console just stopped counts as free."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             probe.bind((host, port))
         except OSError as exc:
-            return exc.strerror or str(exc)
+            return exc.strerror or str(exc), exc.errno in (errno.EADDRINUSE, errno.EACCES)
     return None
 
 
@@ -304,15 +328,20 @@ def _show_warning(
 
 
 def main() -> None:
-    """Run the command line; bad input (a missing file, an empty folder, a checkpoint that does not fit, a device
-    of the robot that does not open) ends with its message and exit status 2 instead of a traceback, unless
-    DETECT2GRASP_TRACEBACK=1; a warning (say, some images without a label file) is one line, "Warning: ...",
-    without the line of code that raised it."""
+    """Run the command line; bad input (a missing file, an empty folder, an output path that is a file, a checkpoint
+    that does not fit, a device of the robot that does not open) ends with its message and exit status 2 instead
+    of a traceback, unless DETECT2GRASP_TRACEBACK=1; a warning (say, some images without a label file) is one line,
+    "Warning: ...", without the line of code that raised it."""
     if os.environ.get(TRACEBACK_ENV) != "1":
         warnings.showwarning = _show_warning
     try:
         app()
-    except (FileNotFoundError, NotADirectoryError, ValueError, HardwareUnavailable, CalibrationFailed) as e:
+    except (
+        OSError,
+        ValueError,
+        HardwareUnavailable,
+        CalibrationFailed,
+    ) as e:  # OSError: a path that is a file, a disk full
         if os.environ.get(TRACEBACK_ENV) == "1":
             raise
         print(f"Error: {e}", file=sys.stderr)

@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from perception.cli import output_folder
 from sim.config import SCENES
 
 app = typer.Typer(help="The simulated world: scenes, snapshots of both cameras.", no_args_is_help=True)
@@ -139,6 +140,7 @@ def harvest(
         raise typer.BadParameter(
             f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}", param_hint="--scenario"
         )
+    output_folder(out, "--out")  # results.json is written at the end: find out now that it can be
     detector = tip_detector = None
     if weights is not None:
         from perception.learned import LearnedDetector

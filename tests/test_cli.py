@@ -114,3 +114,80 @@ def test_serve_refuses_a_data_directory_another_console_holds(tmp_path: Path) ->
     again = hold_data_dir(tmp_path / "d")  # free once the first console is gone
     assert not isinstance(again, str)
     again.close()
+
+
+def _said(output: str) -> str:
+    return re.sub(r"[\s│╭╮╰╯─]+", " ", output)  # the message as one line, out of typer's box
+
+
+def test_long_runs_refuse_an_output_they_could_not_write_before_they_start(tmp_path: Path) -> None:
+    """A harvest writes results.json at its end, training its first checkpoint after an epoch, eval its JSON at the
+    end: an --out that is a file, or under one, was found only then, with a traceback, and the run was lost."""
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("not a folder")
+    result = runner.invoke(app, ["harvest", "--out", str(a_file), "--trials", "1"])
+    assert result.exit_code == 2 and f"{a_file} is a file, not a folder" in _said(result.output)
+    assert "trial" not in result.output.replace("--trials", "")  # refused before the first trial
+    result = runner.invoke(app, ["harvest", "--out", str(a_file / "run"), "--trials", "1"])
+    assert result.exit_code == 2 and "Not a directory" in _said(result.output)
+    import cv2
+    import numpy as np
+
+    data = tmp_path / "set"
+    (data / "images").mkdir(parents=True)
+    cv2.imwrite(str(data / "images" / "a.png"), np.zeros((48, 64, 3), np.uint8))
+    result = runner.invoke(app, ["detector", "train", "--data", str(data), "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "is a folder; give the name of a file" in _said(result.output)
+    result = runner.invoke(app, ["detector", "eval", "--images", str(data / "images"), "--labels", str(data),
+                                 "--json", str(a_file / "report.json")])  # fmt: skip
+    assert result.exit_code == 2 and "is a file, not a folder" in _said(result.output)
+    result = runner.invoke(app, ["detector", "predict", "--images", str(data / "images"), "--out", str(a_file / "b")])
+    assert result.exit_code == 2 and "is a file, not a folder" in _said(result.output)
+    result = runner.invoke(app, ["serve", "--data-dir", str(a_file), "--port", "8765"])
+    assert result.exit_code == 2 and "--data-dir" in _said(result.output) and "token=" not in result.output
+
+
+def test_serve_names_a_bad_port_or_host(tmp_path: Path) -> None:
+    for port in ("-1", "70000"):
+        result = runner.invoke(app, ["serve", "--port", port, "--data-dir", str(tmp_path / "d")])
+        assert result.exit_code == 2 and "--port" in _said(result.output)
+    result = runner.invoke(app, ["serve", "--host", "999.1.1.1", "--port", "8765", "--data-dir", str(tmp_path / "d")])
+    said = _said(result.output)
+    assert result.exit_code == 2 and "--host" in said and "another console" not in said, said
+    assert not (tmp_path / "d").exists()
+
+
+def test_an_os_error_is_one_line_and_status_2(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """A path the options could not check ahead (say, a disk that fills) ends as bad input does, not with a
+    traceback."""
+    import sys
+
+    import pytest
+    import typer
+
+    import server.cli
+    from server.cli import TRACEBACK_ENV, main
+
+    failing = typer.Typer()
+
+    @failing.command()
+    def write() -> None:
+        raise OSError(28, "No space left on device", "out/results.json")
+
+    monkeypatch.setattr(server.cli, "app", failing)
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    monkeypatch.setattr(sys, "argv", ["detect2grasp"])
+    with pytest.raises(SystemExit) as ended:
+        main()
+    assert ended.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("Error: [Errno 28] No space left on device: 'out/results.json'") and "Traceback" not in err
+
+
+def test_port_0_is_a_free_port_printed_as_itself() -> None:
+    """`serve --port 0` picks a free port before it prints the URL (it printed ":0", a URL that opens nothing)."""
+    from server.cli import cannot_listen, free_port
+
+    port = free_port("127.0.0.1")
+    assert 0 < port < 65536 and cannot_listen("127.0.0.1", port) is None
+    assert free_port("192.0.2.1") == 0  # a documentation address (RFC 5737), no machine's: cannot_listen then says why
