@@ -9,7 +9,8 @@ median of ``--repeats`` runs:
 - what the page reads after each trial now (the newest 100 trials, the newest 100 failures to review, their counts
   and the summary), against what it read before (every trial, and the summary's own walk over them all again,
   without the indexes);
-with the kilobytes of JSON each sends.
+with the kilobytes of JSON each sends, and compressed as the console sends it to a browser (gzip, level 9:
+starlette's GZipMiddleware).
 
 Run: ``.venv/bin/python bench/trials.py [--trials 2000,10000] [--repeats 5]``.
 """
@@ -17,6 +18,7 @@ Run: ``.venv/bin/python bench/trials.py [--trials 2000,10000] [--repeats 5]``.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import shutil
 import sqlite3
@@ -84,7 +86,7 @@ def main() -> None:
     ap.add_argument("--trials", default="2000,10000", help="Store sizes, comma separated.")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    print(f"{'trials':>7} | {'what':<44} | {'median ms':>9} | {'JSON KB':>8}")
+    print(f"{'trials':>7} | {'what':<44} | {'median ms':>9} | {'JSON KB':>8} | {'gzip KB':>8}")
     for n in (int(x) for x in args.trials.split(",")):
         with tempfile.TemporaryDirectory() as tmp:
             store = Store(Path(tmp) / "now")
@@ -116,7 +118,9 @@ def main() -> None:
             ]
             for what, fn in rows:
                 ms, out = median_ms(fn, args.repeats)
-                print(f"{n:>7} | {what:<44} | {ms:>9.1f} | {len(json.dumps(out)) / 1024:>8.0f}")
+                sent = json.dumps(out).encode()
+                kb, gz = len(sent) / 1024, len(gzip.compress(sent, compresslevel=9)) / 1024
+                print(f"{n:>7} | {what:<44} | {ms:>9.1f} | {kb:>8.0f} | {gz:>8.0f}")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import io
 import logging
 import threading
@@ -22,6 +23,7 @@ import uvicorn
 import viser
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.middleware.gzip import GZipMiddleware
 from starlette.responses import PlainTextResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -41,6 +43,10 @@ from server.store import StorageError, Store
 
 log = logging.getLogger(__name__)
 VISER_CLIENT = Path(viser.__file__).parent / "client" / "build" / "index.html"
+GZIP_EXCLUDED = ("image/jpeg", "image/png", "image/svg+xml", "multipart/x-mixed-replace")
+"""Responses left uncompressed: the images (JPEG and PNG are compressed already; the favicon is tiny) and the live
+MJPEG stream."""
+
 FRUSTUM_PERIOD_S = 0.2
 """The tip image on the 3D frustum is refreshed at 5 Hz (the 2D panel gets every frame)."""
 
@@ -313,6 +319,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
 
     app.add_middleware(TokenGate)
+    # Compressed JSON, CSV and the page's files for a tunnel's slow wifi (the page reads a hundred trials after each
+    # trial). Not the live MJPEG view, which starlette before 1.5 cannot be told to leave alone: there, none.
+    if "exclude_content_types" in inspect.signature(GZipMiddleware).parameters:
+        app.add_middleware(GZipMiddleware, minimum_size=1000, exclude_content_types=GZIP_EXCLUDED)
 
     async def ws_authorized(ws: WebSocket) -> bool:
         console: Console = ws.app.state.console

@@ -68,6 +68,19 @@ def test_every_route_but_health_answers_401_without_the_token(client: TestClient
         assert "401" in repr(err.value) or getattr(err.value, "status_code", None) == 401
 
 
+def test_text_goes_compressed_and_pictures_and_the_live_stream_as_they_are(client: TestClient) -> None:
+    """For a tunnel's slow wifi the page, its script, the 3D client and the API's JSON go gzip-compressed; the JPEGs
+    are compressed already, and a compressor would hold back the live MJPEG stream's frames."""
+    gz = {**AUTH, "Accept-Encoding": "gzip"}
+    assert client.post("/api/scan", headers=AUTH).json()["berries"]
+    for path in ("/viser/", "/assets/app.js", "/api/berries", "/openapi.json"):
+        r = client.get(path, headers=gz)
+        assert r.status_code == 200 and r.headers.get("content-encoding") == "gzip", path
+    tip = client.get("/api/tip.jpg", params={"after": -1}, headers=gz)
+    assert tip.headers["content-type"] == "image/jpeg" and "content-encoding" not in tip.headers
+    # The MJPEG stream: test_an_open_mjpeg_view_does_not_hold_up_shutdown reads it from a real server.
+
+
 def test_token_in_the_url_becomes_a_cookie(client: TestClient) -> None:
     client.cookies.clear()
     r = client.get(f"/?token={TOKEN}", follow_redirects=False)
@@ -175,10 +188,13 @@ def test_an_open_mjpeg_view_does_not_hold_up_shutdown(tmp_path: Path) -> None:
 
     settings = Settings(seed=2, realtime=False, data_dir=tmp_path, token=TOKEN)
     got: list[int] = []
+    encodings: list[str | None] = []
     ended = threading.Event()
 
     def watch(url: str) -> None:
-        with httpx.stream("GET", url + "/api/tip.mjpg", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as r:
+        headers = {"Authorization": f"Bearer {TOKEN}", "Accept-Encoding": "gzip"}
+        with httpx.stream("GET", url + "/api/tip.mjpg", headers=headers, timeout=30) as r:
+            encodings.append(r.headers.get("content-encoding"))  # none: a compressor would hold frames back
             for chunk in r.iter_bytes():
                 got.append(len(chunk))
         ended.set()
@@ -194,6 +210,7 @@ def test_an_open_mjpeg_view_does_not_hold_up_shutdown(tmp_path: Path) -> None:
     shutdown_s = time.monotonic() - t0
     assert shutdown_s < 2.5, shutdown_s  # the server's grace period is 3 s
     assert ended.wait(5), "the stream did not end"
+    assert encodings == [None]
 
 
 def test_a_tip_camera_that_sends_nothing_shows_a_picture_that_says_so() -> None:
