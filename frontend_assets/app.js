@@ -442,8 +442,9 @@ $("tag").addEventListener("keydown", (e) => {
 });
 
 // After a break in the connection the two live views need a new start: the tip view asks again from the new
-// server's first frame (its numbers start again after a restart), and the 3D view's client (viser's) only retries while its own frame has the keyboard's focus, which on this page it
-// seldom has, so it would stay "Inactive"; the 3D view opens again on the overview.
+// server's first frame (its numbers start again after a restart), and the 3D view's client (viser's) only retries
+// while its own frame has the keyboard's focus, which on this page it seldom has, so it would stay "Inactive"; the
+// 3D view opens again on the overview.
 function reconnectViews() {
   startTipStream();
   try { $("scene").contentWindow.location.reload(); } catch { $("scene").src = $("scene").src; }

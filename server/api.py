@@ -298,7 +298,7 @@ TIP_WAIT_S = 2.0
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "The frame; its number is in X-Frame-Index."},
         204: {"description": f"No frame newer than N came within {TIP_WAIT_S:.0f} s (the camera sends nothing)."},
-        503: {"description": "No tip-camera frame yet."},
+        503: {"description": "No tip-camera frame yet, or the console is shutting down."},
     },
 )
 def tip_jpeg(
@@ -320,6 +320,8 @@ def tip_jpeg(
     index, jpeg = svc.tip.wait_newer(since, timeout_s=TIP_WAIT_S)
     if not jpeg:  # nothing from the tip camera yet: say so rather than answer an empty image
         return JSONResponse({"detail": "no tip-camera frame yet (it comes while a page watches, and in trials)"}, 503)
+    if svc.tip.closed:  # it would answer at once, again and again, until the server is gone
+        return JSONResponse({"detail": "the console is shutting down"}, 503)
     headers = {"Cache-Control": "no-store", "X-Frame-Index": str(index)}
     if index <= since:
         return Response(status_code=204, headers=headers)

@@ -283,7 +283,10 @@ def test_the_page_pulls_the_newest_tip_frame_one_at_a_time(monkeypatch: pytest.M
     restarted = client.get("/api/tip.jpg", params={"after": 5000})  # numbered by a console before a restart
     assert restarted.status_code == 200 and restarted.content == b"frame 4"
     assert client.get("/api/tip.jpg", params={"after": -2}).status_code == 422
-    assert len(pulls) == 5
+    tip.close()  # the server going down: no frame will come, and the page should not ask again at once
+    closing = client.get("/api/tip.jpg", params={"after": 4})
+    assert closing.status_code == 503 and "shutting down" in closing.json()["detail"]
+    assert len(pulls) == 6
 
 
 def test_a_pulled_tip_frame_keeps_the_idle_view_live_a_while(monkeypatch: pytest.MonkeyPatch) -> None:
