@@ -336,12 +336,8 @@ def main() -> None:
         warnings.showwarning = _show_warning
     try:
         app()
-    except (
-        OSError,
-        ValueError,
-        HardwareUnavailable,
-        CalibrationFailed,
-    ) as e:  # OSError: a path that is a file, a disk full
+    # OSError: what the options could not check ahead, such as a disk that fills, said in the system's words
+    except (OSError, ValueError, HardwareUnavailable, CalibrationFailed) as e:
         if os.environ.get(TRACEBACK_ENV) == "1":
             raise
         print(f"Error: {e}", file=sys.stderr)
