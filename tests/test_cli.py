@@ -12,6 +12,10 @@ from server.cli import app
 runner = CliRunner()
 
 
+def _said(output: str) -> str:
+    return re.sub(r"[\s│╭╮╰╯─]+", " ", output)  # the message as one line, out of typer's box
+
+
 def _commands(help_text: str) -> dict[str, str]:
     rows = re.findall(r"│ (\w[\w-]*)\s{2,}(.+?)\s*│", help_text.split("Commands")[-1])
     return dict(rows)
@@ -56,7 +60,7 @@ def test_serve_refuses_a_port_in_use_before_starting_the_robot_or_printing_a_url
         port = other.getsockname()[1]
         result = runner.invoke(app, ["serve", "--port", str(port), "--data-dir", str(tmp_path / "d")])
     assert result.exit_code == 2, result.output
-    said = re.sub(r"[\s│╭╮╰╯─]+", " ", result.output)  # the message as one line, out of typer's box
+    said = _said(result.output)
     assert f"cannot listen on 127.0.0.1:{port}" in said and "--port" in said
     assert "token=" not in result.output and not (tmp_path / "d").exists()  # no URL to the other server, no files
 
@@ -106,7 +110,7 @@ def test_serve_refuses_a_data_directory_another_console_holds(tmp_path: Path) ->
     try:
         result = runner.invoke(app, ["serve", "--port", "0", "--data-dir", str(tmp_path / "d")])
         assert result.exit_code == 2, result.output
-        said = re.sub(r"[\s│╭╮╰╯─]+", " ", result.output)  # the message as one line, out of typer's box
+        said = _said(result.output)
         assert "is in use by another console (pid" in said and "--data-dir" in said and "token=" not in said
     finally:
         first.close()
@@ -114,10 +118,6 @@ def test_serve_refuses_a_data_directory_another_console_holds(tmp_path: Path) ->
     again = hold_data_dir(tmp_path / "d")  # free once the first console is gone
     assert not isinstance(again, str)
     again.close()
-
-
-def _said(output: str) -> str:
-    return re.sub(r"[\s│╭╮╰╯─]+", " ", output)  # the message as one line, out of typer's box
 
 
 def test_long_runs_refuse_an_output_they_could_not_write_before_they_start(tmp_path: Path) -> None:
