@@ -9,7 +9,8 @@ from typer.testing import CliRunner
 
 from server.cli import app
 
-runner = CliRunner()
+# Wide enough that typer's box never breaks a long temporary path in two (pytest-xdist's folders are longer).
+runner = CliRunner(env={"COLUMNS": "400"})
 
 
 def _said(output: str) -> str:
