@@ -69,15 +69,20 @@ function renderBerries(berries) {
     tb.appendChild(tr);
   }
   updateNext();
+  if (!current.plan) $("plan").textContent = noPlan();
 }
 
 // Next berry wants ripe berries and an arm at rest; both the berry list and the state decide it.
 function updateNext() { $("next-berry").disabled = current.busy !== false || !(current.berries || []).some((b) => b.ripe); }
 
+// With no plan waiting (none yet, or the last one ran), say what makes one.
+const noPlan = () => (current.berries || []).length
+  ? "No plan waiting: pick a berry in the 3D view or the list, or press Next berry."
+  : "No plan waiting: Scan finds the berries to pick from.";
 function renderPlan(plan) {
   current.plan = plan;
   const el = $("plan");
-  if (!plan) { el.textContent = "No plan yet."; }
+  if (!plan) el.textContent = noPlan();
   else {
     const deg = (r) => (r * 180 / Math.PI).toFixed(0);
     // Red only for a plan that will not run (unreachable, rejected); one that ran is plain, its outcome is the trial's.
