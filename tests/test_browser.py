@@ -117,10 +117,12 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                     page.screenshot(path=str(ARTIFACTS / "console-failure.png"))
                     raise
                 time.sleep(4.0)
-                box = canvas.bounding_box()
+                # The 3D client can stall for tens of seconds in software WebGL after the camera moves (seen here on
+                # two cores): give the canvas longer than Playwright's 30 s.
+                box = canvas.bounding_box(timeout=90_000)
                 assert box is not None
                 # A real mouse click at the centre (force: viser lays transparent overlays over its canvas).
-                canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True)
+                canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True, timeout=90_000)
                 selected = until(
                     lambda b=berry: api.get("/api/state").json()["selected_berry"] == b["id"], 60, "the click to select"
                 )
@@ -129,7 +131,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 if plan["status"] == "proposed":
                     break
             assert plan is not None and plan["status"] == "proposed", "no reachable berry among the first six"
-            page.get_by_test_id("overview").click()
+            page.get_by_test_id("overview").click(timeout=90_000)
             # viser's notice about software WebGL would cover a corner of the picture: close it if shown.
             notice = page.frame_locator("#scene").locator(".mantine-Notification-closeButton")
             for i in range(notice.count()):
@@ -289,6 +291,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             row = page.locator(f'#trials tr[data-trial="{done["id"]}"]')
             row.wait_for(timeout=30_000)
             assert "obstruction_in_gripper" in row.inner_text()
+            # A new console has no berries yet: the plan panel says what comes first, not that a plan is to come.
+            plan_text = page.get_by_test_id("plan")
+            until(lambda: plan_text.inner_text().startswith("No plan waiting: Scan"), 10, "the empty plan's note")
             # On a phone the page stacks: nothing runs off to the side, STOP stays on screen as the panels scroll
             # by, and the 3D view keeps the page's width.
             page.set_viewport_size({"width": 390, "height": 844})
