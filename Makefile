@@ -30,8 +30,12 @@ lint: setup
 chromium:
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }
 
+# The tests but the browser ones in two processes (pytest-xdist): they wait on the simulator, and one process kept
+# one of the two cores busy. Then the browser tests, alone: beside other tests, Chromium drawing WebGL in software on
+# two cores misses the tests' timeouts. Each run fails when it ran no test.
 test: lint chromium
-	$(PY) -m pytest
+	$(PY) -m pytest -m "not browser" -n 2 --dist worksteal
+	$(PY) -m pytest -m browser
 
 bench: setup
 	$(PY) bench/sim.py

@@ -280,6 +280,7 @@ class BlankCamera:
         )  # fmt: skip
 
 
+@pytest.mark.browser
 @pytest.mark.slow
 def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The console on the real robot's adapters, with the SDK's double for the arm and a video file for the tip
