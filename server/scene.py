@@ -51,6 +51,13 @@ BALL_COLORS: dict[str, tuple[int, int, int]] = {
 """The base camera calibration's ball positions by outcome (``robot.base_calibration.PoseReport.outcome``)."""
 BALL_MARKER_M = 0.025
 """The calibration's ball markers are the ball's own size (about 25 mm)."""
+FOCUS_OFFSET_M = (0.0, -0.45, 0.12)
+"""Where the camera goes to point at a berry, from it: in front of the row (the robot's side), a little above."""
+FOCUS_NEAR_M = 0.15
+"""The near clipping plane while pointed at a berry: leaves and fruit within 15 cm of the camera would hide the berry
+(0.47 m away) and, drawn as points that big, cost a software renderer seconds a frame."""
+VIEWER_NEAR_M = 0.01
+"""The near plane otherwise (viser's own), for close looks with the mouse."""
 OVERVIEW_POSITION = (-0.75, -0.55, 1.15)
 OVERVIEW_LOOK_AT = (0.05, 0.35, 0.5)
 """The initial view: from behind, beside and above the robot, looking at the row and the approach planes."""
@@ -239,14 +246,17 @@ class ConsoleScene:
             client.camera.position = OVERVIEW_POSITION
             client.camera.look_at = OVERVIEW_LOOK_AT
             client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.near = VIEWER_NEAR_M
 
     def focus(self, p_base: FloatArray) -> None:
-        """Point every viewer's camera at a point from in front of the row (the robot's side)."""
+        """Point every viewer's camera at a point from in front of the row (the robot's side), with what lies within
+        ``FOCUS_NEAR_M`` of the camera left out (Overview brings it back)."""
         p = np.asarray(p_base, float)
         for client in self.server.get_clients().values():
-            client.camera.position = tuple(p + np.array([0.0, -0.45, 0.12]))
+            client.camera.position = tuple(p + np.array(FOCUS_OFFSET_M))
             client.camera.look_at = tuple(p)
             client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.near = FOCUS_NEAR_M
 
     def show_point_cloud(self, frames: RGBDFrame | list[RGBDFrame], stride: int = POINT_CLOUD_STRIDE) -> int:
         """Coloured points of RGB-D frames (a scan's views) in the base frame; returns how many were drawn."""

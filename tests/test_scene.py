@@ -116,3 +116,29 @@ def test_berry_spheres_say_unripe_and_passed_over_apart_from_candidates() -> Non
         assert tuple(scene._berry_handles["b3"].color) == STATE_COLORS["candidate"] and len(scene._berry_handles) == 1
     finally:
         server.stop()
+
+
+def test_pointing_at_a_berry_leaves_out_what_is_near_the_camera_until_the_overview() -> None:
+    """Focus puts each viewer's camera in front of the berry with the near plane at ``FOCUS_NEAR_M``: leaves just in
+    front of the camera would hide the berry and, as huge points, cost a software renderer 20-40 s a frame (measured
+    in headless Chromium; 5-7 s with the plane). Overview gives the close range back."""
+    from types import SimpleNamespace
+
+    from server.scene import FOCUS_NEAR_M, FOCUS_OFFSET_M, OVERVIEW_POSITION, VIEWER_NEAR_M
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scene = ConsoleScene(server)
+        viewers = {i: SimpleNamespace(camera=SimpleNamespace(near=VIEWER_NEAR_M)) for i in range(2)}
+        server.get_clients = lambda: viewers  # type: ignore[method-assign]
+        berry = np.array([0.1, 0.42, 0.63])
+        scene.focus(berry)
+        for v in viewers.values():
+            assert np.allclose(v.camera.position, berry + FOCUS_OFFSET_M) and np.allclose(v.camera.look_at, berry)
+            assert v.camera.near == FOCUS_NEAR_M < 0.5 * float(np.linalg.norm(FOCUS_OFFSET_M))  # the berry stays
+        scene.overview()
+        for v in viewers.values():
+            assert v.camera.position == OVERVIEW_POSITION and v.camera.near == VIEWER_NEAR_M
+    finally:
+        server.stop()
