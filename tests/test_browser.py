@@ -117,8 +117,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                     page.screenshot(path=str(ARTIFACTS / "console-failure.png"))
                     raise
                 time.sleep(4.0)
-                # The 3D client can stall for tens of seconds in software WebGL after the camera moves (seen here on
-                # two cores): give the canvas longer than Playwright's 30 s.
+                # Software WebGL draws this close view at 5-7 s a frame here (20-40 s before the focus view's near
+                # plane left out the leaves by the camera), each call waits for a frame: past Playwright's 30 s.
                 box = canvas.bounding_box(timeout=90_000)
                 assert box is not None
                 # A real mouse click at the centre (force: viser lays transparent overlays over its canvas).
