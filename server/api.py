@@ -6,7 +6,7 @@ import asyncio
 from collections.abc import Iterator
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Path, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 
@@ -186,6 +186,12 @@ def undo_calibration(request: Request) -> dict[str, Any]:
     return service(request).undo_calibration()
 
 
+SQLITE_MAX_INT = 2**63 - 1
+"""The largest id SQLite stores: a larger one in a path or query is refused (422), not passed down to overflow."""
+TrialId = Annotated[int, Path(ge=1, le=SQLITE_MAX_INT)]
+RowIdQuery = Query(ge=1, le=SQLITE_MAX_INT)
+
+
 @router.get(
     "/trials",
     summary="Trials, newest last: every one, or a page of them",
@@ -199,9 +205,9 @@ def get_trials(
     request: Request,
     response: Response,
     limit: Annotated[int | None, Query(ge=1, le=100_000)] = None,
-    before: Annotated[int | None, Query(ge=1)] = None,
+    before: Annotated[int | None, RowIdQuery] = None,
     review: bool = False,
-    run: Annotated[int | None, Query(ge=1)] = None,
+    run: Annotated[int | None, RowIdQuery] = None,
 ) -> list[dict[str, Any]]:
     svc = service(request)
     found = svc.trials(limit=limit, before=before, to_review=review, run_id=run)
@@ -215,12 +221,12 @@ def get_trials(
     description="`run`: one console run's trials only (`GET /api/runs`).",
     response_class=PlainTextResponse,
 )
-def get_trials_csv(request: Request, run: Annotated[int | None, Query(ge=1)] = None) -> Response:
+def get_trials_csv(request: Request, run: Annotated[int | None, RowIdQuery] = None) -> Response:
     return Response(service(request).trials_csv(run), media_type="text/csv")
 
 
 @router.get("/trials/{trial_id}", summary="One trial with its failure tag and tag history")
-def get_trial(trial_id: int, request: Request) -> dict[str, Any]:
+def get_trial(trial_id: TrialId, request: Request) -> dict[str, Any]:
     return service(request).trial(trial_id)
 
 
@@ -228,12 +234,12 @@ def get_trial(trial_id: int, request: Request) -> dict[str, Any]:
     "/trials/{trial_id}/failure",
     summary="Tag why a finished trial failed, or that it did not (the automatic cause is kept)",
 )
-def put_failure(trial_id: int, body: FailureIn, request: Request) -> dict[str, Any]:
+def put_failure(trial_id: TrialId, body: FailureIn, request: Request) -> dict[str, Any]:
     return service(request).tag_failure(trial_id, body.cause, body.note)
 
 
 @router.get("/trials/{trial_id}/keyframes", summary="A trial's kept tip-camera frames, with the servo's boxes")
-def get_keyframes(trial_id: int, request: Request) -> list[dict[str, Any]]:
+def get_keyframes(trial_id: TrialId, request: Request) -> list[dict[str, Any]]:
     return service(request).keyframes(trial_id)
 
 
@@ -242,7 +248,9 @@ def get_keyframes(trial_id: int, request: Request) -> list[dict[str, Any]]:
     summary="One kept tip-camera frame as JPEG, with the servo's boxes drawn (boxes=false: the image as stored)",
     response_class=Response,
 )
-def get_keyframe(trial_id: int, idx: int, request: Request, boxes: bool = True) -> Response:
+def get_keyframe(
+    trial_id: TrialId, idx: Annotated[int, Path(ge=0, le=SQLITE_MAX_INT)], request: Request, boxes: bool = True
+) -> Response:
     jpeg = service(request).keyframe_jpeg(trial_id, idx, boxes)
     # A kept frame never changes, but a console started on another data directory reuses trial ids: keep it short.
     return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=60"})
@@ -258,7 +266,7 @@ def get_causes() -> list[str]:
     summary="Table I of the paper for the trials in the store, with failure causes",
     description="`run`: of one console run's trials only (`GET /api/runs`; 404 for a run the store does not hold).",
 )
-def get_summary(request: Request, run: Annotated[int | None, Query(ge=1)] = None) -> dict[str, Any]:
+def get_summary(request: Request, run: Annotated[int | None, RowIdQuery] = None) -> dict[str, Any]:
     return service(request).summary(run)
 
 

@@ -39,6 +39,29 @@ def test_health_is_open_and_state_needs_the_token(client: TestClient) -> None:
     assert state["state"] == "idle"
 
 
+def test_ids_beyond_sqlites_range_are_refused_not_a_server_error(client: TestClient) -> None:
+    """Found by schemathesis: a trial id past SQLite's 64-bit integers overflowed in the store (500). Now such ids,
+    in the path or the query, are refused with the limit named; the largest valid one is simply not found."""
+    big = 2**63
+    for path in (
+        f"/api/trials/{big}",
+        f"/api/trials/{big}/keyframes",
+        f"/api/trials/1/keyframes/{big}.jpg",
+        "/api/trials/-3/keyframes/0.jpg",
+        f"/api/trials?run={big}",
+        f"/api/trials?before={big}",
+        f"/api/trials.csv?run={big}",
+        f"/api/summary?run={big}",
+    ):
+        r = client.get(path, headers=AUTH)
+        assert r.status_code == 422, (path, r.status_code, r.text)
+        assert "less than or equal to 9223372036854775807" in r.text or "greater than or equal to" in r.text, path
+    r = client.put(f"/api/trials/{big}/failure", json={"cause": "occlusion"}, headers=AUTH)
+    assert r.status_code == 422
+    r = client.get(f"/api/trials/{big - 1}", headers=AUTH)
+    assert r.status_code == 404 and r.json()["detail"] == f"no trial {big - 1}"
+
+
 def test_the_console_runs_the_weights_it_is_given(tmp_path: Path) -> None:
     from perception.learned import DEFAULT_WEIGHTS
 
