@@ -268,12 +268,12 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 "the plan passed over",
             )
             assert api.get("/api/state").json()["current_plan"]["berry_id"] != nxt["berry_id"]
-            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
+            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
             box = canvas.bounding_box()
             assert box is not None
             canvas.click(position={"x": box["width"] - 30, "y": 30}, force=True)  # the 3D view takes the focus
-            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=5_000):
+            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
             offline = page.get_by_test_id("offline")
@@ -319,7 +319,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             box, stop = dialog.bounding_box(), page.get_by_test_id("stop").bounding_box()
             assert box is not None and stop is not None and box["y"] >= stop["y"] + stop["height"], (box, stop)
             assert box["y"] + box["height"] <= 844 and page.get_by_test_id("calibrate-start").is_visible()
-            page.get_by_test_id("stop").click(trial=True, timeout=5_000)  # nothing lies over it
+            page.get_by_test_id("stop").click(trial=True, timeout=30_000)  # nothing lies over it
             page.get_by_test_id("calibrate-cancel").click()
             dialog.wait_for(state="hidden", timeout=10_000)
             page.close()
@@ -430,7 +430,9 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         asked = page.get_by_test_id("ask-dialog")
         asked.wait_for(state="visible", timeout=10_000)
         assert "Undo the last calibration?" in asked.inner_text()
-        page.get_by_test_id("stop").click(trial=True, timeout=5_000)  # not modal: STOP stays within reach
+        # Not modal: STOP stays within reach. (30 s: after a scan software WebGL takes 4-6 s a frame, and Playwright
+        # waits for the page between its checks; 5 s failed here.)
+        page.get_by_test_id("stop").click(trial=True, timeout=30_000)
         page.get_by_test_id("ask-yes").click()
         until(lambda: seen("Calibration undone:"), 30, "the undo's outcome")
         state = api.get("/api/state").json()
