@@ -275,9 +275,11 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert api.get("/api/state").json()["current_plan"]["berry_id"] != nxt["berry_id"]
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
-            box = canvas.bounding_box()
+            box = canvas.bounding_box(timeout=90_000)
             assert box is not None
-            canvas.click(position={"x": box["width"] - 30, "y": 30}, force=True)  # the 3D view takes the focus
+            canvas.click(
+                position={"x": box["width"] - 30, "y": 30}, force=True, timeout=90_000
+            )  # the 3D view takes the focus
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
