@@ -77,6 +77,7 @@ def chromium() -> Iterator[tuple[Any, list[str]]]:
 def open_page(browser: Any, errors: list[str]) -> Any:
     """A desktop-sized page whose script errors and unloaded files go to ``errors``."""
     page = browser.new_page(viewport={"width": 1400, "height": 860})
+    page.set_default_timeout(90_000)  # software WebGL here: 4-6 s a frame, and each action waits for the page
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.on("console", lambda m: errors.extend(_unloaded_file(m)))
     return page
