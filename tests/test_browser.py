@@ -124,11 +124,11 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                     raise
                 time.sleep(4.0)
                 # Software WebGL draws this close view at 5-7 s a frame here (20-40 s before the focus view's near
-                # plane left out the leaves by the camera), each call waits for a frame: past Playwright's 30 s.
-                box = canvas.bounding_box(timeout=90_000)
+                # plane left out the leaves by the camera), and each call waits for a frame: open_page's 90 s.
+                box = canvas.bounding_box()
                 assert box is not None
                 # A real mouse click at the centre (force: viser lays transparent overlays over its canvas).
-                canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True, timeout=90_000)
+                canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True)
                 selected = until(
                     lambda b=berry: api.get("/api/state").json()["selected_berry"] == b["id"], 60, "the click to select"
                 )
@@ -137,7 +137,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 if plan["status"] == "proposed":
                     break
             assert plan is not None and plan["status"] == "proposed", "no reachable berry among the first six"
-            page.get_by_test_id("overview").click(timeout=90_000)
+            page.get_by_test_id("overview").click()
             # viser's notice about software WebGL would cover a corner of the picture: close it if shown.
             notice = page.frame_locator("#scene").locator(".mantine-Notification-closeButton")
             for i in range(notice.count()):
@@ -276,11 +276,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert api.get("/api/state").json()["current_plan"]["berry_id"] != nxt["berry_id"]
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
-            box = canvas.bounding_box(timeout=90_000)
+            box = canvas.bounding_box()
             assert box is not None
-            canvas.click(
-                position={"x": box["width"] - 30, "y": 30}, force=True, timeout=90_000
-            )  # the 3D view takes the focus
+            canvas.click(position={"x": box["width"] - 30, "y": 30}, force=True)  # the 3D view takes the focus
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
