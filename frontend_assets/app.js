@@ -472,10 +472,21 @@ function connectEvents() {
 }
 
 // In a tunnel the wifi drops: say so when the robot has not answered for a while, rather than show a stale state.
-const STALE_S = 3;
-let lastAnswer = Date.now();
+// The page may itself be held up (a slow phone drawing the 3D view, a tab in the background): its timers and the
+// answers it has been sent then wait their turn for seconds, and the time since the last answer it read grows though
+// the robot answered at once. So silence counts only once a request failed, or once the page has run STALE_CHECKS of
+// its own checks (3 s of them on a page that keeps time) since it last read an answer.
+const STALE_S = 3, CHECK_MS = 500, STALE_CHECKS = (STALE_S * 1000) / CHECK_MS;
+let lastAnswer = Date.now(), checksSinceAnswer = 0, pollFailed = false;
+function pollState() {
+  api("GET", "/api/state").then((st) => {
+    lastAnswer = Date.now(); checksSinceAnswer = 0; pollFailed = false;
+    showState(st);
+  }).catch(() => { pollFailed = true; });
+}
+function robotSilent(age) { return age > STALE_S && (pollFailed || checksSinceAnswer >= STALE_CHECKS); }
 function showConnection() {
-  const age = (Date.now() - lastAnswer) / 1000, stale = age > STALE_S;
+  const age = (Date.now() - lastAnswer) / 1000, stale = robotSilent(age);
   // The server not answering, the robot behind it failed, or the data directory taking no writes (the disk full) or
   // nearly full.
   $("offline").hidden = !stale && !current.robotError && !current.storeError && !current.diskLow;
@@ -493,6 +504,6 @@ function showConnection() {
   $("tag-cause").innerHTML = `<option value="">0 · none: it did not fail</option>` + CAUSES.map((c, i) => `<option value="${c}">${i < 9 ? `${i + 1} · ` : ""}${c}</option>`).join("");
   await refresh();
   connectEvents();
-  setInterval(() => api("GET", "/api/state").then((st) => { lastAnswer = Date.now(); showState(st); }).catch(() => {}), 1000);
-  setInterval(() => { showConnection(); showTipAge(); }, 500);
+  setInterval(pollState, 1000);
+  setInterval(() => { checksSinceAnswer += 1; showConnection(); showTipAge(); }, CHECK_MS);
 })();

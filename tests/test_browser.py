@@ -283,7 +283,6 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 page.keyboard.press("Escape")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
             offline = page.get_by_test_id("offline")
-            # (The page counts its own stalls in software WebGL as the robot's silence: it may show the note a moment.)
             until(offline.is_hidden, 10, "no note that the robot is not answering")
             page.route("**/api/**", lambda route: route.abort("internetdisconnected"))
             until(lambda: "No answer from the robot" in offline.inner_text(), 10, "the note that the robot is silent")
@@ -494,6 +493,17 @@ def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) ->
             page.goto(f"{url}/?token={TOKEN}")
             until(lambda: viewers(url) >= 1, 60, "the 3D client to connect")
             until(lambda: tip_view_moves(page), 30, "the live tip view")
+            # A page held up by its own work (a slow phone drawing the 3D view) runs its timers late: that is not the
+            # robot's silence, and the page must not say "No answer from the robot" for it.
+            page.evaluate("""() => { window.silentSaid = 0; const note = document.getElementById("offline");
+              new MutationObserver(() => {
+                if (!note.hidden && note.textContent.includes("No answer")) window.silentSaid += 1;
+              })
+                .observe(note, {attributes: true, childList: true, characterData: true, subtree: true}); }""")
+            for _ in range(2):
+                page.evaluate("() => { const t = Date.now(); while (Date.now() - t < 5000); }")  # the page is stuck 5 s
+                time.sleep(2.0)
+            assert page.evaluate("window.silentSaid") == 0, "the page took its own stall for the robot's silence"
             # A page no one looks at (a phone in a pocket, another tab) pulls no frames; back in view, it does again.
             hide = """h => { Object.defineProperty(document, "hidden", {value: h, configurable: true});
               document.dispatchEvent(new Event("visibilitychange")); }"""
