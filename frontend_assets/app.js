@@ -41,8 +41,13 @@ async function api(method, path, body) {
     method, headers: body ? { "Content-Type": "application/json" } : {}, body: body ? JSON.stringify(body) : undefined,
   });
   const data = r.headers.get("content-type")?.includes("json") ? await r.json() : await r.text();
-  if (!r.ok) { flash(data.detail || data); throw new Error(data.detail || r.status); }
+  if (!r.ok) { const why = problemText(data); flash(why); throw new Error(why || r.status); }
   return data;
+}
+// A refusal's words: a 422 lists the fields at fault ({loc, msg} each), every other refusal says it in a sentence.
+function problemText(data) {
+  if (!Array.isArray(data?.detail)) return data?.detail || data;
+  return data.detail.map((e) => [(e.loc || []).filter((l) => l !== "body").join("."), e.msg].filter(Boolean).join(": ")).join("; ");
 }
 // A message (an answer, a refusal) stays in the header for a few seconds before the state line comes back: the
 // state is polled every second and used to overwrite it at once.

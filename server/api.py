@@ -7,14 +7,40 @@ from collections.abc import Iterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 
 from robot.outcomes import CAUSES
 from server.service import ConsoleService, NotFoundError
 from server.tip import placeholder_jpeg
 
-router = APIRouter(prefix="/api")
+
+class Problem(BaseModel):
+    """A refusal or a failure, in words for the operator (422s instead carry FastAPI's list of field errors)."""
+
+    detail: str = Field(description="What went wrong, and what to do about it where there is something to do.")
+
+
+PROBLEM_WHEN = {
+    400: "The body could not be read as JSON text (a body that is text but not JSON is a 422).",
+    401: "No access token, or a wrong one: send `Authorization: Bearer TOKEN`.",
+    404: "No such berry, plan, trial, run or kept frame, or no ripe berry left to plan: the detail says which.",
+    409: "Not now: the robot is busy, or the plan or the pipeline is not in a state that allows it; the detail says "
+    "why and what to do first.",
+    503: "The robot behind the console failed (the simulator's process gone, a device not answering): GET /api/state "
+    "carries it as `robot_error` until an action goes through again.",
+    507: "The data directory's disk takes no writes (full or read-only): what was asked is not kept, and nothing "
+    "recorded before is lost.",
+}
+
+
+def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The refusals and failures a route may answer, for its OpenAPI entry: each a ``Problem``."""
+    return {code: {"model": Problem, "description": PROBLEM_WHEN[code]} for code in codes}
+
+
+# Every route here needs the token (the health check is the app's own).
+router = APIRouter(prefix="/api", responses=problems(401))
 
 
 class TargetIn(BaseModel):
@@ -79,6 +105,7 @@ async def get_state(request: Request) -> dict[str, Any]:
     summary="Sweep the base camera; answers when the scan is done, with the berries",
     description="`berries`: every berry known (this scan's merged with earlier ones). `views` of `views_total`: the "
     "views looked at; `stopped`: true when a stop cut the sweep short (the berries of the views it saw are kept).",
+    responses=problems(409, 503),
 )
 def post_scan(request: Request) -> dict[str, Any]:
     svc = service(request)
@@ -91,7 +118,12 @@ def get_berries(request: Request) -> list[dict[str, Any]]:
     return service(request).berries()
 
 
-@router.post("/targets", status_code=201, summary="Select a target berry: plans its approach")
+@router.post(
+    "/targets",
+    status_code=201,
+    summary="Select a target berry: plans its approach",
+    responses=problems(400, 404, 409, 503),
+)
 def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
     return service(request).select_target(body.berry_id)
 
@@ -104,6 +136,7 @@ def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
     "plan unreachable, or rejected); a plan awaiting approval is rejected and passed over. Answers `plan` (as "
     "`POST /api/targets` does) and `passed_over` (`berry_id`, `plan_id`, `why`); 404 with the counts when no ripe "
     "berry is left to plan. With `passing_over`, 409 when a plan other than that one waits.",
+    responses=problems(400, 404, 409, 503),
 )
 def post_next_target(request: Request, body: NextIn | None = None) -> dict[str, Any]:
     if body is None:
@@ -111,27 +144,41 @@ def post_next_target(request: Request, body: NextIn | None = None) -> dict[str, 
     return service(request).select_next(passing_over=body.passing_over)
 
 
-@router.get("/plans/{plan_id}", summary="One plan: plane polygon, approach line, tip pose, joints")
+@router.get(
+    "/plans/{plan_id}", summary="One plan: plane polygon, approach line, tip pose, joints", responses=problems(404)
+)
 def get_plan(plan_id: str, request: Request) -> dict[str, Any]:
     return service(request).plan(plan_id)
 
 
-@router.post("/plans/{plan_id}/approve", status_code=202, summary="Execute a proposed plan as a new trial")
+@router.post(
+    "/plans/{plan_id}/approve",
+    status_code=202,
+    summary="Execute a proposed plan as a new trial",
+    responses=problems(404, 409, 503, 507),
+)
 def approve(plan_id: str, request: Request) -> dict[str, Any]:
     return {"trial_id": service(request).approve(plan_id)}
 
 
-@router.post("/plans/{plan_id}/reject", summary="Reject a proposed plan (back to choosing a berry)")
+@router.post(
+    "/plans/{plan_id}/reject", summary="Reject a proposed plan (back to choosing a berry)", responses=problems(404, 409)
+)
 def reject(plan_id: str, request: Request) -> dict[str, Any]:
     return service(request).reject(plan_id)
 
 
-@router.post("/plans/{plan_id}/replan", status_code=201, summary="Plan the same berry again")
+@router.post(
+    "/plans/{plan_id}/replan",
+    status_code=201,
+    summary="Plan the same berry again",
+    responses=problems(400, 404, 409, 503),
+)
 def replan(plan_id: str, body: ReplanIn, request: Request) -> dict[str, Any]:
     return service(request).replan(plan_id, body.offset_m)
 
 
-@router.post("/stop", summary="Halt the arm now, from any state")
+@router.post("/stop", summary="Halt the arm now, from any state", responses=problems(503))
 def stop(request: Request) -> dict[str, Any]:
     return service(request).stop()
 
@@ -140,6 +187,7 @@ def stop(request: Request) -> dict[str, Any]:
     "/retreat",
     status_code=202,
     summary="After a trial: back out of the plant, then to the scan pose (after a stopped calibration: to its start)",
+    responses=problems(409, 503),
 )
 def retreat(request: Request) -> dict[str, Any]:
     return service(request).retreat()
@@ -168,6 +216,7 @@ def get_calibration(request: Request) -> dict[str, Any]:
         "folder (a restart on the same robot applies it again), and the berries found so far are forgotten: scan "
         "again. POST /api/stop halts it where the arm is; POST /api/retreat then brings it back."
     ),
+    responses=problems(400, 409, 503),
 )
 def post_calibration(request: Request, body: CalibrationIn | None = None) -> dict[str, Any]:
     return service(request).calibrate_base_camera(keep_plants=body is not None and body.keep_plants)
@@ -181,6 +230,7 @@ def post_calibration(request: Request, body: CalibrationIn | None = None) -> dic
         "409 when there is nothing to undo (no run has finished since the console started, or it was undone), when "
         "the data folder's calibration files changed since the run (nothing is moved then), or while the robot is busy."
     ),
+    responses=problems(409, 503),
 )
 def undo_calibration(request: Request) -> dict[str, Any]:
     return service(request).undo_calibration()
@@ -200,6 +250,7 @@ RowIdQuery = Query(ge=1, le=SQLITE_MAX_INT)
     "judgement, with no operator's verdict yet). `run`: one console run's only (`GET /api/runs`). The header "
     "`X-Total-Count` gives how many there are in all (of every trial, or of those `review` and `run` pick), however "
     "many `limit` and `before` leave.",
+    responses=problems(404),
 )
 def get_trials(
     request: Request,
@@ -219,13 +270,15 @@ def get_trials(
     "/trials.csv",
     summary="Every trial as CSV",
     description="`run`: one console run's trials only (`GET /api/runs`).",
-    response_class=PlainTextResponse,
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}, "description": "One row per trial, with a header row."}}
+    | problems(404),
 )
 def get_trials_csv(request: Request, run: Annotated[int | None, RowIdQuery] = None) -> Response:
     return Response(service(request).trials_csv(run), media_type="text/csv")
 
 
-@router.get("/trials/{trial_id}", summary="One trial with its failure tag and tag history")
+@router.get("/trials/{trial_id}", summary="One trial with its failure tag and tag history", responses=problems(404))
 def get_trial(trial_id: TrialId, request: Request) -> dict[str, Any]:
     return service(request).trial(trial_id)
 
@@ -233,12 +286,17 @@ def get_trial(trial_id: TrialId, request: Request) -> dict[str, Any]:
 @router.put(
     "/trials/{trial_id}/failure",
     summary="Tag why a finished trial failed, or that it did not (the automatic cause is kept)",
+    responses=problems(400, 404, 409, 507),
 )
 def put_failure(trial_id: TrialId, body: FailureIn, request: Request) -> dict[str, Any]:
     return service(request).tag_failure(trial_id, body.cause, body.note)
 
 
-@router.get("/trials/{trial_id}/keyframes", summary="A trial's kept tip-camera frames, with the servo's boxes")
+@router.get(
+    "/trials/{trial_id}/keyframes",
+    summary="A trial's kept tip-camera frames, with the servo's boxes",
+    responses=problems(404),
+)
 def get_keyframes(trial_id: TrialId, request: Request) -> list[dict[str, Any]]:
     return service(request).keyframes(trial_id)
 
@@ -247,6 +305,7 @@ def get_keyframes(trial_id: TrialId, request: Request) -> list[dict[str, Any]]:
     "/trials/{trial_id}/keyframes/{idx}.jpg",
     summary="One kept tip-camera frame as JPEG, with the servo's boxes drawn (boxes=false: the image as stored)",
     response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}, "description": "The frame."}} | problems(404),
 )
 def get_keyframe(
     trial_id: TrialId, idx: Annotated[int, Path(ge=0, le=SQLITE_MAX_INT)], request: Request, boxes: bool = True
@@ -265,6 +324,7 @@ def get_causes() -> list[str]:
     "/summary",
     summary="Table I of the paper for the trials in the store, with failure causes",
     description="`run`: of one console run's trials only (`GET /api/runs`; 404 for a run the store does not hold).",
+    responses=problems(404),
 )
 def get_summary(request: Request, run: Annotated[int | None, RowIdQuery] = None) -> dict[str, Any]:
     return service(request).summary(run)
@@ -279,7 +339,7 @@ def get_runs(request: Request) -> list[dict[str, Any]]:
     return service(request).runs()
 
 
-@router.post("/view/focus", summary="Point the 3D view at a berry")
+@router.post("/view/focus", summary="Point the 3D view at a berry", responses=problems(400, 404))
 def focus(body: FocusIn, request: Request) -> dict[str, str]:
     svc = service(request)
     berry = next((b for b in svc.berries() if b["id"] == body.berry_id), None)
@@ -306,7 +366,7 @@ TIP_WAIT_S = 2.0
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "The frame; its number is in X-Frame-Index."},
         204: {"description": f"No frame newer than N came within {TIP_WAIT_S:.0f} s (the camera sends nothing)."},
-        503: {"description": "No tip-camera frame yet, or the console is shutting down."},
+        503: {"model": Problem, "description": "No tip-camera frame yet, or the console is shutting down."},
     },
 )
 def tip_jpeg(
@@ -336,7 +396,12 @@ def tip_jpeg(
     return Response(jpeg, media_type="image/jpeg", headers=headers)
 
 
-@router.get("/tip.mjpg", summary="The tip camera as a live MJPEG stream (for an <img>, or a video player)")
+@router.get(
+    "/tip.mjpg",
+    summary="The tip camera as a live MJPEG stream (for an <img>, or a video player)",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"multipart/x-mixed-replace": {}}, "description": "A JPEG part per new frame."}},
+)
 def tip_stream(request: Request) -> StreamingResponse:
     """Every new frame, pushed. Over a slow link it falls behind by what the network buffers between the console and
     the viewer (at 150 kB/s, 6 s behind after 8 s in bench/console.py, 20 s after 30 s); the page pulls frames one

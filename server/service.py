@@ -88,7 +88,11 @@ class NotFoundError(KeyError):
 
 
 class InvalidInput(ValueError):
-    """Well-formed but unacceptable input (HTTP 422)."""
+    """Well-formed but unacceptable input (HTTP 422): ``field`` names the request body's field that holds it."""
+
+    def __init__(self, message: str, field: str) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 def ball_target(report: PoseReport) -> dict[str, Any]:
@@ -723,7 +727,7 @@ class ConsoleService:
             if self.pipeline.current_plan is None or self.pipeline.current_plan.id != plan_id:
                 raise ConflictError(f"plan {plan_id} is not the current plan")
             if offset_m is not None and not 0.04 <= offset_m <= 0.25:
-                raise InvalidInput(f"offset_m must be within 0.04-0.25 m, got {offset_m}")
+                raise InvalidInput(f"offset_m must be within 0.04-0.25 m, got {offset_m}", "offset_m")
             try:
                 plan = self.pipeline.replan(offset_m).as_dict()
             except RuntimeError as exc:
@@ -750,7 +754,7 @@ class ConsoleService:
         fail. It decides the trial's ``outcome``, the summary and, for the berry's latest trial in this run, the
         berry's state (its colour in the 3D view); the robot's own ``status`` and cause are kept."""
         if cause is not None and cause not in CAUSES:
-            raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}")
+            raise InvalidInput(f"unknown cause {cause!r}; use one of: {', '.join(CAUSES)}", "cause")
         self._write_unwritten()
         if trial_id in self._unwritten:  # the store holds it as running: a tag waits for its outcome to be written
             raise StorageError(f"trial {trial_id}'s outcome is not written yet: {self.store.write_error}")

@@ -127,7 +127,8 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
         assert len(q_scan) == 6 and np.abs(arm_joints(state) - q_scan).max() < 0.01
         # Tagging: the taxonomy only; the automatic cause is kept.
         bad = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "gremlins", "note": "?"})
-        assert bad.status_code == 422 and "occlusion" in bad.json()["detail"]
+        assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "cause"]
+        assert "occlusion" in bad.json()["detail"][0]["msg"]  # the same shape as FastAPI's own 422s
         long = c.put(f"/api/trials/{trial_id}/failure", json={"cause": "occlusion", "note": "x" * 2001})
         assert long.status_code == 422 and "2000 characters" in long.text
         assert c.get(f"/api/trials/{trial_id}").json()["failure_history"] == trial["failure_history"]  # nothing kept

@@ -62,6 +62,56 @@ def test_ids_beyond_sqlites_range_are_refused_not_a_server_error(client: TestCli
     assert r.status_code == 404 and r.json()["detail"] == f"no trial {big - 1}"
 
 
+def test_the_refusals_are_the_ones_the_api_documents(client: TestClient) -> None:
+    """Found by schemathesis: the OpenAPI schema named only 200 and 422, so an API client generated from it did not
+    know the 404s, 409s and 400s the console answers, and the cause check's own 422 did not have the shape the
+    schema gives every 422. Each refusal below is listed for its operation, with its body's shape."""
+    schema = client.app.openapi()  # type: ignore[attr-defined]
+    refused = [
+        ("GET", "/api/plans/{plan_id}", "/api/plans/nope", None, 404),
+        ("POST", "/api/plans/{plan_id}/approve", "/api/plans/nope/approve", None, 404),
+        ("POST", "/api/plans/{plan_id}/reject", "/api/plans/nope/reject", None, 404),
+        ("POST", "/api/plans/{plan_id}/replan", "/api/plans/nope/replan", {}, 404),
+        ("POST", "/api/targets", "/api/targets", {"berry_id": "zz"}, 404),
+        ("POST", "/api/targets", "/api/targets", b"\x15\xff{\xfe", 400),  # not even text
+        ("POST", "/api/view/focus", "/api/view/focus", {"berry_id": "zz"}, 404),
+        ("GET", "/api/trials/{trial_id}", "/api/trials/999999", None, 404),
+        ("GET", "/api/trials/{trial_id}/keyframes", "/api/trials/999999/keyframes", None, 404),
+        ("GET", "/api/trials/{trial_id}/keyframes/{idx}.jpg", "/api/trials/999999/keyframes/0.jpg", None, 404),
+        ("PUT", "/api/trials/{trial_id}/failure", "/api/trials/999999/failure", {"cause": "occlusion"}, 404),
+        ("PUT", "/api/trials/{trial_id}/failure", "/api/trials/1/failure", {"cause": "gremlins"}, 422),
+        ("PUT", "/api/trials/{trial_id}/failure", "/api/trials/1/failure", {"note": 3}, 422),
+        ("GET", "/api/trials", "/api/trials?run=99999", None, 404),
+        ("GET", "/api/trials.csv", "/api/trials.csv?run=99999", None, 404),
+        ("GET", "/api/summary", "/api/summary?run=99999", None, 404),
+        ("POST", "/api/calibration/base-camera/undo", "/api/calibration/base-camera/undo", None, 409),
+        ("POST", "/api/retreat", "/api/retreat", None, 409),
+    ]
+    for method, operation, url, body, status in refused:
+        if isinstance(body, bytes):  # a body that is not JSON
+            r = client.request(method, url, content=body, headers={**AUTH, "Content-Type": "application/json"})
+        else:
+            r = client.request(method, url, json=body, headers=AUTH)
+        assert r.status_code == status, (method, url, r.status_code, r.text)
+        documented = schema["paths"][operation][method.lower()]["responses"]
+        assert str(status) in documented, (method, operation, status, sorted(documented))
+        content = documented[str(status)]["content"]["application/json"]["schema"]["$ref"]
+        if status == 422:  # FastAPI's shape: a list of the fields at fault
+            assert content.endswith("/HTTPValidationError")
+            assert all({"loc", "msg", "type"} <= set(e) for e in r.json()["detail"]), r.text
+        else:
+            assert content.endswith("/Problem") and set(r.json()) == {"detail"} and isinstance(r.json()["detail"], str)
+    client.cookies.clear()
+    assert client.get("/api/state").status_code == 401
+    # Every operation of the API lists the token's 401 (the health check needs none), as a Problem.
+    for path, ops in schema["paths"].items():
+        for method, op in ops.items():
+            assert ("401" in op["responses"]) == (path != "/api/health"), (method, path)
+    csv = client.get("/api/trials.csv", headers=AUTH)
+    assert csv.headers["content-type"].startswith("text/csv")
+    assert "text/csv" in schema["paths"]["/api/trials.csv"]["get"]["responses"]["200"]["content"]
+
+
 def test_the_console_runs_the_weights_it_is_given(tmp_path: Path) -> None:
     from perception.learned import DEFAULT_WEIGHTS
 
