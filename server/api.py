@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, Response, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StrictBool
 
 from robot.outcomes import CAUSES
 from server.service import ConsoleService, NotFoundError
@@ -54,17 +54,18 @@ NOTE_MAX_CHARS = 2000
 class FailureIn(BaseModel):
     cause: str | None = Field(
         description=f"One of: {', '.join(CAUSES)}; or null: the trial did not fail. The operator's verdict decides "
-        "the trial's outcome and the summary, even against the robot's own judgement, which is kept."
+        "the trial's outcome and the summary, even against the robot's own judgement, which is kept.",
+        json_schema_extra={"enum": [*CAUSES, None]},  # the service checks it (422 naming the causes)
     )
     note: str = Field("", max_length=NOTE_MAX_CHARS, description="Free text: what the operator saw.")
 
 
 class ReplanIn(BaseModel):
-    offset_m: float | None = Field(None, description="Initial tip distance from the berry (0.04-0.25 m).")
+    offset_m: float | None = Field(None, ge=0.04, le=0.25, description="Initial tip distance from the berry (m).")
 
 
 class CalibrationIn(BaseModel):
-    keep_plants: bool = Field(
+    keep_plants: StrictBool = Field(  # true or false only: 0 or "no" is refused, not read as false
         False,
         description="Simulator only: calibrate in front of the row as it stands, the arm kept off the leaves and "
         "fruit the camera sees (it may refuse many poses), instead of taking the plants away while it runs. The real "

@@ -22,9 +22,12 @@ import numpy as np
 import uvicorn
 import viser
 from fastapi import FastAPI, Request, WebSocket
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.gzip import GZipMiddleware
 from starlette.responses import PlainTextResponse
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from perception.learned import DEFAULT_WEIGHTS, LearnedDetector
@@ -287,6 +290,19 @@ def serve(settings: Settings, **uvicorn_options: Any) -> ConsoleServer:
     return ConsoleServer(uvicorn.Config(app, host=settings.host, port=settings.port, **options), app)
 
 
+def allowed_methods(routes: list[Any], scope: Scope) -> list[str]:
+    """Every method some route takes at the request's path (a path with GET and POST has two routes), looking into
+    included routers (newer FastAPI keeps them as routers, where older ones copied their routes)."""
+    methods: set[str] = set()
+    for route in routes:
+        inner = getattr(route, "routes", None) or getattr(getattr(route, "original_router", None), "routes", None)
+        if inner is not None:
+            methods.update(allowed_methods(inner, scope))
+        elif route.matches(scope)[0] != Match.NONE:
+            methods.update(getattr(route, "methods", None) or ())
+    return sorted(methods)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
 
@@ -349,6 +365,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def store_failed(_: Request, exc: StorageError) -> JSONResponse:
         # The data directory's disk full (or read-only): what was asked is not kept, and nothing before it is lost.
         return JSONResponse({"detail": f"{exc}; free space on its disk (or make it writable)"}, status_code=507)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 405:  # starlette names the methods of the first route on the path only
+            exc.headers = {
+                **(exc.headers or {}),
+                "Allow": ", ".join(allowed_methods(request.app.routes, request.scope)),
+            }
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(InvalidInput)
     async def invalid(_: Request, exc: InvalidInput) -> JSONResponse:

@@ -65,13 +65,17 @@ def test_ids_beyond_sqlites_range_are_refused_not_a_server_error(client: TestCli
 def test_the_refusals_are_the_ones_the_api_documents(client: TestClient) -> None:
     """Found by schemathesis: the OpenAPI schema named only 200 and 422, so an API client generated from it did not
     know the 404s, 409s and 400s the console answers, and the cause check's own 422 did not have the shape the
-    schema gives every 422. Each refusal below is listed for its operation, with its body's shape."""
+    schema gives every 422; a flag given as 0 was read as false, and an empty cause, valid by the schema, was
+    refused; a 405's Allow named one of a path's two methods. Each refusal below is listed for its operation, with
+    its body's shape."""
     schema = client.app.openapi()  # type: ignore[attr-defined]
     refused = [
         ("GET", "/api/plans/{plan_id}", "/api/plans/nope", None, 404),
         ("POST", "/api/plans/{plan_id}/approve", "/api/plans/nope/approve", None, 404),
         ("POST", "/api/plans/{plan_id}/reject", "/api/plans/nope/reject", None, 404),
         ("POST", "/api/plans/{plan_id}/replan", "/api/plans/nope/replan", {}, 404),
+        ("POST", "/api/plans/{plan_id}/replan", "/api/plans/nope/replan", {"offset_m": 0.3}, 422),  # 0.04-0.25 m
+        ("POST", "/api/calibration/base-camera", "/api/calibration/base-camera", {"keep_plants": 0}, 422),  # no 0
         ("POST", "/api/targets", "/api/targets", {"berry_id": "zz"}, 404),
         ("POST", "/api/targets", "/api/targets", b"\x15\xff{\xfe", 400),  # not even text
         ("POST", "/api/view/focus", "/api/view/focus", {"berry_id": "zz"}, 404),
@@ -107,6 +111,9 @@ def test_the_refusals_are_the_ones_the_api_documents(client: TestClient) -> None
     for path, ops in schema["paths"].items():
         for method, op in ops.items():
             assert ("401" in op["responses"]) == (path != "/api/health"), (method, path)
+    # A method the path does not take: 405 with every method it does take (two routes here, one of each).
+    wrong = client.delete("/api/calibration/base-camera", headers=AUTH)
+    assert wrong.status_code == 405 and wrong.headers["allow"] == "GET, POST", wrong.headers
     csv = client.get("/api/trials.csv", headers=AUTH)
     assert csv.headers["content-type"].startswith("text/csv")
     assert "text/csv" in schema["paths"]["/api/trials.csv"]["get"]["responses"]["200"]["content"]
