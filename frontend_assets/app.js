@@ -41,7 +41,7 @@ async function api(method, path, body) {
     method, headers: body ? { "Content-Type": "application/json" } : {}, body: body ? JSON.stringify(body) : undefined,
   });
   const data = r.headers.get("content-type")?.includes("json") ? await r.json() : await r.text();
-  if (!r.ok) { const why = problemText(data); flash(why); throw new Error(why || r.status); }
+  if (!r.ok) { const why = problemText(data); flash(why); throw Object.assign(new Error(why || r.status), { status: r.status }); }
   return data;
 }
 // A refusal's words: a 422 lists the fields at fault ({loc, msg} each), every other refusal says it in a sentence.
@@ -482,12 +482,12 @@ function connectEvents() {
 // the robot answered at once. So silence counts only once a request failed, or once the page has run STALE_CHECKS of
 // its own checks (3 s of them on a page that keeps time) since it last read an answer.
 const STALE_S = 3, CHECK_MS = 500, STALE_CHECKS = (STALE_S * 1000) / CHECK_MS;
-let lastAnswer = Date.now(), checksSinceAnswer = 0, pollFailed = false;
+let lastAnswer = Date.now(), checksSinceAnswer = 0, pollFailed = false, tokenRefused = false;
 function pollState() {
   api("GET", "/api/state").then((st) => {
-    lastAnswer = Date.now(); checksSinceAnswer = 0; pollFailed = false;
+    lastAnswer = Date.now(); checksSinceAnswer = 0; pollFailed = tokenRefused = false;
     showState(st);
-  }).catch(() => { pollFailed = true; });
+  }).catch((e) => { pollFailed = true; tokenRefused = e.status === 401; });  // 401: the console has another token
 }
 function robotSilent(age) { return age > STALE_S && (pollFailed || checksSinceAnswer >= STALE_CHECKS); }
 function showConnection() {
@@ -496,7 +496,8 @@ function showConnection() {
   // nearly full.
   $("offline").hidden = !stale && !current.robotError && !current.storeError && !current.diskLow;
   document.body.classList.toggle("stale", stale);
-  if (stale) $("offline").textContent = `No answer from the robot for ${age.toFixed(0)} s: this page may be out of date and STOP may not reach it. Retrying…`;
+  if (stale && tokenRefused) $("offline").textContent = "The console refuses this page's access token (it was started with another): STOP from this page does not reach the robot. Open the URL the console printed at start, which carries ?token=, again.";
+  else if (stale) $("offline").textContent = `No answer from the robot for ${age.toFixed(0)} s: this page may be out of date and STOP may not reach it. Retrying…`;
   else {
     const store = current.storeError ? `Trials are not being recorded: ${current.storeError}. Free space on its disk.` : "";
     $("offline").textContent = [current.robotError ? `${sentence(current.robotError)}.` : "", store, current.diskLow].filter(Boolean).join(" ");

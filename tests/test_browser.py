@@ -13,6 +13,7 @@ import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -521,3 +522,7 @@ def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) ->
             until(lambda: viewers(url) >= 1, 60, "the 3D client to connect again")
             until(lambda: tip_view_moves(page), 30, "the tip view to move again")
             until(lambda: page.get_by_test_id("offline").is_hidden(), 10, "the red bar to go")
+        # Started again with another token, the console answers 401: the bar says so, not that the robot is silent.
+        with live_server(replace(settings, token="another-token"), port=port):
+            offline = page.get_by_test_id("offline")
+            until(lambda: "refuses this page's access token" in offline.inner_text(), 10, "the note on the token")
