@@ -158,14 +158,14 @@ def get_plan(plan_id: str, request: Request) -> dict[str, Any]:
     summary="Execute a proposed plan as a new trial",
     responses=problems(404, 409, 503, 507),
 )
-def approve(plan_id: str, request: Request) -> dict[str, Any]:
+def approve_plan(plan_id: str, request: Request) -> dict[str, Any]:
     return {"trial_id": service(request).approve(plan_id)}
 
 
 @router.post(
     "/plans/{plan_id}/reject", summary="Reject a proposed plan (back to choosing a berry)", responses=problems(404, 409)
 )
-def reject(plan_id: str, request: Request) -> dict[str, Any]:
+def reject_plan(plan_id: str, request: Request) -> dict[str, Any]:
     return service(request).reject(plan_id)
 
 
@@ -175,12 +175,12 @@ def reject(plan_id: str, request: Request) -> dict[str, Any]:
     summary="Plan the same berry again",
     responses=problems(400, 404, 409, 503),
 )
-def replan(plan_id: str, body: ReplanIn, request: Request) -> dict[str, Any]:
+def replan_plan(plan_id: str, body: ReplanIn, request: Request) -> dict[str, Any]:
     return service(request).replan(plan_id, body.offset_m)
 
 
 @router.post("/stop", summary="Halt the arm now, from any state", responses=problems(503))
-def stop(request: Request) -> dict[str, Any]:
+def post_stop(request: Request) -> dict[str, Any]:
     return service(request).stop()
 
 
@@ -190,7 +190,7 @@ def stop(request: Request) -> dict[str, Any]:
     summary="After a trial: back out of the plant, then to the scan pose (after a stopped calibration: to its start)",
     responses=problems(409, 503),
 )
-def retreat(request: Request) -> dict[str, Any]:
+def post_retreat(request: Request) -> dict[str, Any]:
     return service(request).retreat()
 
 
@@ -233,7 +233,7 @@ def post_calibration(request: Request, body: CalibrationIn | None = None) -> dic
     ),
     responses=problems(409, 503),
 )
-def undo_calibration(request: Request) -> dict[str, Any]:
+def post_calibration_undo(request: Request) -> dict[str, Any]:
     return service(request).undo_calibration()
 
 
@@ -289,7 +289,7 @@ def get_trial(trial_id: TrialId, request: Request) -> dict[str, Any]:
     summary="Tag why a finished trial failed, or that it did not (the automatic cause is kept)",
     responses=problems(400, 404, 409, 507),
 )
-def put_failure(trial_id: TrialId, body: FailureIn, request: Request) -> dict[str, Any]:
+def put_trial_failure(trial_id: TrialId, body: FailureIn, request: Request) -> dict[str, Any]:
     return service(request).tag_failure(trial_id, body.cause, body.note)
 
 
@@ -341,7 +341,7 @@ def get_runs(request: Request) -> list[dict[str, Any]]:
 
 
 @router.post("/view/focus", summary="Point the 3D view at a berry", responses=problems(400, 404))
-def focus(body: FocusIn, request: Request) -> dict[str, str]:
+def post_view_focus(body: FocusIn, request: Request) -> dict[str, str]:
     svc = service(request)
     berry = next((b for b in svc.berries() if b["id"] == body.berry_id), None)
     if berry is None:
@@ -351,7 +351,7 @@ def focus(body: FocusIn, request: Request) -> dict[str, str]:
 
 
 @router.post("/view/overview", summary="Put the 3D view back to the overview of robot and row")
-def overview(request: Request) -> dict[str, str]:
+def post_view_overview(request: Request) -> dict[str, str]:
     request.app.state.console.scene.overview()
     return {"view": "overview"}
 
@@ -370,7 +370,7 @@ TIP_WAIT_S = 2.0
         503: {"model": Problem, "description": "No tip-camera frame yet, or the console is shutting down."},
     },
 )
-def tip_jpeg(
+def get_tip_jpeg(
     request: Request,
     after: Annotated[
         int | None,
@@ -403,7 +403,7 @@ def tip_jpeg(
     response_class=StreamingResponse,
     responses={200: {"content": {"multipart/x-mixed-replace": {}}, "description": "A JPEG part per new frame."}},
 )
-def tip_stream(request: Request) -> StreamingResponse:
+def get_tip_stream(request: Request) -> StreamingResponse:
     """Every new frame, pushed. Over a slow link it falls behind by what the network buffers between the console and
     the viewer (at 150 kB/s, 6 s behind after 8 s in bench/console.py, 20 s after 30 s); the page pulls frames one
     at a time from GET /api/tip.jpg?after=N instead."""

@@ -332,6 +332,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "tag failures. Send the token as `Authorization: Bearer TOKEN` (or `?token=` once; a cookie keeps it)."
         ),
         lifespan=lifespan,
+        generate_unique_id_function=lambda route: route.name,  # operationIds a generated client can use: get_trials
     )
 
     app.add_middleware(TokenGate)

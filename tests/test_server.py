@@ -107,10 +107,14 @@ def test_the_refusals_are_the_ones_the_api_documents(client: TestClient) -> None
             assert content.endswith("/Problem") and set(r.json()) == {"detail"} and isinstance(r.json()["detail"], str)
     client.cookies.clear()
     assert client.get("/api/state").status_code == 401
-    # Every operation of the API lists the token's 401 (the health check needs none), as a Problem.
+    # Every operation of the API lists the token's 401 (the health check needs none), as a Problem, and has an
+    # operationId a generated client can call it by (its function's name, none twice).
+    ids = []
     for path, ops in schema["paths"].items():
         for method, op in ops.items():
             assert ("401" in op["responses"]) == (path != "/api/health"), (method, path)
+            ids.append(op["operationId"])
+    assert len(set(ids)) == len(ids) and "get_trials" in ids and "approve_plan" in ids, ids
     # A method the path does not take: 405 with every method it does take (two routes here, one of each).
     wrong = client.delete("/api/calibration/base-camera", headers=AUTH)
     assert wrong.status_code == 405 and wrong.headers["allow"] == "GET, POST", wrong.headers
