@@ -39,6 +39,25 @@ def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {code: {"model": Problem, "description": PROBLEM_WHEN[code]} for code in codes}
 
 
+def links(status: int, description: str, **to: dict[str, Any]) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI links from a route's answer to the operations that take what it gives (``to``: operationId ->
+    parameters or a request body, as runtime expressions): a generated client, or schemathesis' stateful phase,
+    learns that a plan's id goes to approve_plan, a trial's to get_trial."""
+    return {status: {"description": description, "links": {op: {"operationId": op, **how} for op, how in to.items()}}}
+
+
+def plan_links(status: int, plan_id: str) -> dict[int | str, dict[str, Any]]:
+    """Links from an answer holding a plan (``plan_id``: the expression of its id)."""
+    ops = ("get_plan", "approve_plan", "reject_plan", "replan_plan")
+    return links(status, "The plan.", **{op: {"parameters": {"plan_id": plan_id}} for op in ops})
+
+
+def trial_links(status: int, trial_id: str) -> dict[int | str, dict[str, Any]]:
+    """Links from an answer naming a trial (``trial_id``: the expression of its id)."""
+    ops = ("get_trial", "put_trial_failure", "get_keyframes")
+    return links(status, "The trial.", **{op: {"parameters": {"trial_id": trial_id}} for op in ops})
+
+
 # Every route here needs the token (the health check is the app's own).
 router = APIRouter(prefix="/api", responses=problems(401))
 
@@ -114,7 +133,16 @@ def post_scan(request: Request) -> dict[str, Any]:
     return {"berries": berries, **svc.last_scan}
 
 
-@router.get("/berries", summary="Berries found so far: id, position in the base frame, confidence, state")
+@router.get(
+    "/berries",
+    summary="Berries found so far: id, position in the base frame, confidence, state",
+    responses=links(
+        200,
+        "The berries.",
+        post_target={"requestBody": {"berry_id": "$response.body#/0/id"}},
+        post_view_focus={"requestBody": {"berry_id": "$response.body#/0/id"}},
+    ),
+)
 def get_berries(request: Request) -> list[dict[str, Any]]:
     return service(request).berries()
 
@@ -123,7 +151,7 @@ def get_berries(request: Request) -> list[dict[str, Any]]:
     "/targets",
     status_code=201,
     summary="Select a target berry: plans its approach",
-    responses=problems(400, 404, 409, 503),
+    responses=plan_links(201, "$response.body#/id") | problems(400, 404, 409, 503),
 )
 def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
     return service(request).select_target(body.berry_id)
@@ -137,7 +165,7 @@ def post_target(body: TargetIn, request: Request) -> dict[str, Any]:
     "plan unreachable, or rejected); a plan awaiting approval is rejected and passed over. Answers `plan` (as "
     "`POST /api/targets` does) and `passed_over` (`berry_id`, `plan_id`, `why`); 404 with the counts when no ripe "
     "berry is left to plan. With `passing_over`, 409 when a plan other than that one waits.",
-    responses=problems(400, 404, 409, 503),
+    responses=plan_links(201, "$response.body#/plan/id") | problems(400, 404, 409, 503),
 )
 def post_next_target(request: Request, body: NextIn | None = None) -> dict[str, Any]:
     if body is None:
@@ -156,7 +184,7 @@ def get_plan(plan_id: str, request: Request) -> dict[str, Any]:
     "/plans/{plan_id}/approve",
     status_code=202,
     summary="Execute a proposed plan as a new trial",
-    responses=problems(404, 409, 503, 507),
+    responses=trial_links(202, "$response.body#/trial_id") | problems(404, 409, 503, 507),
 )
 def approve_plan(plan_id: str, request: Request) -> dict[str, Any]:
     return {"trial_id": service(request).approve(plan_id)}
@@ -173,7 +201,7 @@ def reject_plan(plan_id: str, request: Request) -> dict[str, Any]:
     "/plans/{plan_id}/replan",
     status_code=201,
     summary="Plan the same berry again",
-    responses=problems(400, 404, 409, 503),
+    responses=plan_links(201, "$response.body#/id") | problems(400, 404, 409, 503),
 )
 def replan_plan(plan_id: str, body: ReplanIn, request: Request) -> dict[str, Any]:
     return service(request).replan(plan_id, body.offset_m)
