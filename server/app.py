@@ -18,11 +18,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import fastapi_offline
 import numpy as np
 import uvicorn
 import viser
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exception_handlers import http_exception_handler
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.gzip import GZipMiddleware
@@ -290,6 +292,11 @@ def serve(settings: Settings, **uvicorn_options: Any) -> ConsoleServer:
     return ConsoleServer(uvicorn.Config(app, host=settings.host, port=settings.port, **options), app)
 
 
+DOCS_ASSET_DIR = Path(fastapi_offline.__file__).parent / "static"
+"""Swagger UI's script and style, from the fastapi-offline package."""
+DOCS_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css")
+
+
 def allowed_methods(routes: list[Any], scope: Scope) -> list[str]:
     """Every method some route takes at the request's path (a path with GET and POST has two routes), looking into
     included routers (newer FastAPI keeps them as routers, where older ones copied their routes)."""
@@ -333,6 +340,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ),
         lifespan=lifespan,
         generate_unique_id_function=lambda route: route.name,  # operationIds a generated client can use: get_trials
+        docs_url=None,  # FastAPI's own pages load their scripts from a CDN: served from here instead (below)
+        redoc_url=None,  # ReDoc's script fetches its logo from the internet even when served here: /docs only
     )
 
     app.add_middleware(TokenGate)
@@ -391,6 +400,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if name not in ("app.js", "tip_worker.js", "style.css", "favicon.svg"):
             raise NotFoundError(f"no asset {name!r}")
         return FileResponse(frontend_file(name))
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json", title=f"{app.title}: API", swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs-assets/swagger-ui.css", swagger_favicon_url="/assets/favicon.svg",
+        )  # fmt: skip
+
+    @app.get("/docs-assets/{name}", include_in_schema=False)
+    def docs_asset(name: str) -> FileResponse:
+        if name not in DOCS_ASSETS:
+            raise NotFoundError(f"no docs asset {name!r}")
+        return FileResponse(DOCS_ASSET_DIR / name)
 
     @app.get("/viser/", include_in_schema=False)
     def viser_client() -> FileResponse:

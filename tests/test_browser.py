@@ -491,6 +491,9 @@ def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) ->
     with chromium() as (browser, errors):
         page = open_page(browser, errors)
         with live_server(settings, port=port) as url:
+            # The API's docs draw every operation with nothing from the internet (this machine has none).
+            page.goto(f"{url}/docs?token={TOKEN}")
+            until(lambda: page.locator(".opblock").count() >= 27, 20, "Swagger UI to draw the operations")
             page.goto(f"{url}/?token={TOKEN}")
             until(lambda: viewers(url) >= 1, 60, "the 3D client to connect")
             until(lambda: tip_view_moves(page), 30, "the live tip view")
