@@ -41,6 +41,9 @@ def test_the_api_answers_as_its_schema_says(case: schemathesis.Case, client: Tes
     # A 503 is the console's documented answer while the robot has failed or no tip frame came yet: the status code
     # check still refuses any status the schema does not list, a 500 included.
     case.validate_response(response, excluded_checks=[not_a_server_error])
+    if case.path == "/api/calibration/base-camera" and response.status_code == 202:
+        # A calibration started: stop it, rather than let it run on under the later requests (it costs a core).
+        assert client.post("/api/stop", headers=AUTH).status_code == 200
 
 
 def _follow(expression: str, body: Any) -> Any:
