@@ -292,9 +292,11 @@ def serve(settings: Settings, **uvicorn_options: Any) -> ConsoleServer:
     return ConsoleServer(uvicorn.Config(app, host=settings.host, port=settings.port, **options), app)
 
 
+FRONTEND_ASSETS = ("app.js", "tip_worker.js", "style.css", "favicon.svg")
+"""The page's files (frontend_assets/), served at /assets/NAME."""
 DOCS_ASSET_DIR = Path(fastapi_offline.__file__).parent / "static"
-"""Swagger UI's script and style, from the fastapi-offline package."""
 DOCS_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css")
+"""Swagger UI's script and style for /docs, from the fastapi-offline package, served at /assets/NAME too."""
 
 
 def allowed_methods(routes: list[Any], scope: Scope) -> list[str]:
@@ -397,22 +399,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/assets/{name}", include_in_schema=False)
     def asset(name: str) -> FileResponse:
-        if name not in ("app.js", "tip_worker.js", "style.css", "favicon.svg"):
-            raise NotFoundError(f"no asset {name!r}")
-        return FileResponse(frontend_file(name))
+        if name in FRONTEND_ASSETS:
+            return FileResponse(frontend_file(name))
+        if name in DOCS_ASSETS:
+            return FileResponse(DOCS_ASSET_DIR / name)
+        raise NotFoundError(f"no asset {name!r}")
 
     @app.get("/docs", include_in_schema=False)
     def docs() -> HTMLResponse:
         return get_swagger_ui_html(
-            openapi_url="/openapi.json", title=f"{app.title}: API", swagger_js_url="/docs-assets/swagger-ui-bundle.js",
-            swagger_css_url="/docs-assets/swagger-ui.css", swagger_favicon_url="/assets/favicon.svg",
+            openapi_url="/openapi.json", title=f"{app.title}: API", swagger_js_url="/assets/swagger-ui-bundle.js",
+            swagger_css_url="/assets/swagger-ui.css", swagger_favicon_url="/assets/favicon.svg",
         )  # fmt: skip
-
-    @app.get("/docs-assets/{name}", include_in_schema=False)
-    def docs_asset(name: str) -> FileResponse:
-        if name not in DOCS_ASSETS:
-            raise NotFoundError(f"no docs asset {name!r}")
-        return FileResponse(DOCS_ASSET_DIR / name)
 
     @app.get("/viser/", include_in_schema=False)
     def viser_client() -> FileResponse:

@@ -126,14 +126,13 @@ def test_the_refusals_are_the_ones_the_api_documents(client: TestClient) -> None
 def test_the_api_docs_load_nothing_from_the_internet(client: TestClient) -> None:
     """FastAPI's /docs loads Swagger UI from a CDN, so in a tunnel without internet it was blank. Every file it
     names now comes from the console itself (a browser test checks it draws every operation)."""
-    for page in ("/docs",):
-        html = client.get(page, headers=AUTH)
-        assert html.status_code == 200 and "text/html" in html.headers["content-type"]
-        files = re.findall(r'(?:src|href)="([^"]+)"', html.text) + re.findall(r"url: '([^']+)'", html.text)
-        assert files and all(f.startswith("/") for f in files), (page, files)  # no other host
-        for f in files:
-            assert client.get(f, headers=AUTH).status_code == 200, (page, f)
-    assert client.get("/docs-assets/core.py", headers=AUTH).status_code == 404  # only the pages' own files
+    html = client.get("/docs", headers=AUTH)
+    assert html.status_code == 200 and "text/html" in html.headers["content-type"]
+    files = re.findall(r'(?:src|href)="([^"]+)"', html.text) + re.findall(r"url: '([^']+)'", html.text)
+    assert files and all(f.startswith("/") for f in files), files  # no other host
+    for f in files:
+        assert client.get(f, headers=AUTH).status_code == 200, f
+    assert client.get("/assets/core.py", headers=AUTH).status_code == 404  # of fastapi-offline, only the page's files
 
 
 def test_the_console_runs_the_weights_it_is_given(tmp_path: Path) -> None:
@@ -151,7 +150,6 @@ def test_every_route_but_health_answers_401_without_the_token(client: TestClient
     paths = client.app.openapi()["paths"]  # type: ignore[attr-defined]
     routes = [(m.upper(), p) for p, ops in paths.items() for m in ops]
     routes += [("GET", "/"), ("GET", "/viser/"), ("GET", "/assets/{name}"), ("GET", "/openapi.json"), ("GET", "/docs")]
-    routes += [("GET", "/docs-assets/{name}")]
     for method, path in routes:
         if path == "/api/health":
             continue
