@@ -115,6 +115,11 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             ripe = sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"])
             assert ripe, "the scan found no ripe berry"
             time.sleep(3.0)  # SwiftShader draws a few frames a second: let the spheres arrive
+            # Where the 3D view lies on the page, asked once: each question into the scene's frame waits for the page
+            # between frames (4-9 s for a locator click here, and once in CI over 90 s, hung after its mouse events).
+            box = canvas.bounding_box()
+            assert box is not None
+            middle = (box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
             plan = None
             for berry in ripe[:6]:
                 # Point the view at the berry (a button in its row), then click the middle of the canvas.
@@ -124,12 +129,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                     page.screenshot(path=str(ARTIFACTS / "console-failure.png"))
                     raise
                 time.sleep(4.0)
-                # Software WebGL draws this close view at 5-7 s a frame here (20-40 s before the focus view's near
-                # plane left out the leaves by the camera), and each call waits for a frame: open_page's 90 s.
-                box = canvas.bounding_box()
-                assert box is not None
-                # A real mouse click at the centre (force: viser lays transparent overlays over its canvas).
-                canvas.click(position={"x": box["width"] / 2, "y": box["height"] / 2}, force=True)
+                # A real mouse click at the middle of the view, at page coordinates: the browser's own hit test finds
+                # viser's canvas under its transparent overlays, and the click does not wait on the scene's frame.
+                page.mouse.click(*middle)
                 selected = until(
                     lambda b=berry: api.get("/api/state").json()["selected_berry"] == b["id"], 60, "the click to select"
                 )
@@ -277,9 +279,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert api.get("/api/state").json()["current_plan"]["berry_id"] != nxt["berry_id"]
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")  # outside the tag form Esc is STOP
-            box = canvas.bounding_box()
-            assert box is not None
-            canvas.click(position={"x": box["width"] - 30, "y": 30}, force=True)  # the 3D view takes the focus
+            page.mouse.click(box["x"] + box["width"] - 30, box["y"] + 30)  # the 3D view takes the focus
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
