@@ -153,7 +153,8 @@ class Pipeline:
         self._state = State.IDLE
         self._stop = threading.Event()
         self._halted = False
-        """A stop came while nothing ran: ``retreat`` stays put until the next scan or selection."""
+        """A stop halted a trial, a retreat, or the arm while nothing ran: ``retreat`` stays put (until the next scan
+        or selection, or an operator's ``retreat(despite_stop=True)``)."""
         self._lock = threading.RLock()
         self._t_selected: float | None = None
         self._p_override: dict[str, FloatArray] = {}
@@ -375,6 +376,7 @@ class Pipeline:
             self._enter(State.DONE)
         except StopRequested:
             self._stop.clear()
+            self._halted = True  # the arm stays where the stop left it: no back-out follows unless asked for
             self.backend.arm.stop()
             outcome.cause, outcome.detail = FailureCause.ABORTED.value, "stopped"
             self._enter(State.FAILED, "aborted")
@@ -397,9 +399,9 @@ class Pipeline:
         came in (at most ``RetreatConfig.max_back_m``), then move in joint space to the ready pose. Leaves the
         gripper as it is. Ends in SELECT with no current plan; a stop halts the arm where it is (FAILED,
         "retreat stopped"), and so does a joint limit on the way out or a path to the ready pose that would hit
-        the robot itself. Returns whether the arm reached the ready pose; a stop since the trial ended keeps the
-        arm where it is (False, no motion) unless ``despite_stop`` (an operator asking for the retreat after that
-        stop).
+        the robot itself. Returns whether the arm reached the ready pose; a stop during the trial or since it ended
+        keeps the arm where it is (False, no motion) unless ``despite_stop`` (an operator asking for the retreat
+        after that stop).
 
         The gripper: after a grasp (DONE) the closed fingers carry the berry out and open at the ready pose, over
         the harvest bin; after a failure they open first, letting go of whatever they closed on."""
@@ -430,6 +432,7 @@ class Pipeline:
                 self._tick(RELEASE_S)
         except StopRequested:
             self._stop.clear()
+            self._halted = True
             self.backend.arm.stop()
             self._enter(State.FAILED, "retreat stopped")
             return False

@@ -92,8 +92,9 @@ def serve(
     retreat: Annotated[
         bool,
         typer.Option(
-            help="After each trial, back the arm out of the plant along its line of sight and return it to the pose "
-            "it scanned from (--no-retreat: leave it where the trial ended; POST /api/retreat does it on request)."
+            help="After each trial (but one STOP halted), back the arm out of the plant along its line of sight and "
+            "return it to the pose it scanned from (--no-retreat: leave it where the trial ended; POST /api/retreat "
+            "does it on request)."
         ),
     ] = True,
     weights: Annotated[

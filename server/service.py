@@ -736,7 +736,8 @@ class ConsoleService:
             return plan
 
     def stop(self) -> dict[str, Any]:
-        """Halt the arm now (any state); a running trial ends as aborted, a retreat or a calibration where the arm is.
+        """Halt the arm now (any state); a running trial ends as aborted, a retreat or a calibration where the arm is,
+        and no back-out follows (the page's Back out, ``retreat``, brings the arm back when the operator says).
         Answers once the arm is at rest (it brakes at its acceleration limit: tens of milliseconds), or after
         ``STOP_SETTLE_S``."""
         self._calibration_stop.set()

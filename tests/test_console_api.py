@@ -450,6 +450,57 @@ def test_a_request_right_after_a_calibrations_outcome_waits_for_it_to_finish(tmp
         console.close()
 
 
+@pytest.mark.parametrize("during", ["move_to_approach", "servo"])
+def test_stop_during_a_trial_leaves_the_arm_where_it_halted_until_back_out(tmp_path: Path, during: str) -> None:
+    """STOP in the middle of a trial halts the arm there: the trial ends aborted and the console's own back-out
+    after a trial does not follow (the operator stopped the arm, maybe for a person in the row). Back out then
+    brings it back."""
+    import threading
+
+    from server.app import Console
+
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)  # retreats after each trial
+    console = Console.start(settings)
+    try:
+        service, arm = console.service, console.service.session.backend.arm
+        entered, stopping = threading.Event(), threading.Event()
+        pipeline_stop = service.pipeline.stop
+
+        def stop_and_say() -> None:
+            stopping.set()
+            pipeline_stop()
+
+        def hold(event) -> None:  # type: ignore[no-untyped-def]  # the trial waits there, the arm away, for STOP
+            if entered.is_set() or service.pipeline.state.value != during:
+                return
+            if np.abs(arm.joint_state().positions_rad - q_scan).max() > 0.1:
+                entered.set()
+                assert stopping.wait(30)
+
+        berries = [b for b in service.scan() if b["ripe"]]
+        q_scan = arm.joint_state().positions_rad.copy()
+        service.pipeline.stop = stop_and_say  # type: ignore[method-assign]
+        service.pipeline.events.subscribe(hold)
+        plan = next(p for b in berries if (p := service.select_target(b["id"]))["status"] == "proposed")
+        trial_id = service.approve(plan["id"])
+        assert entered.wait(60), f"the trial never reached {during}"
+        stopped = service.stop()
+        q_halted = arm.joint_state().positions_rad.copy()
+        assert not stopped["arm_moving"] and not stopped["busy"]
+        assert service.trial(trial_id)["status"] == "aborted"
+        assert np.abs(q_halted - q_scan).max() > 0.05  # halted out there, not back at the scan pose
+        time.sleep(1.0)
+        assert service.wait_idle(30)
+        assert np.allclose(arm.joint_state().positions_rad, q_halted, atol=1e-4)  # and it stays there
+        assert service.state()["state"] == "failed"
+        assert service.retreat()["busy"]  # Back out, asked for
+        assert service.wait_idle(60)
+        assert service.state()["state"] == "select"
+        assert np.abs(arm.joint_state().positions_rad - q_scan).max() < 0.01
+    finally:
+        console.close()
+
+
 @pytest.mark.slow
 def test_a_trial_left_in_place_takes_the_next_request_once_its_record_is_finished(tmp_path: Path) -> None:
     """With the arm left where the trial ended (``--no-retreat``), a client that sees the trial finished and backs
