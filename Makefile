@@ -37,12 +37,13 @@ test: lint chromium
 	$(PY) -m pytest -m "not browser" -n 2 --dist worksteal
 	$(PY) -m pytest -m browser
 
-bench: setup
+bench: setup chromium
 	$(PY) bench/sim.py
 	$(PY) bench/detector.py
 	$(PY) bench/localization.py
 	$(PY) bench/planning.py
 	$(PY) bench/calibration.py
+	$(PY) bench/stop.py
 	$(PY) bench/console.py
 
 clean:
