@@ -3,10 +3,10 @@
 The console runs as users run it (``detect2grasp serve``, the simulated robot in real time, a process of its own).
 In alternating rounds, each press falls at a random point of a running trial (the arm on its way, searching or
 servoing):
-- ``page``: the console's page in headless Chromium, its STOP button pressed with the mouse. Chromium draws the 3D
-  view with software WebGL here (SwiftShader, no GPU), and the page shares its main thread with that view: the
-  worst case, a tablet or laptop without a usable GPU. With ``--view focus`` the 3D view looks closely at the
-  target berry, the slowest view to draw here.
+- ``page``: the console's page in headless Chromium, its STOP button pressed with the mouse (held 100 ms).
+  Chromium draws the 3D view with software WebGL here (SwiftShader, no GPU), and the page shares its main thread
+  with that view: the worst case, a tablet or laptop without a usable GPU. With ``--view focus`` the 3D view looks
+  closely at the target berry, the slowest view to draw here.
 - ``api``: an HTTP client posts ``/api/stop`` at the same point of a trial (the baseline: no page).
 
 Per press: the press to the request leaving the browser (the page's own delay), and the press to STOP's answer
@@ -45,6 +45,10 @@ CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]  # fmt: skip
+
+
+PRESS_MS = 100
+"""How long the bench holds the button down, as a person's press does (50-150 ms); STOP counts from the press."""
 
 
 def wait_state(c: httpx.Client, check: Any, what: str, timeout_s: float = 120.0) -> dict[str, Any]:
@@ -104,7 +108,7 @@ def main() -> None:
             page.wait_for_selector("#berries tbody tr")
             box = page.get_by_test_id("stop").bounding_box()
             assert box is not None
-            stop_xy = (box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)  # the pointer rests on STOP
             order = ["page", "api"] * args.presses
             for turn, method in enumerate(tqdm(order, desc=f"STOP presses ({args.view} view)", unit="press")):
                 wait_state(c, lambda s: not s["busy"] and not s["arm_moving"], "the arm to be back and still")
@@ -117,7 +121,9 @@ def main() -> None:
                 if method == "page":
                     with page.expect_response(lambda r: r.url.endswith("/api/stop")) as answer:
                         pressed = time.time()
-                        page.mouse.click(*stop_xy)
+                        page.mouse.down()
+                        page.wait_for_timeout(PRESS_MS)
+                        page.mouse.up()
                     response = answer.value
                     timing = response.request.timing  # the browser's clock: ms since the epoch, then offsets
                     sent_s = timing["startTime"] / 1000 - pressed

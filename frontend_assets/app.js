@@ -388,9 +388,22 @@ $("next-berry").addEventListener("click", async () => {
   } catch { /* api() has shown why: no ripe berry left, the arm busy, or another's plan waiting */ } finally { refresh().catch(() => {}); }
 });
 $("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
-$("stop").addEventListener("click", () => api("POST", "/api/stop").then(showState).catch((e) => {
+const sendStop = () => api("POST", "/api/stop").then(showState).catch((e) => {
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
-}));
+});
+// STOP goes out as the press begins (a mouse button or a finger going down), not as it lifts: a press lasts 50-150
+// ms. The click that ends that press is not sent again; a click no press began (Enter or Space on the focused
+// button, Esc below: event.detail 0) is sent.
+let stopPressedAt = -Infinity;
+$("stop").addEventListener("pointerdown", (e) => {
+  if (e.button !== 0) return;
+  stopPressedAt = performance.now();
+  sendStop();
+});
+$("stop").addEventListener("click", (e) => {
+  if (e.detail > 0 && performance.now() - stopPressedAt < 10_000) return;  // this press's STOP went out already
+  sendStop();
+});
 // Escape stops the arm, as the button does, from anywhere on the page and from the 3D view (its frame is served from
 // this origin, so it can be listened to); inside the tag form and the page's dialogs it means what it means in a
 // form, cancel, so that someone labelling an earlier trial does not stop the one running.

@@ -282,6 +282,20 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.mouse.click(box["x"] + box["width"] - 30, box["y"] + 30)  # the 3D view takes the focus
             with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
                 page.keyboard.press("Escape")
+            # The STOP button sends as the press begins, before the button is let go, and once for the whole press;
+            # from the keyboard (Enter on the focused button) it sends too.
+            button = page.get_by_test_id("stop").bounding_box()
+            assert button is not None
+            n = len(stops)
+            page.mouse.move(button["x"] + button["width"] / 2, button["y"] + button["height"] / 2)
+            page.mouse.down()
+            until(lambda: page.wait_for_timeout(50) or len(stops) > n, 10, "STOP as the press begins")
+            page.mouse.up()
+            page.wait_for_timeout(1500)
+            assert len(stops) == n + 1, stops[n:]
+            page.get_by_test_id("stop").focus()
+            with page.expect_request(lambda r: r.url.endswith("/api/stop") and r.method == "POST", timeout=30_000):
+                page.keyboard.press("Enter")
             # The network drops (the page's requests fail): the page says the robot is not answering, then clears.
             offline = page.get_by_test_id("offline")
             until(offline.is_hidden, 10, "no note that the robot is not answering")
