@@ -388,7 +388,10 @@ $("next-berry").addEventListener("click", async () => {
   } catch { /* api() has shown why: no ripe berry left, the arm busy, or another's plan waiting */ } finally { refresh().catch(() => {}); }
 });
 $("overview").addEventListener("click", () => api("POST", "/api/view/overview"));
-const sendStop = () => api("POST", "/api/stop").then(showState).catch((e) => {
+const sendStop = () => api("POST", "/api/stop").then((s) => {
+  showState(s);  // out in the plant (after a trial, or a calibration stopped away): nothing moves until asked
+  if (!$("retreat").disabled) flash("Stopped: the arm stays where it halted; Back out brings it back");
+}).catch((e) => {
   if (e instanceof TypeError) flash("STOP did not reach the robot: no connection");  // fetch's network error
 });
 // STOP goes out as the press begins (a mouse button or a finger going down), not as it lifts: a press lasts 50-150
