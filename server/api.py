@@ -11,7 +11,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field, StrictBool
 
 from robot.outcomes import CAUSES
-from server.service import ConsoleService, NotFoundError
+from server.service import REPLAN_OFFSET_M, ConsoleService, NotFoundError
 from server.tip import placeholder_jpeg
 
 
@@ -80,7 +80,9 @@ class FailureIn(BaseModel):
 
 
 class ReplanIn(BaseModel):
-    offset_m: float | None = Field(None, ge=0.04, le=0.25, description="Initial tip distance from the berry (m).")
+    offset_m: float | None = Field(
+        None, ge=REPLAN_OFFSET_M[0], le=REPLAN_OFFSET_M[1], description="Initial tip distance from the berry (m)."
+    )
 
 
 class CalibrationIn(BaseModel):

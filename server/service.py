@@ -74,6 +74,8 @@ DISK_LOW_MB = 500.0
 about 0.5 MB of tip keyframes (15 JPEGs in the simulator, 2026-12-24), so this is room for about a thousand more."""
 DISK_CHECK_S = 5.0
 """How often the state reads the free space again."""
+REPLAN_OFFSET_M = (0.04, 0.25)
+"""The initial tip distances from the berry a re-plan takes (``replan``'s ``offset_m``, and the API's bounds on it)."""
 
 
 class ConflictError(RuntimeError):
@@ -726,8 +728,9 @@ class ConsoleService:
                 raise NotFoundError(f"no plan {plan_id!r}")
             if self.pipeline.current_plan is None or self.pipeline.current_plan.id != plan_id:
                 raise ConflictError(f"plan {plan_id} is not the current plan")
-            if offset_m is not None and not 0.04 <= offset_m <= 0.25:
-                raise InvalidInput(f"offset_m must be within 0.04-0.25 m, got {offset_m}", "offset_m")
+            low, high = REPLAN_OFFSET_M
+            if offset_m is not None and not low <= offset_m <= high:
+                raise InvalidInput(f"offset_m must be within {low}-{high} m, got {offset_m}", "offset_m")
             try:
                 plan = self.pipeline.replan(offset_m).as_dict()
             except RuntimeError as exc:
