@@ -120,6 +120,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             box = canvas.bounding_box()
             assert box is not None
             middle = (box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            overview = page.get_by_test_id("overview").bounding_box()  # the header's button, asked while it answers
+            assert overview is not None
             plan = None
             for berry in ripe[:6]:
                 # Point the view at the berry (a button in its row), then click the middle of the canvas.
@@ -140,7 +142,10 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 if plan["status"] == "proposed":
                     break
             assert plan is not None and plan["status"] == "proposed", "no reachable berry among the first six"
-            page.get_by_test_id("overview").click()
+            # Back to the whole scene with a mouse click on the header's button: a locator click waited once over 90 s
+            # for the page in the close view just drawn with the plan (a fresh-clone run, 2026-12-25).
+            with page.expect_request(lambda r: r.url.endswith("/api/view/overview"), timeout=90_000):
+                page.mouse.click(overview["x"] + overview["width"] / 2, overview["y"] + overview["height"] / 2)
             # viser's notice about software WebGL would cover a corner of the picture: close it if shown.
             notice = page.frame_locator("#scene").locator(".mantine-Notification-closeButton")
             for i in range(notice.count()):
