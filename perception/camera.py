@@ -1,4 +1,5 @@
-"""Pinhole camera geometry: intrinsics, projection and deprojection as pure functions.
+"""Pinhole camera geometry: intrinsics, projection and deprojection as pure functions, and the point clouds of depth
+images.
 
 Points are in an optical frame (z forward, x right, y down), metres; pixels are (u_px, v_px) with the
 origin at the top-left corner of the top-left pixel, so the centre of pixel (0, 0) is (0.5, 0.5).
@@ -89,3 +90,19 @@ def depth_millimetres(depth_m: NDArray[np.floating]) -> NDArray[np.uint16]:
     """Depth in metres as whole millimetres in 16 bits, as depth images are written (0, no depth, stays 0; beyond
     65.535 m saturates)."""
     return np.clip(np.round(np.asarray(depth_m) * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def voxel_downsample(points_m: FloatArray, voxel_m: float) -> NDArray[np.intp]:
+    """Indices (ascending) of one point in each occupied cube of side ``voxel_m`` (cubes aligned to the origin): the
+    first of its points in input order. Overlapping views of one surface thin to one point a cube, as a viewer needs
+    to draw them; points that are not finite are dropped."""
+    if not voxel_m > 0:
+        raise ValueError(f"voxel_m must be positive, got {voxel_m}")
+    p = np.asarray(points_m, float).reshape(-1, 3)
+    finite = np.flatnonzero(np.isfinite(p).all(axis=1))
+    cells = np.floor(p[finite] / voxel_m).astype(np.int64)
+    order = np.lexsort(cells.T[::-1])  # stable: within a cube, input order
+    cells = cells[order]
+    starts = np.ones(len(cells), bool)
+    starts[1:] = (cells[1:] != cells[:-1]).any(axis=1)
+    return np.sort(finite[order[starts]])

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from perception.camera import depth_to_points
+from perception.camera import depth_to_points, voxel_downsample
 from robot.collision import CollisionModel
 from robot.interfaces import RGBDFrame
 from robot.kinematics import TIP_FRAME
@@ -47,15 +47,6 @@ def hand_capsules(collisions: CollisionModel) -> list[HandCapsule]:
         T = model.relative({}, TIP_FRAME, c.link)
         out.append(HandCapsule(T[:3, :3] @ c.a_m + T[:3, 3], T[:3, :3] @ c.b_m + T[:3, 3], c.radius_m))
     return out
-
-
-def voxel_downsample(points_m: FloatArray, voxel_m: float) -> FloatArray:
-    """One point (the first) per occupied voxel."""
-    if len(points_m) == 0:
-        return points_m.reshape(0, 3)
-    keys = np.floor(points_m / voxel_m).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return points_m[np.sort(first)]
 
 
 def despeckled(depth_m: NDArray[np.floating], tolerance_m: float = 0.01, min_neighbours: int = 2) -> FloatArray:
@@ -93,7 +84,7 @@ class ObstacleCloud:
 
     def add_frame(self, frame: RGBDFrame, despeckle: bool = False) -> None:
         merged = np.concatenate([self.points_m, frame_points(frame, despeckle=despeckle)])
-        self.points_m = voxel_downsample(merged, self.voxel_m)
+        self.points_m = merged[voxel_downsample(merged, self.voxel_m)]
 
     def clear(self) -> None:
         self.points_m = np.zeros((0, 3))

@@ -11,7 +11,7 @@ import viser
 import viser.transforms as vtf
 from viser.extras import ViserUrdf
 
-from perception.camera import depth_to_points
+from perception.camera import depth_to_points, voxel_downsample
 from robot.description import URDF_PATH
 from robot.interfaces import RGBDFrame
 from robot.transforms import FloatArray, transform_points
@@ -19,6 +19,11 @@ from sim.plants import PlantLayout
 
 POINT_CLOUD_STRIDE = 2
 """Keep every second pixel in each direction (a quarter of the points)."""
+POINT_CLOUD_VOXEL_M = 0.005
+"""Then one point in each 5 mm cube: where a scan's views overlap, their repeats are dropped. The points are most of
+what a frame of the 3D view costs on a weak or software-rendered GPU."""
+POINT_SIZE_M = 0.003
+"""Drawn smaller than the cube, so that in a close view the berry markers show between the points."""
 STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "candidate": (255, 140, 0),  # orange, as the paper marks berries the base camera found
     "selected": (40, 140, 255),
@@ -258,18 +263,25 @@ class ConsoleScene:
             client.camera.up_direction = (0.0, 0.0, 1.0)
             client.camera.near = FOCUS_NEAR_M
 
-    def show_point_cloud(self, frames: RGBDFrame | list[RGBDFrame], stride: int = POINT_CLOUD_STRIDE) -> int:
-        """Coloured points of RGB-D frames (a scan's views) in the base frame; returns how many were drawn."""
+    def show_point_cloud(
+        self,
+        frames: RGBDFrame | list[RGBDFrame],
+        stride: int = POINT_CLOUD_STRIDE,
+        voxel_m: float = POINT_CLOUD_VOXEL_M,
+    ) -> int:
+        """Coloured points of RGB-D frames (a scan's views) in the base frame, one in each cube of side ``voxel_m``;
+        returns how many were drawn."""
         all_points, all_colors = [], []
         for frame in frames if isinstance(frames, list) else [frames]:
             pts, valid = depth_to_points(frame.intrinsics, frame.depth_m, stride)
             all_colors.append(frame.color[::stride, ::stride].reshape(-1, 3)[valid])
             all_points.append(transform_points(frame.T_base_camera, pts[valid]))
-        points = np.concatenate(all_points).astype(np.float32)
+        points, colors = np.concatenate(all_points), np.concatenate(all_colors)
+        keep = voxel_downsample(points, voxel_m)
         self.server.scene.add_point_cloud(
-            "/base_camera/points", points=points, colors=np.concatenate(all_colors), point_size=0.003
+            "/base_camera/points", points=points[keep].astype(np.float32), colors=colors[keep], point_size=POINT_SIZE_M
         )
-        return len(points)
+        return len(keep)
 
     def show_plants(self, layout: PlantLayout, visible: bool = False) -> None:
         """The simulator's own plant geometry (ground truth), as a layer an operator can toggle."""

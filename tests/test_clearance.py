@@ -17,7 +17,6 @@ from robot.clearance import (
     despeckled,
     frame_points,
     hand_capsules,
-    voxel_downsample,
 )
 from robot.collision import CollisionModel
 from robot.interfaces import RGBDFrame
@@ -57,16 +56,6 @@ def test_corridor_counts_what_the_hand_sweeps_and_spares_the_target(kin: ArmKine
     assert corridor_hits(pts, start, end, caps, BERRY, 0.0125 + 0.004) == 1
     assert corridor_hits(pts[1:], start, end, caps, BERRY, 0.0125 + 0.004) == 0
     assert corridor_hits(np.zeros((0, 3)), start, end, caps, BERRY, 0.02) == 0
-
-
-@settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(*[st.floats(-0.2, 0.2)] * 3), min_size=1, max_size=60), st.floats(0.003, 0.03))
-def test_voxel_downsample_keeps_one_point_per_voxel(points: list[tuple[float, float, float]], voxel: float) -> None:
-    p = np.array(points)
-    out = voxel_downsample(p, voxel)
-    keys = {tuple(k) for k in np.floor(p / voxel).astype(int)}
-    assert len(out) == len(keys)
-    assert {tuple(k) for k in np.floor(out / voxel).astype(int)} == keys
 
 
 def test_frame_points_lie_on_the_seen_plane_and_skip_missing_depth() -> None:

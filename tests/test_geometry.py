@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from perception.camera import Intrinsics, deproject, depth_to_points, project
+from perception.camera import Intrinsics, deproject, depth_to_points, project, voxel_downsample
 from robot.transforms import (
     axis_angle_to_matrix,
     invert,
@@ -89,3 +90,26 @@ def test_depth_to_points_and_transform() -> None:
     np.testing.assert_allclose(pts[valid][:, 2], 2.0)
     T = make_transform(rpy_to_matrix(0.1, 0.2, 0.3), np.array([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(transform_points(invert(T), transform_points(T, pts)), pts, atol=1e-9)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 400), st.floats(0.002, 0.05), st.integers(0, 2**32 - 1))
+def test_voxel_downsample_keeps_the_first_point_of_each_occupied_cube(n: int, voxel_m: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0.0, 0.05, (n, 3)) + rng.uniform(-1, 1, 3)
+    keep = voxel_downsample(points, voxel_m)
+    cells = [tuple(c) for c in np.floor(points / voxel_m).astype(int)]
+    first: dict[tuple[int, ...], int] = {}
+    for i, cell in enumerate(cells):
+        first.setdefault(cell, i)
+    assert keep.tolist() == sorted(first.values())  # one a cube, the first in input order, ascending
+
+
+def test_voxel_downsample_merges_overlapping_views_and_drops_non_finite_points() -> None:
+    grid = np.stack(np.meshgrid(*[np.arange(10) * 0.01] * 2, [0.5], indexing="ij"), -1).reshape(-1, 3)  # 1 cm apart
+    twice = np.concatenate([grid, grid + 0.001, [[np.nan, 0.0, 0.5], [np.inf, 0.0, 0.5]]])  # a second view, 1 mm off
+    keep = voxel_downsample(twice, 0.005)
+    assert keep.tolist() == list(range(len(grid)))  # each surface point once, from the first view
+    assert voxel_downsample(grid, 0.02).size == 25 and voxel_downsample(np.zeros((0, 3)), 0.005).size == 0
+    with pytest.raises(ValueError, match="positive"):
+        voxel_downsample(grid, 0.0)
