@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from perception.detection import Detection, Label
 
@@ -95,12 +96,14 @@ class ColorDetector:
             markers = markers + 1
             markers[(mask > 0) & (markers == 1)] = 0
             markers = cv2.watershed(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), markers.astype(np.int32))
-            for k in range(2, n + 1):
-                ys, xs = np.nonzero(markers == k)
-                if len(xs) < min_area:
+            regions = np.maximum(markers, 0)  # watershed's boundaries (-1) belong to no region
+            areas = np.bincount(regions.ravel(), minlength=n + 1)
+            # Each region's box from one pass over the image, not one pass a region: photos have thousands.
+            for k, box in enumerate(ndimage.find_objects(regions, max_label=n), start=1):
+                if k < 2 or box is None or areas[k] < min_area:
                     continue
-                x1, y1, x2, y2 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
-                fill = len(xs) / ((x2 - x1) * (y2 - y1))
+                (y1, y2), (x1, x2) = ((sl.start, sl.stop) for sl in box)
+                fill = areas[k] / ((x2 - x1) * (y2 - y1))
                 aspect = (x2 - x1) / (y2 - y1)
                 if fill < self.t.min_fill or not 0.4 < aspect < 2.5:
                     continue
