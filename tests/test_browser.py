@@ -40,6 +40,11 @@ SLOW = 3.0
 page answers Playwright between frames (waits of 10 s failed in fresh-clone runs)."""
 
 
+# Every click, key press and choice below passes no_wait_after=True: after the input, Playwright would otherwise ask
+# the page once more (a round trip that waits for navigations an action might start; none here does), and in CI that
+# round trip waited over 90 s behind the 3D view's frames.
+
+
 def until(check, timeout_s: float, what: str, every_s: float = 0.25):  # type: ignore[no-untyped-def]
     t0 = time.monotonic()
     while time.monotonic() - t0 < SLOW * timeout_s:
@@ -109,7 +114,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             canvas = page.frame_locator("#scene").locator("canvas").first
             canvas.wait_for(state="visible", timeout=60_000)
             until(lambda: api.get("/api/state").json()["viewers"] >= 1, 60, "the 3D client to connect")
-            page.get_by_test_id("scan").click()
+            page.get_by_test_id("scan").click(no_wait_after=True)
             page.wait_for_selector("#berries tbody tr", timeout=60_000)
             berries = api.get("/api/berries").json()
             ripe = sorted((b for b in berries if b["ripe"]), key=lambda b: -b["confidence"])
@@ -126,7 +131,9 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             for berry in ripe[:6]:
                 # Point the view at the berry (a button in its row), then click the middle of the canvas.
                 try:
-                    page.locator(f'#berries tr[data-berry="{berry["id"]}"] button[data-focus]').click(timeout=60_000)
+                    page.locator(f'#berries tr[data-berry="{berry["id"]}"] button[data-focus]').click(
+                        no_wait_after=True, timeout=60_000
+                    )
                 except Exception:
                     page.screenshot(path=str(ARTIFACTS / "console-failure.png"))
                     raise
@@ -157,7 +164,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             # Approve is in view as the plan arrives, below a scan's twenty-odd berries, without scrolling.
             approve = page.get_by_test_id("approve").bounding_box()
             assert approve is not None and approve["y"] >= 48 and approve["y"] + approve["height"] <= 860, approve
-            page.get_by_test_id("approve").click()
+            page.get_by_test_id("approve").click(no_wait_after=True)
             trial = until(lambda: [t for t in api.get("/api/trials").json() if t["id"] > earlier], 10, "a trial")[-1]
             done = until(
                 lambda: (t := api.get(f"/api/trials/{trial['id']}").json())["status"] != "running" and t, 120,
@@ -169,14 +176,16 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             older = page.get_by_test_id("trials-older").inner_text()
             assert older == f"The newest 100 of {done['id']} trials; the CSV has every one."
             # Tag a failure from the page.
-            page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
+            page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click(no_wait_after=True)
             none = page.get_by_test_id("tag-cause").locator("option").first  # the operator may say it did not fail
             assert none.get_attribute("value") == "" and none.inner_text() == "0 · none: it did not fail"
-            page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper")
+            page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper", no_wait_after=True)
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
-            page.get_by_test_id("tag-note").press("Escape")  # in the form Esc cancels, and stops nothing
+            page.get_by_test_id("tag-note").press(
+                "Escape", no_wait_after=True
+            )  # in the form Esc cancels, and stops nothing
             assert page.get_by_test_id("tag-form").is_hidden()
-            page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click()
+            page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click(no_wait_after=True)
             # The form shows what the tip camera saw: it opens on the trial's last kept frame, and the slider steps
             # back to the first.
             kept = api.get(f"/api/trials/{done['id']}/keyframes").json()
@@ -215,13 +224,13 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             title = page.locator("#tag-trial")
             for following in (2, 1):
                 if following == 2:  # Enter, even in the note, is "Save, next"
-                    page.get_by_test_id("tag-note").press("Enter")
+                    page.get_by_test_id("tag-note").press("Enter", no_wait_after=True)
                 else:
-                    page.get_by_test_id("tag-next").click()
+                    page.get_by_test_id("tag-next").click(no_wait_after=True)
                 until(lambda f=following: title.inner_text() == f"#{f}", 10, f"trial {following} in the tag form")
                 until(lambda: "No tip frames were kept" in info.inner_text(), 10, "the note that it kept no frames")
                 assert page.get_by_test_id("tag-cause").input_value() == ("collision", "occlusion")[2 - following]
-            page.get_by_test_id("tag-next").click()  # the last: saved, and the form closes
+            page.get_by_test_id("tag-next").click(no_wait_after=True)  # the last: saved, and the form closes
             assert not stops  # nothing so far asked for a stop
             until(
                 lambda: (api.get(f"/api/trials/{done['id']}").json()["failure"] or {}).get("source") == "operator",
@@ -242,16 +251,16 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             ] and empty_run == runs[1]["id"]
             n = page.get_by_test_id("summary").locator("tbody td").nth(3)
             assert n.inner_text() == str(earlier + 1)
-            page.get_by_test_id("summary-run").select_option(str(runs[-1]["id"]))
+            page.get_by_test_id("summary-run").select_option(str(runs[-1]["id"]), no_wait_after=True)
             until(lambda: n.inner_text() == "1", 10, "this run's summary")
             assert "(this one)" in page.get_by_test_id("summary-run").locator("option:checked").inner_text()
             csv = page.get_by_test_id("summary-csv")  # that run's trials as CSV
             assert csv.get_attribute("href") == f"/api/trials.csv?run={runs[-1]['id']}"
             with page.expect_download() as download:
-                csv.click()
+                csv.click(no_wait_after=True)
             rows = Path(download.value.path()).read_text().splitlines()
             assert len(rows) == 2 and rows[1].startswith(f"{done['id']},{runs[-1]['id']},")
-            page.get_by_test_id("summary-run").select_option("")
+            page.get_by_test_id("summary-run").select_option("", no_wait_after=True)
             until(lambda: n.inner_text() == str(earlier + 1), 10, "every run's summary again")
             assert csv.is_hidden()
             trials = api.get("/api/trials").json()
@@ -264,7 +273,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             else:
                 assert verdict.inner_text() == "failed"
             # Next berry: the nearest ripe berry not tried yet gets its plan, from the page.
-            page.get_by_test_id("next-berry").click()
+            page.get_by_test_id("next-berry").click(no_wait_after=True)
             nxt = until(
                 lambda: (p := api.get("/api/state").json()["current_plan"]) and p["status"] == "proposed" and p,
                 60,
@@ -275,7 +284,7 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
                 lambda: f"for berry {nxt['berry_id']}" in page.get_by_test_id("plan").inner_text(), 10, "the plan shown"
             )
             # Next again passes over the plan the page shows (it names that plan, so another operator's would not be)
-            page.get_by_test_id("next-berry").click()
+            page.get_by_test_id("next-berry").click(no_wait_after=True)
             until(
                 lambda: f"passed over {nxt['berry_id']} (rejected)" in page.locator("#status").inner_text(),
                 60,
@@ -338,14 +347,14 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             page.screenshot(path=str(ARTIFACTS / "console-phone.png"))
             # The calibration's dialog opens below the header: STOP is not covered and still takes a tap.
             page.evaluate("window.scrollTo(0, 0)")
-            page.get_by_test_id("calibrate").click()
+            page.get_by_test_id("calibrate").click(no_wait_after=True)
             dialog = page.get_by_test_id("calibrate-dialog")
             dialog.wait_for(state="visible", timeout=10_000)
             box, stop = dialog.bounding_box(), page.get_by_test_id("stop").bounding_box()
             assert box is not None and stop is not None and box["y"] >= stop["y"] + stop["height"], (box, stop)
             assert box["y"] + box["height"] <= 844 and page.get_by_test_id("calibrate-start").is_visible()
             page.get_by_test_id("stop").click(trial=True, timeout=30_000)  # nothing lies over it
-            page.get_by_test_id("calibrate-cancel").click()
+            page.get_by_test_id("calibrate-cancel").click(no_wait_after=True)
             dialog.wait_for(state="hidden", timeout=10_000)
             page.close()
 
@@ -378,7 +387,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         posted: list[str] = []
         page.on("request", lambda r: posted.append(r.url) if r.method == "POST" else None)
         page.goto(f"{url}/?token={TOKEN}")
-        page.get_by_test_id("scan").click()
+        page.get_by_test_id("scan").click(no_wait_after=True)
         page.wait_for_selector("#berries tbody tr", timeout=60_000)
         q_scan = arm_joints(api.get("/api/state").json())
         status = page.locator("#status")
@@ -392,7 +401,7 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
             return text if what in text else None
 
         dialog = page.get_by_test_id("calibrate-dialog")
-        page.get_by_test_id("calibrate").click()
+        page.get_by_test_id("calibrate").click(no_wait_after=True)
         dialog.wait_for(state="visible", timeout=10_000)
         said = dialog.inner_text()
         assert "red ball" in said and "unless the plants are kept" in said and "forgotten" in said, said
@@ -406,8 +415,8 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         page.wait_for_timeout(500)
         assert api.get("/api/state").json()["calibration"] is None  # cancelled: nothing started
         assert not [u for u in posted if u.endswith("/api/stop")], posted
-        page.get_by_test_id("calibrate").click()
-        page.get_by_test_id("calibrate-start").click()
+        page.get_by_test_id("calibrate").click(no_wait_after=True)
+        page.get_by_test_id("calibrate-start").click(no_wait_after=True)
         until(lambda: seen("calibrating the base camera: pose"), 30, "the header to follow the ball's poses")
         assert api.get("/api/state").json()["calibration"]["plants"] == "taken away"
         # (a state poll sent just before the start may still land and show the old state for a moment)
@@ -451,14 +460,14 @@ def test_the_base_camera_is_calibrated_from_the_page(tmp_path: Path) -> None:
         panel.screenshot(path=str(ARTIFACTS / "console-calibration-panel.png"))
         # Undo: back to the uncorrected pose and the earlier file, the undone one kept beside it.
         assert api.post("/api/scan").json()["berries"]
-        page.get_by_test_id("undo-calibration").click()
+        page.get_by_test_id("undo-calibration").click(no_wait_after=True)
         asked = page.get_by_test_id("ask-dialog")
         asked.wait_for(state="visible", timeout=10_000)
         assert "Undo the last calibration?" in asked.inner_text()
         # Not modal: STOP stays within reach. (30 s: after a scan software WebGL takes 4-6 s a frame, and Playwright
         # waits for the page between its checks; 5 s failed here.)
         page.get_by_test_id("stop").click(trial=True, timeout=30_000)
-        page.get_by_test_id("ask-yes").click()
+        page.get_by_test_id("ask-yes").click(no_wait_after=True)
         until(lambda: seen("Calibration undone:"), 30, "the undo's outcome")
         state = api.get("/api/state").json()
         assert state["calibration"]["status"] == "undone" and state["base_calibration"] is None

@@ -329,15 +329,15 @@ def test_the_console_runs_on_the_hardware_adapters(tmp_path: Path, monkeypatch: 
         with chromium() as (browser, errors):
             page = open_page(browser, errors)
             page.goto(f"{url}/?token={token}")
-            page.get_by_test_id("calibrate").click()
+            page.get_by_test_id("calibrate").click(no_wait_after=True)
             page.get_by_test_id("calibrate-dialog").wait_for(state="visible", timeout=30_000)
             assert "Put a red ball" in page.get_by_test_id("calibrate-instructions").inner_text()
             start, ready = page.get_by_test_id("calibrate-start"), page.get_by_test_id("calibrate-ready")
             assert not page.get_by_test_id("keep-plants").is_visible() and ready.is_visible()
             assert start.is_disabled()
-            ready.check()
+            ready.check(no_wait_after=True)
             assert start.is_enabled()
-            page.get_by_test_id("calibrate-cancel").click()
+            page.get_by_test_id("calibrate-cancel").click(no_wait_after=True)
             page.close()
         assert c.get("/api/calibration/base-camera").json()["last_run"] is None  # nothing started
     assert opened and opened[0].closed
