@@ -44,6 +44,7 @@ bench: setup chromium
 	$(PY) bench/planning.py
 	$(PY) bench/calibration.py
 	$(PY) bench/stop.py
+	$(PY) bench/scene.py
 	$(PY) bench/console.py
 
 clean:

@@ -49,12 +49,15 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(data_dir: Path, backend: str = "sim") -> tuple[subprocess.Popen[bytes], str]:
-    """``detect2grasp serve`` in its own process; returns once it answers its health check."""
+def start_server(
+    data_dir: Path, backend: str = "sim", options: tuple[str, ...] = ()
+) -> tuple[subprocess.Popen[bytes], str]:
+    """``detect2grasp serve`` in its own process (``options``: more of its flags); returns once it answers its health
+    check."""
     port = free_port()
     exe = Path(sys.executable).with_name("detect2grasp")
     cmd = [str(exe), "serve", "--seed", "1", "--port", str(port), "--data-dir", str(data_dir), "--token", TOKEN]
-    cmd += ["--backend", backend]
+    cmd += ["--backend", backend, *options]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120

@@ -120,7 +120,7 @@ class Console:
         # Private to loopback on a free port; its banner would advertise that port, so it is silenced.
         with contextlib.redirect_stdout(io.StringIO()):
             server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-        scene = ConsoleScene(server)
+        scene = ConsoleScene(server, settings.cloud_voxel_m)
         console = cls(settings, token, session, store, service, server, scene)
         scene.on_berry_click = console._clicked
         service.viewer_count = lambda: len(server.get_clients())

@@ -121,6 +121,15 @@ def serve(
             "--hardware-config file), and says at start whether it did."
         ),
     ] = None,
+    cloud_voxel_mm: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            help="The 3D view draws the scan's point cloud with one point in each cube of this side, in mm; 0: "
+            "every point (three times as many for a scan's six views of seed 1's row, each frame of the 3D view "
+            "about twice the work on a weak GPU).",
+        ),
+    ] = 5.0,
     saved_calibration: Annotated[
         bool,
         typer.Option(
@@ -171,6 +180,7 @@ def serve(
         hardware_config=hardware_config,
         base_calibration=base_calibration,
         saved_base_calibration=saved_calibration,
+        cloud_voxel_m=cloud_voxel_mm / 1000.0 if cloud_voxel_mm > 0 else None,
     )
     try:  # the console decides the same way when it starts; this says what it will do, or ends on a bad file
         _, calibration_note = choose_base_calibration(settings, saved_calibration)

@@ -19,11 +19,9 @@ from sim.plants import PlantLayout
 
 POINT_CLOUD_STRIDE = 2
 """Keep every second pixel in each direction (a quarter of the points)."""
-POINT_CLOUD_VOXEL_M = 0.005
-"""Then one point in each 5 mm cube: where a scan's views overlap, their repeats are dropped. The points are most of
-what a frame of the 3D view costs on a weak or software-rendered GPU."""
 POINT_SIZE_M = 0.003
-"""Drawn smaller than the cube, so that in a close view the berry markers show between the points."""
+"""Drawn smaller than the thinning's cube (``Settings.cloud_voxel_m``), so that in a close view the berry markers show
+between the points."""
 STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "candidate": (255, 140, 0),  # orange, as the paper marks berries the base camera found
     "selected": (40, 140, 255),
@@ -84,8 +82,10 @@ def _joint_motion(kind: str, axis: FloatArray, value: float) -> FloatArray:
 
 
 class ConsoleScene:
-    def __init__(self, server: viser.ViserServer) -> None:
+    def __init__(self, server: viser.ViserServer, cloud_voxel_m: float | None) -> None:
+        """``cloud_voxel_m``: the point cloud's thinning (``Settings.cloud_voxel_m``; None: every point)."""
         self.server = server
+        self.cloud_voxel_m = cloud_voxel_m
         server.scene.set_up_direction("+z")
         server.gui.configure_theme(show_share_button=False)
         # No shadow pass and no image-based lighting: they add nothing to judging an approach and cost most of
@@ -263,21 +263,17 @@ class ConsoleScene:
             client.camera.up_direction = (0.0, 0.0, 1.0)
             client.camera.near = FOCUS_NEAR_M
 
-    def show_point_cloud(
-        self,
-        frames: RGBDFrame | list[RGBDFrame],
-        stride: int = POINT_CLOUD_STRIDE,
-        voxel_m: float = POINT_CLOUD_VOXEL_M,
-    ) -> int:
-        """Coloured points of RGB-D frames (a scan's views) in the base frame, one in each cube of side ``voxel_m``;
-        returns how many were drawn."""
+    def show_point_cloud(self, frames: RGBDFrame | list[RGBDFrame], stride: int = POINT_CLOUD_STRIDE) -> int:
+        """Coloured points of RGB-D frames (a scan's views) in the base frame, one in each cube of side
+        ``cloud_voxel_m``; returns how many were drawn."""
         all_points, all_colors = [], []
         for frame in frames if isinstance(frames, list) else [frames]:
             pts, valid = depth_to_points(frame.intrinsics, frame.depth_m, stride)
             all_colors.append(frame.color[::stride, ::stride].reshape(-1, 3)[valid])
             all_points.append(transform_points(frame.T_base_camera, pts[valid]))
         points, colors = np.concatenate(all_points), np.concatenate(all_colors)
-        keep = voxel_downsample(points, voxel_m)
+        voxel_m = self.cloud_voxel_m
+        keep = np.arange(len(points)) if voxel_m is None else voxel_downsample(points, voxel_m)
         self.server.scene.add_point_cloud(
             "/base_camera/points", points=points[keep].astype(np.float32), colors=colors[keep], point_size=POINT_SIZE_M
         )

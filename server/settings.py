@@ -30,6 +30,10 @@ class Settings:
     base_calibration: Path | None = None
     """The base camera's calibration (``detect2grasp calibrate base-camera``), applied to every base-camera frame;
     None: the saved one in ``data_dir`` if it was made on this robot, else the pose the backend computes."""
+    cloud_voxel_m: float | None = 0.005
+    """The 3D view draws the scan's point cloud thinned to one point in each cube of this side, so that the views'
+    overlaps are drawn once (most of what a frame costs on a weak or software-rendered GPU: ``bench/scene.py``);
+    None: every point (every second pixel of each view in each direction)."""
     saved_base_calibration: bool = True
     """Without ``base_calibration``: start with ``data_dir/base_camera.json`` (the page's Calibrate camera writes it)
     when it was made on this robot (``server.calibrate_base.choose_base_calibration``)."""

@@ -13,13 +13,14 @@ from viser.extras import ViserUrdf
 
 from robot.description import URDF_PATH
 from server.scene import ConsoleScene
+from server.settings import Settings
 
 
 def test_joint_updates_match_viser_forward_kinematics() -> None:
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        scene = ConsoleScene(server)
+        scene = ConsoleScene(server, Settings().cloud_voxel_m)
         reference = ViserUrdf(server, URDF_PATH, root_node_name="/reference")
         names = list(reference.get_actuated_joint_names())
         rng = np.random.default_rng(0)
@@ -41,7 +42,7 @@ def test_a_plan_shows_its_plane_line_and_ghost_until_cleared() -> None:
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        scene = ConsoleScene(server)
+        scene = ConsoleScene(server, Settings().cloud_voxel_m)
         plan = {
             "status": "proposed",
             "plane_polygon_m": [[0.3, -0.1, 0.2], [0.3, 0.1, 0.2], [0.3, 0.1, 0.5], [0.3, -0.1, 0.5]],
@@ -74,7 +75,7 @@ def test_the_calibrations_ball_positions_are_drawn_by_outcome_until_cleared() ->
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        scene = ConsoleScene(server)
+        scene = ConsoleScene(server, Settings().cloud_voxel_m)
         targets = [
             {"p_base_m": [0.3, 0.1, 0.5], "outcome": "seen"},
             {"p_base_m": [0.3, 0.2, 0.5], "outcome": "plants"},
@@ -98,7 +99,7 @@ def test_berry_spheres_say_unripe_and_passed_over_apart_from_candidates() -> Non
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        scene = ConsoleScene(server)
+        scene = ConsoleScene(server, Settings().cloud_voxel_m)
         berry = {"p_base_m": [0.3, 0.1, 0.5], "ripe": True, "passed_over": False}
         berries = [
             {**berry, "id": "b1", "state": "candidate"},
@@ -129,7 +130,7 @@ def test_pointing_at_a_berry_leaves_out_what_is_near_the_camera_until_the_overvi
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        scene = ConsoleScene(server)
+        scene = ConsoleScene(server, Settings().cloud_voxel_m)
         viewers = {i: SimpleNamespace(camera=SimpleNamespace(near=VIEWER_NEAR_M)) for i in range(2)}
         server.get_clients = lambda: viewers  # type: ignore[method-assign]
         berry = np.array([0.1, 0.42, 0.63])

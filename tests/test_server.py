@@ -398,3 +398,25 @@ def test_a_pulled_tip_frame_keeps_the_idle_view_live_a_while(monkeypatch: pytest
     assert not session.watching
     session.watchers += 1  # an MJPEG stream open
     assert session.watching
+
+
+def test_the_3d_views_cloud_draws_overlapping_views_once_unless_asked_for_every_point() -> None:
+    """``Settings.cloud_voxel_m``: a wall seen twice from the same pose draws once; None draws both views."""
+    import numpy as np
+
+    from perception.camera import Intrinsics
+    from robot.interfaces import RGBDFrame
+    from server.scene import ConsoleScene
+
+    K = Intrinsics.from_vertical_fov(64, 48, np.radians(42.0))
+    wall = np.full((48, 64), 0.8, np.float32)
+    color = np.zeros((48, 64, 3), np.uint8)
+    views = [RGBDFrame(color, wall, K, np.eye(4), t_s) for t_s in (0.0, 1.0)]
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        every = ConsoleScene(server, None).show_point_cloud(views)
+        thinned = ConsoleScene(server, 0.005).show_point_cloud(views)
+    finally:
+        server.stop()
+    assert every == 2 * 32 * 24  # every second pixel of each view, both views
+    assert thinned == every // 2  # the points lie 2.5 cm apart, each in a 5 mm cube of its own with its repeat
