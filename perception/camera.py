@@ -94,8 +94,8 @@ def depth_millimetres(depth_m: NDArray[np.floating]) -> NDArray[np.uint16]:
 
 def voxel_downsample(points_m: FloatArray, voxel_m: float) -> NDArray[np.intp]:
     """Indices (ascending) of one point in each occupied cube of side ``voxel_m`` (cubes aligned to the origin): the
-    first of its points in input order. Overlapping views of one surface thin to one point a cube, as a viewer needs
-    to draw them; points that are not finite are dropped."""
+    first of its points in input order. Overlapping views of one surface thin to one point a cube (the 3D view draws
+    them so, the clearance check counts them so); points that are not finite are dropped."""
     if not voxel_m > 0:
         raise ValueError(f"voxel_m must be positive, got {voxel_m}")
     p = np.asarray(points_m, float).reshape(-1, 3)

@@ -98,7 +98,7 @@ class ColorDetector:
             markers = cv2.watershed(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), markers.astype(np.int32))
             regions = np.maximum(markers, 0)  # watershed's boundaries (-1) belong to no region
             areas = np.bincount(regions.ravel(), minlength=n + 1)
-            # Each region's box from one pass over the image, not one pass a region: photos have thousands.
+            # Each region's box from one pass over the image, not one pass a region: a photo has hundreds.
             for k, box in enumerate(ndimage.find_objects(regions, max_label=n), start=1):
                 if k < 2 or box is None or areas[k] < min_area:
                     continue
