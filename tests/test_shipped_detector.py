@@ -128,7 +128,7 @@ def test_finds_the_ripe_berries_of_a_simulated_scene(detector: LearnedDetector, 
 def test_beats_the_colour_baseline_on_real_photos(detector: LearnedDetector) -> None:
     from perception.evaluate import evaluate
 
-    # Both at 640 px on the long side, to keep the suite quick (the baseline is slow on full photos).
+    # Both at 640 px on the long side: the same input size for both (the baseline does best at 1280, 0.34).
     learned = evaluate(detector, REAL / "images", REAL / "labels", {0}, progress=False)
     baseline = evaluate(ColorDetector(max_side_px=640), REAL / "images", REAL / "labels", {0}, progress=False)
     assert learned.ripe_ap50 > baseline.ripe_ap50, json.dumps([learned.as_dict(), baseline.as_dict()])
