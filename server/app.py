@@ -53,7 +53,13 @@ GZIP_EXCLUDED = ("image/jpeg", "image/png", "image/svg+xml", "multipart/x-mixed-
 MJPEG stream."""
 
 FRUSTUM_PERIOD_S = 0.2
-"""The tip image on the 3D frustum is refreshed at 5 Hz (the 2D panel gets every frame)."""
+"""The tip image on the 3D frustum is refreshed at 5 Hz while the arm moves (the 2D panel gets every frame) ..."""
+FRUSTUM_STILL_PERIOD_S = 2.0
+"""... and every 2 s while it stands still. Each change to the scene makes the 3D client draw for a quarter of a
+second (viser renders on demand), so at 5 Hz it never stopped drawing a scene in which nothing moved: on a weak or
+software-rendered GPU that is every frame, and the page's buttons wait for them."""
+FRUSTUM_STILL_RAD = 1e-4
+"""Joints within this of where the frustum was last drawn count as standing still."""
 
 
 def frontend_file(name: str) -> Path:
@@ -95,6 +101,8 @@ class Console:
     viser_server: viser.ViserServer
     scene: ConsoleScene
     _last_frustum: float = 0.0
+    _frustum_checked: float = 0.0
+    _frustum_q: np.ndarray | None = None
 
     @classmethod
     def start(cls, settings: Settings) -> Console:
@@ -178,11 +186,16 @@ class Console:
     def _update_frustum(self, image: np.ndarray) -> None:
         """The tip camera's frustum in the 3D scene with its newest image (called by the tip publisher)."""
         now = time.monotonic()
-        if now - self._last_frustum < FRUSTUM_PERIOD_S:
+        if now - self._frustum_checked < FRUSTUM_PERIOD_S:
             return
-        self._last_frustum = now
+        self._frustum_checked = now
+        q = self.session.backend.arm.joint_state().positions_rad
+        still = self._frustum_q is not None and np.abs(q - self._frustum_q).max() < FRUSTUM_STILL_RAD
+        if still and now - self._last_frustum < FRUSTUM_STILL_PERIOD_S:
+            return
+        self._last_frustum, self._frustum_q = now, q.copy()
         kin = self.service.pipeline.planner.kinematics
-        T = kin.fk(self.session.backend.arm.joint_state().positions_rad)
+        T = kin.fk(q)
         K = self.session.backend.tip_camera.intrinsics
         self.scene.show_tip_frustum(T, image[::2, ::2], 2 * float(np.arctan(K.width_px / (2 * K.fx_px))))
 

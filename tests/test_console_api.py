@@ -793,3 +793,46 @@ def test_a_console_started_on_a_full_disk_says_why_and_lets_the_robot_go(
         asyncio.run(start())
     assert isinstance(app.state.startup_error, StorageError)  # `serve` ends with its words
     assert wait_for(lambda: not sim_children(), timeout_s=10)  # the simulator's process did not outlive it
+
+
+@pytest.mark.slow
+def test_the_3d_views_tip_image_refreshes_at_5_hz_while_the_arm_moves_and_every_2_s_while_it_stands(
+    tmp_path: Path,
+) -> None:
+    """Each change to the 3D scene makes its client draw for a quarter second: a frustum image at 5 Hz kept a view
+    of a robot standing still drawing without end (on a weak GPU, every frame, with the page's buttons waiting)."""
+    from server.app import FRUSTUM_PERIOD_S, FRUSTUM_STILL_PERIOD_S, Console
+
+    settings = Settings(seed=1, realtime=True, data_dir=tmp_path, token=TOKEN, retreat_after_trial=False)
+    console = Console.start(settings)
+    try:
+        service, arm = console.service, console.service.session.backend.arm
+        drawn: list[tuple[float, bool]] = []  # when, and whether the arm was moving
+        draw = console.scene.show_tip_frustum
+
+        def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
+            drawn.append((time.monotonic(), arm.is_moving()))
+            return draw(*args, **kwargs)
+
+        console.scene.show_tip_frustum = recording  # type: ignore[method-assign]
+        berries = [b for b in service.scan() if b["ripe"]]
+        assert service.wait_idle(30)
+        time.sleep(0.5)
+        t0, n0 = time.monotonic(), len(drawn)
+        while time.monotonic() - t0 < 4.5:  # standing still, a page watching the live view (else no frame is made)
+            console.session.pulled()
+            time.sleep(0.2)
+        still = [t for t, _ in drawn[n0:] if t >= t0]
+        assert 1 <= len(still) <= 3, np.diff(still)
+        assert all(gap >= FRUSTUM_STILL_PERIOD_S - 0.05 for gap in np.diff(still)), np.diff(still)
+        plan = next(p for b in berries if (p := service.select_target(b["id"]))["status"] == "proposed")
+        n1 = len(drawn)
+        service.approve(plan["id"])
+        t1 = time.monotonic()
+        while len(moving := [t for t, m in drawn[n1:] if m]) < 10 and time.monotonic() - t1 < 30:
+            time.sleep(0.1)
+        service.stop()
+        gaps = np.diff(moving)
+        assert len(moving) >= 10 and np.median(gaps) < 2 * FRUSTUM_PERIOD_S, gaps  # about 5 Hz as the arm moves
+    finally:
+        console.close()
