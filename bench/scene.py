@@ -5,7 +5,9 @@ point cloud thinned to one point in each 5 mm cube (the default, ``--cloud-voxel
 (``--cloud-voxel-mm 0``), in alternating order over the repeats. Each time the page opens in headless Chromium, whose
 WebGL is software (SwiftShader) here: the worst case, a tablet or laptop without a usable GPU. After a scan the
 page's 3D view is timed from its own animation frames for ``--seconds``, in the overview and then looking closely at
-a berry. The page shares its main thread with the view, so a slow frame also holds up the page's buttons.
+a berry, while a mouse wheel zooms it a little in and out at every frame (the view draws on demand: with nothing
+changing it does not draw). The page shares its main thread with the view, so a slow frame also holds up the page's
+buttons.
 
 Reported: each setting's points and median frame time per view (medians over repeats), and the thinned setting's
 frame time over every point's within each repeat (median over repeats), which a busy host changes less.
@@ -41,11 +43,19 @@ SETTINGS = {"thinned 5 mm": "5", "every point": "0"}
 """The settings compared, by their ``--cloud-voxel-mm``."""
 
 FRAME_TIMES = """(body, s) => new Promise(done => {
+  const canvas = [...document.querySelectorAll("canvas")].sort((a, b) => b.width * b.height - a.width * a.height)[0];
+  const r = canvas.getBoundingClientRect(), at = {clientX: r.x + r.width / 2, clientY: r.y + r.height / 2};
   const times = [], start = performance.now();
-  const tick = now => { times.push(now); if (now - start < s * 1000) requestAnimationFrame(tick); else done(times); };
+  const tick = now => {
+    times.push(now);
+    // A small zoom in and out, as an operator's mouse wheel: the view draws on demand, so something must change.
+    canvas.dispatchEvent(new WheelEvent("wheel", {...at, deltaY: times.length % 2 ? 1 : -1, bubbles: true}));
+    if (now - start < s * 1000) requestAnimationFrame(tick); else done(times);
+  };
   requestAnimationFrame(tick);
 })"""
-"""The page's animation frames in the 3D view's document for ``s`` seconds: their timestamps (ms)."""
+"""The page's animation frames in the 3D view's document for ``s`` seconds, the view zoomed a little in and out at
+each: their timestamps (ms)."""
 
 
 def frame_ms(frame: Any, seconds: float) -> float:
