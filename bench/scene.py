@@ -66,7 +66,8 @@ def frame_ms(frame: Any, seconds: float) -> float:
 
 
 def one_round(browser: Any, voxel_mm: str, seconds: float) -> dict[str, float]:
-    """One console with ``--cloud-voxel-mm voxel_mm``: the points drawn and the frame times after a scan."""
+    """One console with ``--cloud-voxel-mm voxel_mm``: the 3D view's frame times after a scan, in the overview and close
+    on a berry (the points it draws are counted by ``cloud_points``)."""
     data_dir = Path(tempfile.mkdtemp(prefix="bench-scene-"))
     proc, url = console_bench.start_server(data_dir, options=("--cloud-voxel-mm", voxel_mm))
     try:

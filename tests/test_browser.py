@@ -181,9 +181,8 @@ def test_operator_flow_in_a_real_browser(tmp_path: Path) -> None:
             assert none.get_attribute("value") == "" and none.inner_text() == "0 · none: it did not fail"
             page.get_by_test_id("tag-cause").select_option("obstruction_in_gripper", no_wait_after=True)
             page.get_by_test_id("tag-note").fill("leaf seen between the fingers")
-            page.get_by_test_id("tag-note").press(
-                "Escape", no_wait_after=True
-            )  # in the form Esc cancels, and stops nothing
+            # In the form Esc cancels, and stops nothing.
+            page.get_by_test_id("tag-note").press("Escape", no_wait_after=True)
             assert page.get_by_test_id("tag-form").is_hidden()
             page.locator(f'#trials tr[data-trial="{done["id"]}"] button[data-tag]').click(no_wait_after=True)
             # The form shows what the tip camera saw: it opens on the trial's last kept frame, and the slider steps
