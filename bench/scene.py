@@ -67,7 +67,7 @@ def frame_ms(frame: Any, seconds: float) -> float:
 
 def one_round(browser: Any, voxel_mm: str, seconds: float) -> dict[str, float]:
     """One console with ``--cloud-voxel-mm voxel_mm``: the 3D view's frame times after a scan, in the overview and close
-    on a berry (the points it draws are counted by ``cloud_points``)."""
+    on a berry, and how many points its cloud draws (GET /api/state's ``cloud_points``)."""
     data_dir = Path(tempfile.mkdtemp(prefix="bench-scene-"))
     proc, url = console_bench.start_server(data_dir, options=("--cloud-voxel-mm", voxel_mm))
     try:
@@ -80,7 +80,7 @@ def one_round(browser: Any, voxel_mm: str, seconds: float) -> dict[str, float]:
             page.wait_for_selector("#berries tbody tr")
             time.sleep(3.0)  # the cloud and the spheres reach the view
             scene = page.frame_locator("#scene")
-            out = {"overview_ms": frame_ms(scene, seconds)}
+            out = {"points": float(c.get("/api/state").json()["cloud_points"]), "overview_ms": frame_ms(scene, seconds)}
             target = max(berries, key=lambda b: (b["ripe"], b["confidence"]))
             c.post("/api/view/focus", json={"berry_id": target["id"]}).raise_for_status()
             time.sleep(3.0)
@@ -90,22 +90,6 @@ def one_round(browser: Any, voxel_mm: str, seconds: float) -> dict[str, float]:
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-        shutil.rmtree(data_dir, ignore_errors=True)
-
-
-def cloud_points(voxel_mm: str) -> int:
-    """The points the scene draws for seed 1's scan with this setting (the same views as the console's)."""
-    from server.app import Console
-    from server.settings import Settings
-
-    voxel_m = float(voxel_mm) / 1000.0 or None
-    data_dir = Path(tempfile.mkdtemp(prefix="bench-scene-"))
-    console = Console.start(Settings(seed=1, realtime=False, data_dir=data_dir, token="bench", cloud_voxel_m=voxel_m))
-    try:
-        console.service.scan()
-        return console.scene.show_point_cloud(console.service.scan_frames)
-    finally:
-        console.close()
         shutil.rmtree(data_dir, ignore_errors=True)
 
 
@@ -125,7 +109,7 @@ def main() -> None:
             names = list(SETTINGS) if r % 2 == 0 else list(SETTINGS)[::-1]
             rounds.append({name: one_round(browser, SETTINGS[name], args.seconds) for name in names})
         browser.close()
-    points = {name: cloud_points(mm) for name, mm in SETTINGS.items()}
+    points = {name: int(rounds[0][name]["points"]) for name in SETTINGS}
 
     print(f"\nThe 3D view's frames in headless Chromium (software WebGL), seed 1's scan, {args.repeats} rounds")
     print(f"{'setting':<14} {'points':>8} {'overview, ms a frame':>22} {'close view, ms a frame':>24}")

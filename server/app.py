@@ -132,6 +132,7 @@ class Console:
         console = cls(settings, token, session, store, service, server, scene)
         scene.on_berry_click = console._clicked
         service.viewer_count = lambda: len(server.get_clients())
+        service.cloud_point_count = lambda: scene.cloud_points
         service.add_listener(console._on_event)
         session.on_idle_tip_frame = console._idle_tip_frame
         # Between actions too, the page hears of a robot gone, and of it back.

@@ -86,6 +86,8 @@ class ConsoleScene:
         """``cloud_voxel_m``: the point cloud's thinning (``Settings.cloud_voxel_m``; None: every point)."""
         self.server = server
         self.cloud_voxel_m = cloud_voxel_m
+        self.cloud_points = 0
+        """How many points the cloud drawn last has (``cloud_points`` in GET /api/state)."""
         server.scene.set_up_direction("+z")
         server.gui.configure_theme(show_share_button=False)
         # No shadow pass and no image-based lighting: they add nothing to judging an approach and cost most of
@@ -277,7 +279,8 @@ class ConsoleScene:
         self.server.scene.add_point_cloud(
             "/base_camera/points", points=points[keep].astype(np.float32), colors=colors[keep], point_size=POINT_SIZE_M
         )
-        return len(keep)
+        self.cloud_points = len(keep)
+        return self.cloud_points
 
     def show_plants(self, layout: PlantLayout, visible: bool = False) -> None:
         """The simulator's own plant geometry (ground truth), as a layer an operator can toggle."""

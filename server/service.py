@@ -295,6 +295,7 @@ class ConsoleService:
             "trial_id": self._trial_id,
             "run_id": self.run_id,
             "viewers": self.viewer_count(),
+            "cloud_points": self.cloud_point_count(),
             "robot_error": self.robot_error,
             "store_error": self.store.write_error,
             "disk_free_mb": self._disk_free_mb(),
@@ -324,6 +325,9 @@ class ConsoleService:
 
     viewer_count: Callable[[], int] = staticmethod(lambda: 0)
     """How many browsers show the 3D scene (the app plugs in the viser server's count)."""
+
+    cloud_point_count: Callable[[], int] = staticmethod(lambda: 0)
+    """How many points the 3D scene's cloud draws, after the thinning (the app plugs in the scene's count)."""
 
     @property
     def busy(self) -> bool:

@@ -67,7 +67,8 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
     settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
     with live_server(settings) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
         assert c.post("/api/targets", json={"berry_id": "b1"}).status_code == 404  # nothing scanned yet
-        assert c.get("/api/state").json()["base_calibration"] is None  # no --base-calibration
+        start = c.get("/api/state").json()
+        assert start["base_calibration"] is None  # no --base-calibration
         r = c.post("/api/scan")
         assert r.status_code == 200
         assert {k: r.json()[k] for k in ("views", "views_total", "stopped")} == {
@@ -76,7 +77,9 @@ def test_flow_bad_input_and_restart(tmp_path: Path) -> None:
             "stopped": False,
         }
         berries = r.json()["berries"]
-        q_scan = arm_joints(c.get("/api/state").json())
+        scanned = c.get("/api/state").json()
+        q_scan = arm_joints(scanned)
+        assert 0 < start["cloud_points"] < scanned["cloud_points"]  # the startup view's cloud, then the six views'
         assert berries and c.get("/api/berries").json() == berries
         for b in berries:
             assert set(b) >= {"id", "p_base_m", "confidence", "ripe", "state"} and len(b["p_base_m"]) == 3

@@ -415,8 +415,10 @@ def test_the_3d_views_cloud_draws_overlapping_views_once_unless_asked_for_every_
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         every = ConsoleScene(server, None).show_point_cloud(views)
-        thinned = ConsoleScene(server, 0.005).show_point_cloud(views)
+        scene = ConsoleScene(server, 0.005)
+        thinned = scene.show_point_cloud(views)
     finally:
         server.stop()
     assert every == 2 * 32 * 24  # every second pixel of each view, both views
     assert thinned == every // 2  # the points lie 2.5 cm apart, each in a 5 mm cube of its own with its repeat
+    assert scene.cloud_points == thinned  # what GET /api/state reports
