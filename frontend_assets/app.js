@@ -418,8 +418,32 @@ const escapeStops = (e) => {
   $("stop").click();
 };
 document.addEventListener("keydown", escapeStops);
+// On a phone viser puts its own controls in a sheet over the lower 60% of the 3D view, open when it appears. The page
+// closes each sheet once, as it appears (a tap on its handle, "Connected", opens it again); a sheet someone opened
+// stays open. Nothing is done where viser draws its controls otherwise (a wider view, another viser version).
+const sheetsSeen = new WeakMap();  // sheet -> when first seen, or true once closed or left
+function foldViserSheet(doc) {
+  if (doc.defaultView.innerWidth > 640) return;  // viser's phone layout begins at 576 px (Mantine's xs)
+  for (const sheet of doc.querySelectorAll('div[style*="position: fixed"][style*="bottom: 0px"]')) {
+    const seen = sheetsSeen.get(sheet);
+    if (seen === true) continue;
+    const handle = [...sheet.querySelectorAll("div")].find((el) => el.style.cursor === "pointer");
+    if (!handle || !handle.offsetHeight) continue;
+    if (seen === undefined) sheetsSeen.set(sheet, performance.now());
+    else if (performance.now() - seen > 3000) { sheetsSeen.set(sheet, true); continue; }  // opened since: by someone
+    if (sheet.offsetHeight > 2 * handle.offsetHeight) { handle.click(); sheetsSeen.set(sheet, true); }
+  }
+}
 $("scene").addEventListener("load", () => {
-  try { $("scene").contentWindow.document.addEventListener("keydown", escapeStops); } catch { /* another origin */ }
+  let doc;
+  try { doc = $("scene").contentWindow.document; } catch { return; /* another origin */ }
+  doc.addEventListener("keydown", escapeStops);
+  let queued = false;  // one look a frame, however many changes viser's page makes in it
+  new MutationObserver(() => {
+    if (queued) return;
+    queued = true;
+    requestAnimationFrame(() => { queued = false; foldViserSheet(doc); });
+  }).observe(doc.body, { childList: true, subtree: true });
 });
 $("retreat").addEventListener("click", () => { $("retreat").disabled = true; api("POST", "/api/retreat").then(showState); });
 $("tag-cancel").addEventListener("click", () => { $("tag").hidden = true; });

@@ -1,7 +1,7 @@
 """The operator flow in headless Chromium: load the page, wait for the 3D scene, click a berry sphere in the
 canvas, approve from the page, watch the trial finish, tag a failure, restart the server, find the tag, and see the
-page at a phone's width. Also: the live views come back after the connection breaks, and a hidden page pulls no
-tip frames.
+page at a phone's width. Also: the base camera's calibration from the page, the live views come back after the
+connection breaks, a hidden page pulls no tip frames, and on a phone viser's control sheet leaves the 3D view free.
 
 Saves tests/artifacts/console.png (the scene with robot, point cloud, berries and a plan's plane),
 console-tag.png (the tag form with the trial's tip frames) and console-phone.png.
@@ -556,3 +556,36 @@ def test_the_live_views_come_back_after_the_connection_breaks(tmp_path: Path) ->
         with live_server(replace(settings, token="another-token"), port=port):
             offline = page.get_by_test_id("offline")
             until(lambda: "refuses this page's access token" in offline.inner_text(), 10, "the note on the token")
+
+
+SHEETS = """() => [...document.querySelectorAll('div[style*="position: fixed"][style*="bottom: 0px"]')]
+  .map((sheet) => sheet.offsetHeight)"""
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_on_a_phone_viser_s_control_sheet_leaves_the_3d_view_free_until_tapped(tmp_path: Path) -> None:
+    """On a phone viser shows its own controls as a sheet over the lower 60% of the 3D view, open at first. The page
+    closes it as it appears; a tap on its handle opens it, and it stays open. On a desktop there is no such sheet."""
+    settings = Settings(seed=1, realtime=False, data_dir=tmp_path, token=TOKEN)
+    with chromium() as (browser, errors), live_server(settings) as url:
+        phone = browser.new_context(viewport={"width": 390, "height": 844}, has_touch=True, is_mobile=True)
+        page = phone.new_page()
+        page.set_default_timeout(90_000)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{url}/?token={TOKEN}")
+        page.frame_locator("#scene").locator("canvas").first.wait_for(state="visible", timeout=60_000)
+        scene = next(f for f in page.frames if "/viser/" in f.url)
+        handle = scene.get_by_text("Connected").first
+        handle.wait_for(state="visible", timeout=60_000)
+        view = scene.evaluate("() => innerHeight")  # 464 px; the sheet open 278, shut 46 (its handle, 3.5 em)
+        until(lambda: (sheets := scene.evaluate(SHEETS)) and sheets[0] < view / 6, 20, "the sheet to close")
+        handle.dispatch_event("click")  # as a tap on the handle does
+        until(lambda: scene.evaluate(SHEETS)[0] > view / 3, 10, "the sheet to open on a tap")
+        time.sleep(4.0)  # past the page's first look at the sheet: it is left as the operator set it
+        assert scene.evaluate(SHEETS)[0] > view / 3
+        phone.close()
+        desktop = open_page(browser, errors)
+        desktop.goto(f"{url}/?token={TOKEN}")
+        desktop.frame_locator("#scene").locator("canvas").first.wait_for(state="visible", timeout=60_000)
+        assert next(f for f in desktop.frames if "/viser/" in f.url).evaluate(SHEETS) == []
