@@ -84,13 +84,20 @@ def dataset(
             "its colour and the shade darkens, where the others wash the lit side white (0: as before).",
         ),
     ] = 0.0,
+    berry_shapes: Annotated[
+        bool,
+        typer.Option(
+            help="Draw berries 0.8 to 1.35 times as tall as wide (flattened round to oval plum and grape types); "
+            "without it spheres, as before. The worlds, views and light are the same either way."
+        ),
+    ] = False,
 ) -> None:
     """Render a synthetic, domain-randomised training set of ripe and unripe berries from the simulator."""
     from sim.dataset import DatasetConfig, write_dataset
 
     cfg = DatasetConfig(
         calyces=calyces, tip_fraction=tip_fraction, distractors=distractors, berry_surfaces=berry_surfaces,
-        exposed_share=exposed_share,
+        exposed_share=exposed_share, berry_shapes=berry_shapes,
     )  # fmt: skip
     if light is not None and light_range is not None:
         raise typer.BadParameter("give --light or --light-range, not both")

@@ -121,6 +121,11 @@ class RowConfig:
     pedicel_length_m: tuple[float, float] = (0.012, 0.020)
     """From the rachis to the top of a berry (cherry-tomato pedicels with their knuckle: 1-2 cm)."""
     ripe_probability: float = 0.55
+    berry_elongation: tuple[float, float] = (1.0, 1.0)
+    """Range of each berry's height over its width (its vertical semi-axis over ``radius_m``), drawn per berry from a
+    stream of the world's seed of its own: 1 a sphere, above 1 an oval (plum and grape types), below 1 flattened.
+    Drawn only: a berry's collision shape, and what the scorer and the pipeline take it for, stay the sphere of its
+    radius. The harvest scenes keep spheres; ``detector dataset --berry-shapes`` renders training data with shapes."""
     calyx_probability: float = 0.0
     """Share of berries drawn with a calyx (green sepals where the pedicel joins; drawn only, no collision). The
     harvest scenes have none yet (their measured figures predate it); the detector's training data has them."""

@@ -38,7 +38,7 @@ from sim.config import CalibrationError, Lighting, SceneConfig, get_scene
 from sim.plants import hsv_color
 from sim.render import render
 from sim.sensors import auto_exposure
-from sim.surfaces import berry_discs, texture_berries
+from sim.surfaces import berry_discs, berry_stretches, texture_berries
 from sim.truth import berry_views
 from sim.world import SimWorld
 
@@ -72,13 +72,22 @@ class DatasetConfig:
     drawn from 0.3 to 1): strong light then deepens the shade instead of washing the lit side white. Drawn from a
     side stream, so 0 renders the same images as before and any share the same labels; at 1x light or less it
     changes nothing."""
+    berry_shapes: bool = False
+    """Draw each berry's height over width from ``BERRY_ELONGATION`` (``RowConfig.berry_elongation``) instead of
+    spheres; drawn from a stream of each world's own, so the worlds, views and lights are the same either way (the
+    labels follow the new outlines)."""
+
+
+BERRY_ELONGATION = (0.8, 1.35)
+"""Height over width of the berries with ``berry_shapes``: from slightly flattened round fruit to the oval plum and
+grape types of cherry tomato."""
 
 
 def _hsv(h: float, s: float, v: float) -> list[float]:
     return [*hsv_color(h, s, v), 1.0]
 
 
-def randomized_scene(rng: np.random.Generator, calyces: bool = True) -> SceneConfig:
+def randomized_scene(rng: np.random.Generator, calyces: bool = True, berry_shapes: bool = False) -> SceneConfig:
     base = get_scene("dense" if rng.random() < 0.3 else "base")
     lo = rng.uniform(0.016, 0.03)
     hi = lo * rng.uniform(1.1, 1.6)
@@ -91,6 +100,7 @@ def randomized_scene(rng: np.random.Generator, calyces: bool = True) -> SceneCon
         calyx_probability=calyx_share if calyces else 0.0,
         plant_x_offset_m=rng.uniform(-0.25, 0.05),
         stem_offset_from_camera_m=rng.uniform(0.38, 0.5),
+        berry_elongation=BERRY_ELONGATION if berry_shapes else (1.0, 1.0),
     )
     return replace(base, row=row, base_camera=replace(base.base_camera, calibration=CalibrationError(enabled=False)))
 
@@ -369,7 +379,8 @@ def render_view(
     empty = result.body < 0
     rgb[empty] = random_background(rng, K.height_px, K.width_px)[empty]
     if cfg.berry_surfaces:
-        rgb = texture_berries(rgb, result.body, berry_discs(world, T, K), _side_stream(rng, 11))
+        stretches = berry_stretches(world, T, K)
+        rgb = texture_berries(rgb, result.body, berry_discs(world, T, K), _side_stream(rng, 11), stretches=stretches)
     if cfg.distractors:
         berries = list(world.truth.berry_bodies)
         rgb = add_distractors(rgb, result.body, berries, world_foliage(world), world.robot, _side_stream(rng, 7))
@@ -397,7 +408,7 @@ def iter_views(
     made = 0
     world_index = 0
     while made < n_images:
-        scene = randomized_scene(rng, cfg.calyces)
+        scene = randomized_scene(rng, cfg.calyces, cfg.berry_shapes)
         world = SimWorld(scene, seed=int(rng.integers(2**31)))
         try:
             randomize_colors(world, rng)

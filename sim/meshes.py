@@ -85,13 +85,35 @@ def ellipse(length: float, width: float, n: int = 12) -> Mesh:
     return mesh
 
 
+def ellipsoid(radius: float, elongation: float, rings: int = 10, sectors: int = 16) -> Mesh:
+    """A berry drawn as a spheroid about the origin: ``radius`` across, ``radius * elongation`` along z, with its
+    surface normals (a UV sphere of ``rings`` bands and ``sectors`` slices, as fine as pybullet's own sphere)."""
+    mesh = Mesh()
+    scale = np.array([radius, radius, radius * elongation])
+    for i in range(rings + 1):
+        polar = math.pi * i / rings
+        for j in range(sectors + 1):
+            az = 2 * math.pi * j / sectors
+            d = np.array([math.sin(polar) * math.cos(az), math.sin(polar) * math.sin(az), math.cos(polar)])
+            n = d / scale  # the spheroid's normal: the gradient of its implicit form
+            mesh.vertices.append((d * scale).tolist())
+            mesh.normals.append((n / np.linalg.norm(n)).tolist())
+    for i in range(rings):
+        for j in range(sectors):
+            a, b = i * (sectors + 1) + j, (i + 1) * (sectors + 1) + j
+            mesh.indices += [a, b, a + 1, a + 1, b, b + 1]
+    return mesh
+
+
 def calyx(
-    center: FloatArray, radius: float, n_sepals: int, reach_rad: float, width_rad: float, turn_rad: float = 0.0
-) -> Mesh:
+    center: FloatArray, radius: float, n_sepals: int, reach_rad: float, width_rad: float, turn_rad: float = 0.0,
+    elongation: float = 1.0,
+) -> Mesh:  # fmt: skip
     """A tomato's calyx: ``n_sepals`` narrow sepals from the top of a hanging berry (where its pedicel joins),
-    lying on the fruit's surface down to ``reach_rad`` from the top; two faces each, slightly above the skin."""
+    lying on the fruit's surface down to ``reach_rad`` from the top; two faces each, slightly above the skin
+    (``elongation``: the berry's height over its width, as ``ellipsoid`` draws it)."""
     c = np.asarray(center, float)
-    lift = radius * 1.04
+    lift = radius * 1.04 * np.array([1.0, 1.0, elongation])
 
     def on_sphere(polar: float, azimuth: float) -> list[float]:
         d = np.array([math.sin(polar) * math.cos(azimuth), math.sin(polar) * math.sin(azimuth), math.cos(polar)])

@@ -63,6 +63,8 @@ class Berry:
     placement: str  # "periphery" (in front of the foliage) or "canopy" (recessed, among leaves)
     plant: int
     truss: int
+    elongation: float = 1.0
+    """Height over width as drawn (``RowConfig.berry_elongation``); 1: a sphere."""
 
 
 @dataclass

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from perception.camera import Intrinsics, project
 from robot.transforms import FloatArray, invert, transform_points
+from sim.truth import Stretch, silhouette_stretch
 
 if TYPE_CHECKING:
     from sim.world import SimWorld
@@ -51,6 +52,18 @@ def berry_discs(
     r_px = K.fx_px * radii[front] / p[front, 2]
     ids = [body for (body, _), f in zip(bodies, front, strict=True) if f]
     return [(b, float(u), float(v), float(r)) for b, (u, v), r in zip(ids, uv, r_px, strict=True)]
+
+
+def berry_stretches(world: SimWorld, T_base_camera: FloatArray, K: Intrinsics) -> dict[int, Stretch]:
+    """The outline of each berry that is not a sphere (``RowConfig.berry_elongation``), by body id, for
+    ``texture_berries``; empty where every berry is a sphere."""
+    by_id = {b.id: b for b in world.truth.layout.berries}
+    T_camera_base = invert(T_base_camera)
+    return {
+        body: silhouette_stretch(T_camera_base, K, by_id[name].center_m, by_id[name].elongation)
+        for body, name in world.truth.berry_bodies.items()
+        if by_id[name].elongation != 1.0
+    }
 
 
 @dataclass(frozen=True)
@@ -97,7 +110,7 @@ def draw_look(g: np.random.Generator, own_light: bool = True) -> BerryLook:
 def texture_berries(
     rgb: NDArray[np.uint8], body: NDArray[np.integer], discs: list[Disc],
     looks: np.random.Generator | Callable[[int], BerryLook],
-    light: tuple[float, float, float] | None = None,
+    light: tuple[float, float, float] | None = None, stretches: dict[int, Stretch] | None = None,
 ) -> NDArray[np.uint8]:  # fmt: skip
     """Real fruit are glossy spheres: the renderer draws flat-lit facets. Over each berry's own pixels (``discs``),
     smooth the facets away, shade the disc as a sphere under the light with a darker limb, mottle it a little and
@@ -108,14 +121,17 @@ def texture_berries(
     function from body id to a look (the live cameras: the same look in every frame). ``light`` is the unit vector
     towards the light in the disc's axes (image right, image down, towards the camera); ``None`` takes each look's
     own. With a given light the highlights sit about the point that mirrors it into the camera, and a berry lit
-    from behind shows none."""
+    from behind shows none. ``stretches``: by body id, the outlines of berries that are not spheres
+    (``berry_stretches``), shaded as the spheroid they are."""
     out = rgb.copy()
     h, w = body.shape
     for bid, cx, cy, r in discs:
         if r < MIN_RADIUS_PX:
             continue
-        x0, x1 = max(0, int(cx - r) - 2), min(w, int(cx + r) + 3)
-        y0, y1 = max(0, int(cy - r) - 2), min(h, int(cy + r) + 3)
+        stretch = (stretches or {}).get(bid)
+        reach = r if stretch is None else r * max(1.0, stretch[2])
+        x0, x1 = max(0, int(cx - reach) - 2), min(w, int(cx + reach) + 3)
+        y0, y1 = max(0, int(cy - reach) - 2), min(h, int(cy + reach) + 3)
         if x1 - x0 < 2 or y1 - y0 < 2:
             continue
         m = body[y0:y1, x0:x1] == bid
@@ -133,6 +149,10 @@ def texture_berries(
         patch = out[y0:y1, x0:x1].astype(np.float32)
         yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         u, v = (xx + 0.5 - cx) / r, (yy + 0.5 - cy) / r
+        if stretch is not None:  # the part along the vertical axis shrunk to the sphere's: the spheroid's normal
+            au, av, k = stretch
+            along = u * au + v * av
+            u, v = u + along * (1.0 / k - 1.0) * au, v + along * (1.0 / k - 1.0) * av
         nz = np.sqrt(np.clip(1.0 - u * u - v * v, 0.0, 1.0))
         sigma = max(0.6, r * look.smooth)
         mf = m.astype(np.float32)
@@ -148,7 +168,11 @@ def texture_berries(
         col *= gain[..., None]
         if not math.isnan(spot_x):
             for dx, dy, size_r, aspect, ang, sharp, strength in look.spots:
-                hx, hy, size = cx + r * (spot_x + dx), cy + r * (spot_y + dy), r * size_r
+                ox, oy, size = r * (spot_x + dx), r * (spot_y + dy), r * size_r
+                if stretch is not None:  # where the spheroid's normal points there: further along its axis
+                    along = (ox * stretch[0] + oy * stretch[1]) * (stretch[2] - 1.0)
+                    ox, oy = ox + along * stretch[0], oy + along * stretch[1]
+                hx, hy = cx + ox, cy + oy
                 du, dv = xx + 0.5 - hx, yy + 0.5 - hy
                 a = (du * math.cos(ang) + dv * math.sin(ang)) / size
                 b = (-du * math.sin(ang) + dv * math.cos(ang)) / (size * aspect)
@@ -184,4 +208,5 @@ def live_berry_surfaces(
     if world.held is not None:
         held, T_grip_berry = world.held
         moved[held] = (world.T_base_frame("gripper_base") @ T_grip_berry)[:3, 3]
-    return texture_berries(rgb, body, berry_discs(world, T_base_camera, K, moved), look, light)
+    stretches = {b: s for b, s in berry_stretches(world, T_base_camera, K).items() if b not in moved}
+    return texture_berries(rgb, body, berry_discs(world, T_base_camera, K, moved), look, light, stretches)

@@ -39,6 +39,27 @@ def projected_disc_area_px(K: Intrinsics, p_camera: FloatArray, radius_m: float)
     return float(inside.sum())
 
 
+Stretch = tuple[float, float, float]
+"""How a berry's outline departs from a disc in an image: the unit image direction (u, v) of its vertical axis and
+the outline's semi-axis along it over its radius across (1: a disc)."""
+
+
+def silhouette_stretch(T_camera_base: FloatArray, K: Intrinsics, center_m: FloatArray, elongation: float) -> Stretch:
+    """The outline of a berry ``elongation`` times as tall as wide (``sim.meshes.ellipsoid``), seen from a camera,
+    as the orthographic view at its centre gives it: the vertical semi-axis seen at an angle from the line of
+    sight shows ``sqrt(e^2 sin^2 + cos^2)`` of the radius, and the axis looked along is seen as a disc."""
+    p = transform_points(T_camera_base, np.asarray(center_m, float))
+    up = T_camera_base[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    cos = float(up @ p) / float(np.linalg.norm(p))
+    ratio = float(np.sqrt(elongation**2 * (1.0 - cos * cos) + cos * cos))
+    uv = project(K, np.stack([p, p + 1e-3 * up]))
+    d = uv[1] - uv[0]
+    n = float(np.hypot(*d))
+    if n < 1e-9:
+        return (0.0, 1.0, 1.0)
+    return (float(d[0] / n), float(d[1] / n), ratio)
+
+
 def visible_box(body_ids: NDArray[np.int32], body: int) -> tuple[float, float, float, float] | None:
     """The box (x1 y1 x2 y2, pixel edges) of the pixels of ``body`` in a render's body ids; None where none shows."""
     ys, xs = np.nonzero(body_ids == body)
@@ -60,6 +81,8 @@ def berry_views(world: SimWorld, result: RenderResult, T_base_camera: FloatArray
         if p_cam[2] <= 0:
             continue
         full = projected_disc_area_px(K, p_cam, berry.radius_m)
+        if berry.elongation != 1.0:  # an oval's outline is larger, or a flat berry's smaller, by its stretch
+            full *= silhouette_stretch(T_camera_base, K, berry.center_m, berry.elongation)[2]
         if full <= 0:
             continue
         n_visible = pixel_count.get(body, 0)

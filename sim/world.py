@@ -11,7 +11,7 @@ import bisect
 import contextlib
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pybullet as pb
@@ -24,7 +24,7 @@ from robot.limits import LITE6_LIMITS, ArmLimits
 from robot.model import ARM_JOINTS, FINGER_JOINTS, PAN_TILT_JOINTS, RobotModel
 from robot.transforms import FloatArray, invert, make_transform, matrix_to_rpy, rpy_to_matrix
 from sim.config import SceneConfig
-from sim.meshes import Mesh, calyx, ellipse, prism, tiled_rectangle
+from sim.meshes import Mesh, calyx, ellipse, ellipsoid, prism, tiled_rectangle
 from sim.motion import ArmController, JointGroupController, Mode
 from sim.plants import STEM_GREEN, Leaf, PlantLayout, Stem, grow_row
 
@@ -146,6 +146,7 @@ class SimWorld:
         self._apply_joint_states()
         p_cam = self.T_base_camera_true()[:3, 3]
         self.truth = WorldTruth(layout=grow_row(scene.row, p_cam, self.rng))
+        self._draw_berry_shapes()
         self._stems_of: dict[int, list[Stem]] = {}
         self._stem_segments: dict[int, tuple[FloatArray, FloatArray]] = {}
         """Per stem body: its stems' start points and axes (n, 3 each), for ``nearest_stem``."""
@@ -223,7 +224,11 @@ class SimWorld:
             self._stem_segments[body] = (p0, np.array([st.p1_m for st in stems], float) - p0)
         for berry in truth.layout.berries:
             col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=berry.radius_m, physicsClientId=c)
-            vis = self._visual(pb.GEOM_SPHERE, berry.color, radius=berry.radius_m, specularColor=[0.6, 0.6, 0.6])
+            if berry.elongation == 1.0:
+                vis = self._visual(pb.GEOM_SPHERE, berry.color, radius=berry.radius_m, specularColor=[0.6, 0.6, 0.6])
+            else:
+                shape = ellipsoid(berry.radius_m, berry.elongation)
+                vis = self._visual(pb.GEOM_MESH, berry.color, specularColor=[0.6, 0.6, 0.6], **shape.as_kwargs())
             body = pb.createMultiBody(0, col, vis, berry.center_m.tolist(), physicsClientId=c)
             self._plant_collisions(body)
             truth.berry_bodies[body] = berry.id
@@ -232,6 +237,16 @@ class SimWorld:
             body = self._build_leaf(leaf)
             truth.kinds[body] = "leaf"
             self._leaf_bodies.append(body)
+
+    def _draw_berry_shapes(self) -> None:
+        """Each berry's height over width from ``RowConfig.berry_elongation``, from a generator of its own (the
+        world's seed), so that the layout and everything drawn after it stay the same with or without shapes."""
+        lo, hi = self.scene.row.berry_elongation
+        if (lo, hi) == (1.0, 1.0):
+            return
+        rng = np.random.default_rng([self.seed, 37])
+        layout = self.truth.layout
+        layout.berries = [replace(b, elongation=float(rng.uniform(lo, hi))) for b in layout.berries]
 
     def _calyces(self, plant: int) -> Mesh:
         """Calyces of one plant's berries, drawn with its stems. Their own generator (from the world's seed and the
@@ -246,7 +261,9 @@ class SimWorld:
                 continue
             n = int(rng.integers(5, 7))
             reach, width, turn = rng.uniform(0.5, 1.1), rng.uniform(0.25, 0.5), rng.uniform(0, 2 * math.pi)
-            mesh.extend(calyx(berry.center_m, berry.radius_m, n, float(reach), float(width), float(turn)))
+            mesh.extend(
+                calyx(berry.center_m, berry.radius_m, n, float(reach), float(width), float(turn), berry.elongation)
+            )
         return mesh
 
     def _plant_collisions(self, body: int) -> None:

@@ -101,6 +101,28 @@ def test_no_calyces_renders_the_same_views_without_them(dataset: Path, tmp_path:
     assert max(differ) > 0.0 and min(differ) < 20.0, differ  # a few sepals, not another scene
 
 
+def test_berry_shapes_render_the_same_views_with_taller_or_flatter_berries(dataset: Path, tmp_path: Path) -> None:
+    """`--berry-shapes`: the same worlds, cameras and light (the same image names and label counts near the
+    spheres'), the berries 0.8 to 1.35 times as tall as wide, so their boxes' height over width moves while the
+    rest of the image stays close."""
+    result = CliRunner().invoke(
+        app, ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "3", "--berry-shapes"]
+    )
+    assert result.exit_code == 0, result.output
+    shaped = sorted((tmp_path / "images").glob("*.jpg"))
+    assert [p.name for p in shaped] == [p.name for p in sorted((dataset / "images").glob("*.jpg"))[:3]]
+    aspect: dict[str, list[float]] = {"spheres": [], "shapes": []}
+    for p in shaped:
+        a, b = (cv2.imread(str(d / "images" / p.name)).astype(int) for d in (dataset, tmp_path))
+        assert 0.0 < float(np.abs(a - b).mean()) < 20.0  # the fruit changed, not the scene
+        for name, d in (("spheres", dataset), ("shapes", tmp_path)):
+            rows = [line.split() for line in (d / "labels" / f"{p.stem}.txt").read_text().splitlines()]
+            aspect[name] += [float(r[4]) * b.shape[0] / (float(r[3]) * b.shape[1]) for r in rows]  # h / w, px
+        assert len(aspect["shapes"]) == pytest.approx(len(aspect["spheres"]), rel=0.25)
+    # The elongation averages 1.075: the boxes come out taller for their width, as drawn.
+    assert np.median(aspect["shapes"]) > np.median(aspect["spheres"]) + 0.02, aspect
+
+
 @pytest.mark.parametrize(("share", "camera"), [("1", "tip"), ("0", "base")])
 def test_tip_fraction_picks_the_camera(tmp_path: Path, share: str, camera: str) -> None:
     args = ["detector", "dataset", "--out", str(tmp_path), "--images", "3", "--seed", "5", "--tip-fraction", share]

@@ -83,3 +83,66 @@ def test_live_cameras_paint_only_berries_with_a_look_that_stays() -> None:
     finally:
         world.close()
         flat_world.close()
+
+
+def test_an_oval_berry_is_shaded_to_the_ends_of_its_outline_with_a_highlight_where_the_light_mirrors() -> None:
+    """A berry 1.5 times as tall as wide (``RowConfig.berry_elongation``): its outline reaches past the disc of its
+    radius, and without its stretch the shading stopped at that disc, leaving the ends as rendered."""
+    h, w = 160, 160
+    yy, xx = np.mgrid[:h, :w]
+    body = np.full((h, w), 4, np.int32)
+    oval = ((xx + 0.5 - 80.5) / 30.0) ** 2 + ((yy + 0.5 - 80.5) / 45.0) ** 2 < 1.0
+    body[oval] = 2
+    rgb = np.full((h, w, 3), 90, np.uint8)
+    rgb[oval] = (170, 30, 25)
+    ends = oval & (np.abs(yy + 0.5 - 80.5) > 33)  # beyond the disc's reach (30 px and its 2 px margin)
+    disc = [(2, 80.5, 80.5, 30.0)]
+    as_disc = texture_berries(rgb, body, disc, lambda _: _PLAIN, (0.0, -0.6, 0.8))
+    as_oval = texture_berries(rgb, body, disc, lambda _: _PLAIN, (0.0, -0.6, 0.8), {2: (0.0, -1.0, 1.5)})
+    assert (as_disc[ends] == rgb[ends]).all()
+    assert (as_oval[ends] != rgb[ends]).any(axis=1).mean() > 0.9
+    assert (as_oval[~oval] == rgb[~oval]).all()
+    white = as_oval.astype(int).min(axis=2) * oval
+    y, x = np.unravel_index(int(np.argmax(white)), white.shape)
+    # The light lies up and towards the camera: the highlight sits on the upper half, as far up the taller outline as
+    # the sphere's would sit up its disc (the normal halfway to the light and the eye: 0.32 of the way).
+    assert white[y, x] > 200 and x + 0.5 == pytest.approx(80.5, abs=2)
+    assert (80.5 - (y + 0.5)) / 45.0 == pytest.approx(0.6 / np.hypot(0.6, 1.8), abs=0.06)
+
+
+def test_berry_shapes_draw_taller_or_flatter_outlines_in_the_same_world() -> None:
+    """``RowConfig.berry_elongation`` changes the drawn berries only: the same layout, the same centres, and in a
+    base-camera render outlines as wide as the spheres' but taller by about the elongation."""
+    from perception.camera import Intrinsics
+    from sim.render import render
+    from sim.truth import berry_views, silhouette_stretch
+    from sim.world import SimWorld
+
+    base = get_scene("base")
+    heights: dict[float, dict[str, tuple[float, float]]] = {}
+    for e in (1.0, 1.3):
+        world = SimWorld(replace(base, row=replace(base.row, berry_elongation=(e, e))), seed=3)
+        try:
+            T = world.T_base_camera_true()
+            bc = world.scene.base_camera
+            K = Intrinsics.from_vertical_fov(bc.width_px, bc.height_px, np.radians(bc.vfov_deg))
+            result = render(world.client, T, K, bc.near_m, bc.far_m, world.scene.lighting)
+            views = {v.berry_id: v for v in berry_views(world, result, T, K) if v.box_px is not None}
+            heights[e] = {
+                b: (v.box_px[2] - v.box_px[0], v.box_px[3] - v.box_px[1])
+                for b, v in views.items()
+                if v.visible_fraction >= 0.99  # nothing in front of it
+            }
+            if e != 1.0:
+                assert all(b.elongation == e for b in world.truth.layout.berries)
+                berry = world.truth.layout.berries[0]
+                _, av, k = silhouette_stretch(np.linalg.inv(T), K, berry.center_m, e)
+                assert av < -0.9 and 1.2 < k <= 1.3  # the base camera looks across: up in the image, nearly e
+        finally:
+            world.close()
+    both = sorted(set(heights[1.0]) & set(heights[1.3]))
+    assert len(both) >= 3
+    widths = np.array([heights[1.3][b][0] / heights[1.0][b][0] for b in both])
+    tall = np.array([heights[1.3][b][1] / heights[1.0][b][1] for b in both])
+    assert np.median(widths) == pytest.approx(1.0, abs=0.08)
+    assert np.median(tall) == pytest.approx(1.3, abs=0.1)
